@@ -1,0 +1,40 @@
+# Two commands do all the set-up on a fresh clone: `make serve` and `make test`.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+ARGS ?=
+PYTEST_ARGS ?=
+
+.PHONY: serve test test-slow bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+# torch is pinned first: this machine holds a CPU build of 2.13.0, an unpinned torch pulls CUDA.
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e .
+	touch $@
+
+$(VENV)/.installed-test: $(VENV)/.installed
+	$(BIN)/pip install -q -e ".[test]"
+	touch $@
+
+# Debian's chromium for the browser tests (Playwright's own browser download is unreachable here).
+/usr/bin/chromium:
+	@if [ "$$(id -u)" = 0 ]; then \
+		(apt-get update -q && apt-get install -y -q chromium) >/dev/null || echo "warning: could not install chromium; browser tests will be skipped"; \
+	else echo "warning: not root, cannot apt-get install chromium; browser tests will be skipped"; fi
+
+serve: $(VENV)/.installed
+	$(BIN)/jenga-viz serve $(ARGS)
+
+test: $(VENV)/.installed-test /usr/bin/chromium
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+test-slow: $(VENV)/.installed-test /usr/bin/chromium
+	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis

@@ -1,0 +1,1 @@
+"""One module per ``jenga-viz bench TARGET``: ``add_arguments(parser)`` and ``run(args)``."""
