@@ -17,7 +17,8 @@ Stability models, chosen by name:
   empty, topples; everything else stands. Placing a block never topples.
 * ``"com"``: the seed's local simulation (section 6.1.1). For every level below the
   top, the centre of mass of everything above it must lie over that level's support
-  region, the convex hull of its blocks' footprints (boundary included); an empty
+  region, the convex hull of its blocks' footprints; a centre of mass exactly on the
+  hull's edge counts as falling (it would tip at the slightest touch), and an empty
   level always fails.
 """
 
@@ -101,7 +102,7 @@ def _com_failure(levels: tuple[int, ...]) -> str | None:
     Block centres sit at offset ``s - 1`` block widths across their level (x on even
     levels, y on odd ones), 0 along it. Level ``k``'s support spans
     ``[min_slot - 1.5, max_slot - 0.5]`` across; the centre of mass of the ``n`` blocks
-    above must lie in it: ``(2*min - 3) * n <= 2 * sum <= (2*max - 1) * n``.
+    above must lie strictly inside it: ``(2*min - 3) * n < 2 * sum < (2*max - 1) * n``.
     """
     sum_x = sum_y = count = 0
     for k in range(len(levels) - 1, -1, -1):
@@ -112,7 +113,7 @@ def _com_failure(levels: tuple[int, ...]) -> str | None:
             slots = [s for s in range(3) if p >> s & 1]
             total = sum_x if k % 2 == 0 else sum_y
             lo, hi = (2 * slots[0] - 3) * count, (2 * slots[-1] - 1) * count
-            if not lo <= 2 * total <= hi:
+            if not lo < 2 * total < hi:
                 return (f"the centre of mass above level {k} lies outside its support "
                         f"({pattern_to_digits(p)})")
         for s in range(3):
