@@ -349,8 +349,8 @@ class Tower:
 
     def level_counts(self) -> tuple[int, int]:
         """How many levels match the seed's patterns [0,1,0] and [1,0,1]."""
-        return (sum(p == PATTERN_CENTRE_ONLY for p in self.levels),
-                sum(p == PATTERN_SIDES_ONLY for p in self.levels))
+        # tuple.count runs in C: this sits on the environment's per-step path.
+        return self.levels.count(PATTERN_CENTRE_ONLY), self.levels.count(PATTERN_SIDES_ONLY)
 
 
 _ZWICK_HAS_SAFE = frozenset({0b111, 0b011, 0b110})
