@@ -1,0 +1,442 @@
+"""Many Jenga towers stepped at once in numpy, for training.
+
+:class:`BatchedTowers` holds ``n`` towers as bit-packed level patterns, one ``uint8``
+per level (bit ``s`` set when slot ``s`` holds a block, level 0 the bottom), exactly as
+:class:`jenga_viz.tower.Tower` stores them, and plays one move in every tower per
+:meth:`BatchedTowers.step` with a fixed number of whole-array numpy operations.
+
+The rules are ``Tower``'s, not re-decided here: a block may be taken from a level
+strictly below the highest completed level; the tower must stand with the block in
+hand (if it does not, it has collapsed and the block stays out); the block then goes
+into the lowest free slot of the top level (a new level when the top is full), and
+under the ``"com"`` model the tower is checked once more. ``tests/test_batched.py``
+proves the equality against ``Tower.play`` by property tests over random games.
+
+What :meth:`~BatchedTowers.step` does with actions that ``Tower.play`` would refuse
+(a single place decides, like pgx):
+
+* an action index outside ``0 .. 3*h_max - 1``, or of the wrong shape or type, is a
+  programming error: ``ValueError`` and no tower changes;
+* an in-range action that is not a legal move (a forbidden level, an empty slot) ends
+  that tower's game as the Gymnasium environment does: the tower is marked collapsed,
+  its blocks stay where they are, and ``StepResult.illegal`` and ``.collapsed`` are
+  True for it;
+* a tower that had already collapsed before the step is left untouched (its action is
+  ignored) and reports False in all three ``StepResult`` fields.
+
+``moves`` counts the legal moves played since the tower's reset, the toppling one
+included; an illegal action does not count.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from jenga_viz.tower import (
+    FULL,
+    STABILITY_MODELS,
+    ZWICK_TOPPLING,
+    Tower,
+    h_max_for,
+)
+
+__all__ = ["BatchedTowers", "StepResult"]
+
+
+class StepResult(NamedTuple):
+    """What one :meth:`BatchedTowers.step` did to each tower (``(n,)`` bool arrays).
+
+    ``collapsed``: this step's action toppled the tower or was illegal.
+    ``illegal``: the action was not a legal move (the tower is marked collapsed).
+    ``goal``: after this step the tower stands and no safe move is left.
+    """
+
+    collapsed: np.ndarray
+    illegal: np.ndarray
+    goal: np.ndarray
+
+
+# --- per-pattern lookup tables (index = 3-bit level pattern) ------------------------
+
+def _bits(p: int) -> list[int]:
+    return [s for s in range(3) if p >> s & 1]
+
+
+_PATTERNS = range(8)
+#: zwick: the level falls when left with this pattern below the top.
+_TOPPLE = np.array([p in ZWICK_TOPPLING for p in _PATTERNS], dtype=bool)
+#: zwick: slots whose removal leaves this level standing (bit mask).
+_SAFE_SLOTS = np.array([sum(1 << s for s in _bits(p) if (p & ~(1 << s)) not in ZWICK_TOPPLING)
+                        for p in _PATTERNS], dtype=np.uint8)
+#: zwick: a takeable level with this pattern offers at least one safe removal.
+_HAS_SAFE = (_SAFE_SLOTS != 0).astype(np.int32)
+#: The top level after placing one block: lowest free slot filled; a full top starts a
+#: new level holding slot 0 (written one level higher).
+_PLACE = np.array([p | (1 << next(s for s in range(3) if not p >> s & 1)) if p != FULL else 0b001
+                   for p in _PATTERNS], dtype=np.uint8)
+_BECOMES_FULL = np.array([p != FULL and _PLACE[p] == FULL for p in _PATTERNS], dtype=bool)
+# com: block count, summed offsets (slot - 1) and the support bounds of each pattern
+# (see tower._com_failure: the centre of mass of the n blocks above, with offset sum t,
+# stands when lo*n < 2t < hi*n; lo = 2*min_slot - 3, hi = 2*max_slot - 1; an empty
+# level gets lo = hi = 0, which always fails).
+_COUNT = np.array([len(_bits(p)) for p in _PATTERNS], dtype=np.int32)
+_OFFSET = np.array([sum(s - 1 for s in _bits(p)) for p in _PATTERNS], dtype=np.int32)
+_LO = np.array([2 * _bits(p)[0] - 3 if p else 0 for p in _PATTERNS], dtype=np.int32)
+_HI = np.array([2 * _bits(p)[-1] - 1 if p else 0 for p in _PATTERNS], dtype=np.int32)
+#: Pattern -> its three slots as 0/1 bytes (one board row).
+_SLOT_BITS = np.array([[p >> s & 1 for s in range(3)] for p in _PATTERNS], dtype=np.uint8)
+#: The slot of the k-th block of a pattern (0 where there is none).
+_NTH_SLOT = np.array([(_bits(p) + [0, 0, 0])[:3] for p in _PATTERNS], dtype=np.int64)
+
+
+def _com_stands(patterns: np.ndarray, heights: np.ndarray) -> np.ndarray:
+    """Whether each tower (rows of ``patterns``) stands under the com model: ``(m,)`` bool.
+
+    Integer arithmetic, the same inequality as ``tower._com_failure``.
+    """
+    m, h = patterns.shape
+    if m == 0:
+        return np.zeros(0, dtype=bool)
+    count = _COUNT[patterns]
+    offset = _OFFSET[patterns]
+    parity = (np.arange(h) % 2).astype(bool)
+    # Suffix sums over the levels strictly above k (levels past the top hold 0 blocks).
+    count_above = np.cumsum(count[:, ::-1], axis=1)[:, ::-1] - count
+    even = np.where(parity, 0, offset)
+    odd = offset - even
+    even_above = np.cumsum(even[:, ::-1], axis=1)[:, ::-1] - even
+    odd_above = np.cumsum(odd[:, ::-1], axis=1)[:, ::-1] - odd
+    # Offsets of the blocks above measured along level k's own axis (x on even, y on odd).
+    twice = 2 * np.where(parity, odd_above, even_above)
+    ok = (_LO[patterns] * count_above < twice) & (twice < _HI[patterns] * count_above)
+    checked = np.arange(h)[None, :] < (heights[:, None] - 1)
+    return ~np.any(checked & ~ok, axis=1)
+
+
+class BatchedTowers:
+    """``n`` Jenga towers of ``levels`` starting levels, played together.
+
+    Attributes (numpy arrays, updated in place by :meth:`step`):
+
+    * ``patterns`` ``(n, h_max)`` uint8: level patterns, index = level, bottom first,
+      bit ``s`` = slot ``s``; levels above a tower's top are 0.
+    * ``heights`` ``(n,)`` int64: number of levels, the unfinished top included.
+    * ``collapsed`` ``(n,)`` bool.
+    * ``moves`` ``(n,)`` int64: legal moves played since the tower's reset.
+
+    Actions are the seed's flat indices ``(h_max - 1 - level) * 3 + slot``, with
+    ``h_max = 3 * levels - 2`` unless a larger board is asked for (padding).
+    """
+
+    def __init__(self, n: int, levels: int, stability: str = "zwick", h_max: int | None = None) -> None:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n (the number of towers) must be a whole number >= 1, got {n!r}")
+        if isinstance(levels, bool) or not isinstance(levels, (int, np.integer)) or levels < 1:
+            raise ValueError(f"levels must be a whole number >= 1, got {levels!r}")
+        if stability not in STABILITY_MODELS:
+            raise ValueError(f"unknown stability model {stability!r}: choose one of {', '.join(STABILITY_MODELS)}")
+        need = max(int(levels), h_max_for(int(levels)))
+        if h_max is None:
+            h_max = need
+        elif isinstance(h_max, bool) or not isinstance(h_max, (int, np.integer)) or h_max < need:
+            raise ValueError(f"h_max must be a whole number >= {need} (3 * levels - 2) for {levels} levels, got {h_max!r}")
+        self.n = int(n)
+        self.levels = int(levels)
+        self.stability = stability
+        self.h_max = int(h_max)
+        self.n_actions = 3 * self.h_max
+        self.patterns = np.zeros((self.n, self.h_max), dtype=np.uint8)
+        self.heights = np.zeros(self.n, dtype=np.int64)
+        self.collapsed = np.zeros(self.n, dtype=bool)
+        self.moves = np.zeros(self.n, dtype=np.int64)
+        # zwick: how many takeable levels offer a safe removal (kept up to date by step).
+        self._safe_levels = np.zeros(self.n, dtype=np.int32)
+        self._init_constants()
+        self.reset()
+
+    def _init_constants(self) -> None:
+        h = self.h_max
+        actions = np.arange(3 * h)
+        self._level_of = (h - 1 - actions // 3).astype(np.int64)
+        self._bit_of = (1 << (actions % 3)).astype(np.uint8)
+        self._base = np.arange(self.n, dtype=np.int64) * h
+        self._level_index = np.arange(h, dtype=np.int64)
+        #: row k: True on the k lowest levels (the takeable ones when k is the highest completed level).
+        self._prefix = (self._level_index[None, :] < np.arange(h + 1)[:, None]).astype(np.uint8)
+        self._initial_row = np.zeros(h, dtype=np.uint8)
+        self._initial_row[: self.levels] = FULL
+        self._initial_safe = int(_HAS_SAFE[FULL]) * max(self.levels - 1, 0)
+
+    # --- state ----------------------------------------------------------------------
+    def __len__(self) -> int:
+        return self.n
+
+    @property
+    def _flat(self) -> np.ndarray:
+        return self.patterns.reshape(-1)
+
+    def _which(self, which: np.ndarray | list | slice | None) -> np.ndarray | slice:
+        if which is None:
+            return slice(None)
+        if isinstance(which, slice):
+            return which
+        arr = np.asarray(which)
+        if arr.dtype == bool:
+            if arr.shape != (self.n,):
+                raise ValueError(f"a boolean 'which' must have shape ({self.n},), got {arr.shape}")
+            return arr
+        if arr.dtype.kind not in "iu" or arr.ndim != 1:
+            raise ValueError("'which' must be None, a boolean mask of shape (n,) or a 1-d array of tower indices")
+        if arr.size and (arr.min() < -self.n or arr.max() >= self.n):
+            raise ValueError(f"'which' holds tower indices outside 0..{self.n - 1}")
+        return arr
+
+    def reset(self, which: np.ndarray | list | slice | None = None) -> None:
+        """Start fresh full towers of ``levels`` levels: all of them, or those ``which`` selects
+        (a boolean mask of shape ``(n,)`` or an array of indices)."""
+        sel = self._which(which)
+        if isinstance(sel, np.ndarray) and sel.dtype == bool and not sel.any():
+            return
+        self.patterns[sel] = self._initial_row
+        self.heights[sel] = self.levels
+        self.collapsed[sel] = False
+        self.moves[sel] = 0
+        self._safe_levels[sel] = self._initial_safe
+
+    def _check_index(self, i: int) -> int:
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not -self.n <= i < self.n:
+            raise ValueError(f"tower index {i!r} is out of range 0..{self.n - 1}")
+        return int(i) % self.n
+
+    def set_tower(self, i: int, tower: Tower) -> None:
+        """Put the position ``tower`` into slot ``i`` (its ``moves`` counter restarts at 0)."""
+        i = self._check_index(i)
+        if not isinstance(tower, Tower):
+            raise ValueError(f"set_tower needs a Tower, got {type(tower).__name__}")
+        if tower.stability != self.stability:
+            raise ValueError(f"tower uses the {tower.stability} model but this batch plays {self.stability}")
+        # A move only adds a level on top of a full one, which needs at least two blocks per
+        # extra level, so a tower of b blocks never grows past max(height, b - 2) levels.
+        need = max(tower.height, tower.block_count - 2)
+        if need > self.h_max:
+            raise ValueError(f"tower {tower.layout()!r} may reach {need} levels, more than this batch's "
+                             f"h_max={self.h_max}: build the batch with a larger h_max")
+        row = np.zeros(self.h_max, dtype=np.uint8)
+        row[: tower.height] = tower.levels
+        self.patterns[i] = row
+        self.heights[i] = tower.height
+        self.collapsed[i] = tower.collapsed
+        self.moves[i] = 0
+        self._safe_levels[i] = self._count_safe_levels(i)
+
+    def _count_safe_levels(self, i: int) -> int:
+        hc = self._highest_completed()[i]
+        return int(_HAS_SAFE[self.patterns[i, : max(hc, 0)]].sum())
+
+    def tower(self, i: int) -> Tower:
+        """Tower ``i`` as an immutable :class:`Tower` (its ``failure`` text is not kept)."""
+        i = self._check_index(i)
+        levels = tuple(int(p) for p in self.patterns[i, : self.heights[i]])
+        return Tower(levels, self.stability, bool(self.collapsed[i]))
+
+    def copy(self) -> "BatchedTowers":
+        """An independent copy (arrays copied)."""
+        new = object.__new__(BatchedTowers)
+        new.__dict__.update(self.__dict__)
+        for name in ("patterns", "heights", "collapsed", "moves", "_safe_levels"):
+            setattr(new, name, getattr(self, name).copy())
+        return new
+
+    # --- derived views ----------------------------------------------------------------
+    def _top(self) -> np.ndarray:
+        return self._flat.take(self._base + self.heights - 1)
+
+    def _highest_completed(self) -> np.ndarray:
+        """Per tower: the top when full, else the level under it; levels below it are takeable."""
+        return self.heights - 2 + (self._top() == FULL)
+
+    def _takeable(self) -> np.ndarray:
+        """``(n, h_max)`` uint8: 1 where level k may be taken from (collapsed towers: nowhere)."""
+        hc = np.where(self.collapsed, 0, self._highest_completed())
+        return self._prefix.take(np.maximum(hc, 0), axis=0)
+
+    def _unpack(self, patterns: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """``(n, h_max)`` patterns -> ``(n, h_max, 3)`` 0/1 values, row 0 the highest level."""
+        # A table lookup per level beat np.unpackbits and bit shifts (writes 3 bytes at once).
+        if out is None:
+            return _SLOT_BITS.take(patterns[:, ::-1], axis=0)
+        table = _SLOT_BITS if out.dtype == np.uint8 else _SLOT_BITS.astype(out.dtype)
+        return table.take(patterns[:, ::-1], axis=0, out=out)
+
+    def boards(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The seed's boards, ``(n, h_max, 3)`` uint8; row ``i`` is level ``h_max - 1 - i``.
+
+        Equal to ``tower(i).board(h_max)`` for every ``i``. ``out`` may be a preallocated
+        C-contiguous array of that shape, of any numeric dtype (float32 for a network), to
+        fill instead.
+        """
+        if out is not None and (out.shape != (self.n, self.h_max, 3) or not out.flags.c_contiguous):
+            raise ValueError(f"out must be a C-contiguous array of shape ({self.n}, {self.h_max}, 3), got {out.shape}")
+        return self._unpack(self.patterns, out)
+
+    def action_masks(self) -> np.ndarray:
+        """``(n, 3*h_max)`` bool: True where the flat action is a legal move (toppling ones included)."""
+        legal = self.patterns * self._takeable()
+        return self._unpack(legal).reshape(self.n, self.n_actions).view(bool)
+
+    def safe_action_masks(self) -> np.ndarray:
+        """``(n, 3*h_max)`` bool: True where the move is legal and leaves the tower standing."""
+        if self.stability == "zwick":
+            safe = _SAFE_SLOTS.take(self.patterns) * self._takeable()
+            return self._unpack(safe).reshape(self.n, self.n_actions).view(bool)
+        mask = np.zeros((self.n, self.n_actions), dtype=bool)
+        towers, actions, safe = self._com_candidates(np.arange(self.n))
+        mask[towers[safe], actions[safe]] = True
+        return mask
+
+    def has_safe_move(self) -> np.ndarray:
+        """``(n,)`` bool: the tower stands and some legal move keeps it standing."""
+        if self.stability == "zwick":
+            return ~self.collapsed & (self._safe_levels > 0)
+        return self._com_has_safe(np.arange(self.n))
+
+    # --- com: trying every legal move ---------------------------------------------------
+    def _com_candidates(self, idx: np.ndarray, chunk: int = 1 << 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every legal move of the towers ``idx``: (tower index, flat action, stays standing)."""
+        idx = idx[~self.collapsed[idx]]
+        pats, hts = self.patterns[idx], self.heights[idx]
+        top = pats[np.arange(idx.size), hts - 1]
+        hc = hts - 2 + (top == FULL)
+        legal = np.where(self._level_index[None, :] < hc[:, None], pats, 0)
+        bits = np.unpackbits(legal[:, :, None], axis=2, count=3, bitorder="little").astype(bool)
+        rows, levels, slots = np.nonzero(bits)
+        safe = np.zeros(rows.size, dtype=bool)
+        for start in range(0, rows.size, chunk):
+            r, lv, sl = rows[start:start + chunk], levels[start:start + chunk], slots[start:start + chunk]
+            cand = pats[r]
+            cand[np.arange(r.size), lv] &= ~(1 << sl).astype(np.uint8)
+            h = hts[r]
+            ok = _com_stands(cand, h)
+            t = top[r]
+            grow = t == FULL
+            cand[np.arange(r.size), h - 1 + grow] = _PLACE[t]
+            ok &= _com_stands(cand, h + grow)
+            safe[start:start + chunk] = ok
+        actions = (self.h_max - 1 - levels) * 3 + slots
+        return idx[rows], actions, safe
+
+    def _com_has_safe(self, idx: np.ndarray) -> np.ndarray:
+        towers, _, safe = self._com_candidates(idx)
+        out = np.zeros(self.n, dtype=bool)
+        out[towers[safe]] = True
+        return out[idx]
+
+    # --- playing ----------------------------------------------------------------------
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Play ``actions[i]`` (a flat action index) in every tower ``i`` at once.
+
+        See the module docstring for illegal actions and collapsed towers.
+        """
+        a = np.asarray(actions)
+        if a.shape != (self.n,):
+            raise ValueError(f"actions must have shape ({self.n},), got {a.shape}")
+        if a.dtype.kind not in "iu":
+            raise ValueError(f"actions must be whole numbers, got dtype {a.dtype}")
+        if a.min() < 0 or a.max() >= self.n_actions:
+            raise ValueError(f"actions must lie in 0..{self.n_actions - 1} (3 * h_max - 1)")
+        flat = self._flat
+        level = self._level_of.take(a)
+        bit = self._bit_of.take(a)
+        at = self._base + level
+        p = flat.take(at)
+        top_at = self._base + self.heights - 1
+        top = flat.take(top_at)
+        full = top == FULL
+        live = ~self.collapsed
+        legal = live & ((p & bit) != 0) & (level < self.heights - 2 + full)
+        illegal = live & ~legal
+        removed = p ^ (bit * legal)  # unchanged where not legal
+        flat[at] = removed
+        if self.stability == "zwick":
+            fell = legal & _TOPPLE.take(removed)
+            moved = legal & ~fell
+            self._safe_levels += _HAS_SAFE.take(removed) - _HAS_SAFE.take(p)
+            # Filling the top makes the level under it takeable.
+            fills = moved & _BECOMES_FULL.take(top)
+            self._safe_levels += _HAS_SAFE.take(flat.take(top_at - 1)) * fills
+            self._place(moved, top, top_at, full)
+            goal = moved & (self._safe_levels == 0)
+        else:
+            fell, moved, goal = self._step_com(legal, top, top_at, full)
+        collapsed = fell | illegal
+        self.collapsed |= collapsed
+        self.moves += legal
+        return StepResult(collapsed, illegal, goal)
+
+    def _place(self, moved: np.ndarray, top: np.ndarray, top_at: np.ndarray, full: np.ndarray) -> None:
+        """Put the pulled block on top where ``moved``; other towers get their top written back."""
+        grow = moved & full
+        self._flat[top_at + grow] = np.where(moved, _PLACE.take(top), top)
+        self.heights += grow
+
+    def _step_com(self, legal: np.ndarray, top: np.ndarray, top_at: np.ndarray,
+                  full: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        fell = np.zeros(self.n, dtype=bool)
+        idx = np.flatnonzero(legal)
+        # The tower must stand with the block in hand ...
+        stands = _com_stands(self.patterns[idx], self.heights[idx])
+        fell[idx[~stands]] = True
+        moved = legal & ~fell
+        self._place(moved, top, top_at, full)
+        # ... and again once it is placed on top.
+        idx = idx[stands]
+        stands = _com_stands(self.patterns[idx], self.heights[idx])
+        fell[idx[~stands]] = True
+        moved &= ~fell
+        goal = np.zeros(self.n, dtype=bool)
+        idx = idx[stands]
+        goal[idx] = ~self._com_has_safe(idx)
+        return fell, moved, goal
+
+    # --- sampling -----------------------------------------------------------------------
+    def sample_actions(self, rng: np.random.Generator, rounds: int = 3) -> np.ndarray:
+        """A uniformly random legal action per tower, ``(n,)`` int64; -1 where a tower has none
+        (collapsed, or no legal move).
+
+        ``rounds`` rounds of rejection sampling over the takeable ``(level, slot)`` cells
+        (cheap, no mask built) settle most towers; the rest get an exact draw.
+        """
+        out = np.full(self.n, -1, dtype=np.int64)
+        hc = np.where(self.collapsed, 0, self._highest_completed())
+        todo = np.flatnonzero(hc > 0)
+        hc = hc.take(todo)
+        flat = self._flat
+        for _ in range(rounds):
+            if todo.size == 0:
+                return out
+            cell = (rng.random(todo.size) * (3 * hc)).astype(np.int64)
+            level = cell // 3
+            slot = cell - 3 * level
+            hit = (flat.take(self._base.take(todo) + level) >> slot.astype(np.uint8)) & 1 != 0
+            out[todo[hit]] = (self.h_max - 1 - level[hit]) * 3 + slot[hit]
+            miss = ~hit
+            todo, hc = todo[miss], hc[miss]
+        if todo.size:
+            out[todo] = self._exact_sample(todo, hc, rng)
+        return out
+
+    def _exact_sample(self, todo: np.ndarray, hc: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Uniform legal actions for towers ``todo`` (highest completed levels ``hc``): pick the
+        r-th legal block counting up from level 0; -1 where there is none."""
+        legal = self.patterns[todo] * self._prefix.take(hc, axis=0)
+        cum = np.cumsum(_COUNT.take(legal), axis=1)
+        total = cum[:, -1]
+        r = (rng.random(todo.size) * total).astype(np.int64)
+        level = (cum <= r[:, None]).sum(axis=1)
+        level = np.minimum(level, self.h_max - 1)  # towers with no legal block: ignored below
+        rows = np.arange(todo.size)
+        before = cum[rows, level] - _COUNT.take(legal[rows, level])
+        slot = _NTH_SLOT[legal[rows, level], np.minimum(r - before, 2)]
+        return np.where(total > 0, (self.h_max - 1 - level) * 3 + slot, -1)
