@@ -63,6 +63,10 @@ class Outcome(NamedTuple):
     reason: str | None
 
 
+_STOOD = Outcome(False, False, False, None)
+_GOAL = Outcome(False, False, True, None)
+
+
 class _Game:
     """One game position plus its seed encodings, kept in step incrementally.
 
@@ -98,8 +102,6 @@ class _Game:
         if tower.block_count > 3 * self.levels:
             raise ValueError(f"layout {layout!r} has {tower.block_count} blocks; a {self.levels}-level "
                              f"environment holds at most {3 * self.levels}: pass levels={tower.initial_levels} or more")
-        if tower.height > self.h_max:
-            raise ValueError(f"layout {layout!r} has {tower.height} levels; the board holds {self.h_max}")
         if not tower.has_safe_move():
             raise ValueError(f"layout {layout!r} is already over: no move keeps it standing")
         return tower
@@ -108,10 +110,11 @@ class _Game:
         """Jump to ``tower`` (rebuilds board and mask from scratch)."""
         self.tower = tower
         self.moves = moves
-        self.board[:] = 0
         h = self.h_max
-        for k, p in enumerate(tower.levels):
-            self.board[h - 1 - k] = _ROWS[p]
+        if tower.height > h:
+            raise ValueError(f"a tower of {tower.height} levels does not fit a board of H_max={h}")
+        rows = b"".join([_ROW_BYTES[p] for p in reversed(tower.levels)])
+        self._cells[:3 * h] = _EMPTY_ROW * (h - tower.height) + rows
         self._refresh_mask()
 
     def _refresh_mask(self) -> None:
@@ -158,14 +161,14 @@ class _Game:
     def step_rules(self, action: Any) -> Outcome:
         """Play ``action`` under the rules model."""
         move = self.move_of(action)
-        if move is None or not self.mask[int(action)]:
+        if move is None or not self.mask[(self.h_max - 1 - move[0]) * 3 + move[1]]:
             return Outcome(True, True, False, self.illegal_reason(action))
         before = self.tower
-        after = before.play(move)
+        after = before.play(move)  # the mask said legal, so this validates once and cannot raise
         self.apply(before, after, move[0])
         if after.collapsed:
             return Outcome(False, True, False, after.failure)
-        return Outcome(False, False, not after.has_safe_move(), None)
+        return _STOOD if after.has_safe_move() else _GOAL
 
     def apply(self, before: Tower, after: Tower, level: int) -> None:
         """Record the move ``before -> after`` that pulled from ``level``."""
@@ -273,6 +276,7 @@ class JengaEnv(gymnasium.Env):
                  render_mode: str | None = None, physics_seed_variation: bool = True) -> None:
         self._game = _Game(levels, stability, observation)
         self.physics = _check_choice("physics", physics, PHYSICS)
+        self._rules = physics == "rules"
         self.reward_config = reward_config(reward)
         if render_mode is not None:
             _check_choice("render_mode", render_mode, tuple(self.metadata["render_modes"]))
@@ -299,19 +303,19 @@ class JengaEnv(gymnasium.Env):
 
     def _info(self, illegal: bool = False, fell: bool = False, goal: bool = False,
               reason: str | None = None) -> dict[str, Any]:
-        mask = self._game.mask.astype(np.int8) if not self._over else np.zeros(3 * self.h_max, np.int8)
+        mask = self._game.mask.view(np.int8).copy() if not self._over else np.zeros(3 * self.h_max, np.int8)
         return {"action_mask": mask, "moves": self._game.moves, "illegal": illegal, "fell": fell,
                 "goal": goal, "reason": reason}
 
     # gymnasium API ----------------------------------------------------------------
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(seed=seed)
         options = options or {}
         tower = self._game.start_tower(options.get("layout"))  # raises before anything changes
         moves = options.get("moves", 0)
         if isinstance(moves, bool) or not isinstance(moves, (int, np.integer)) or moves < 0:
             raise ValueError(f"options['moves'] must be a whole number >= 0 (moves already made), got {moves!r}")
+        super().reset(seed=seed)
         if self.physics == "pybullet":
             self._start_physics(tower)
         self._game.set_tower(tower, int(moves))
@@ -324,7 +328,7 @@ class JengaEnv(gymnasium.Env):
             # Gymnasium leaves this undefined; answer like an illegal action, changing nothing.
             return game.observe(), self._fell_reward, True, False, self._info(
                 True, True, False, "the episode is over: call reset()")
-        if self.physics == "rules":
+        if self._rules:
             out = game.step_rules(action)
         else:
             out = self._step_physics(action)
