@@ -1,0 +1,229 @@
+"""The two things that can move the blocks of one game: pybullet, or the rules view.
+
+Both present the same pose-driven face to the scene: ``N`` bodies with stable
+identities, ``poses()`` and ``block_slots()`` index-aligned, and ``play(move,
+on_frame, fps)`` that calls ``on_frame(positions, wxyz)`` for every frame of the
+move as it plays out. The rules engine (``Tower``) always decides what is legal;
+pybullet only decides whether the tower stood. The rules view's animation is
+scripted (pull, lift, place; a tipping fall on collapse), and says so in the UI.
+
+A backend has one owner (the game session holds a lock around every call):
+a pybullet client is never touched from two threads.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+
+from jenga_viz.app import geometry as geo
+from jenga_viz.tower import Move, Tower
+
+FrameSink = Callable[[np.ndarray, np.ndarray], None]
+PHYSICS = "pybullet"
+RULES = "rules"
+EXTRACT_MODES = ("teleport", "push")
+
+
+@dataclass(frozen=True)
+class MoveOutcome:
+    """What a played move did."""
+
+    tower: Tower          #: rules state after the move
+    collapsed: bool       #: the tower fell (in the simulation, or by the rules in the rules view)
+    frames: int           #: frames handed to ``on_frame``
+    note: str = ""        #: e.g. where the simulation and the rules model disagreed
+
+
+class Backend(Protocol):
+    name: str
+    tower: Tower
+
+    def block_dimensions(self) -> np.ndarray: ...
+    def block_slots(self) -> list[tuple[int, int]]: ...
+    def poses(self) -> tuple[np.ndarray, np.ndarray]: ...
+    def play(self, move: Move, on_frame: FrameSink, fps: float) -> MoveOutcome: ...
+    def close(self) -> None: ...
+
+
+def placement(before: Tower) -> Move:
+    """Where the pulled block goes on ``before``'s top (the rules' placement order)."""
+    top = before.levels[-1]
+    if top == 0b111:
+        return before.height, 0
+    return before.top, next(s for s in range(3) if not top >> s & 1)
+
+
+class RulesBackend:
+    """Blocks placed by the rules engine; moves animated by a short script.
+
+    ``seconds`` is the length of one move's animation at speed 1.
+    """
+
+    name = RULES
+
+    def __init__(self, tower: Tower, seconds: float = 1.0) -> None:
+        self.tower = tower
+        self.seconds = seconds
+        self._slots = geo.tower_slots(tower)
+        self._pos, self._quat = geo.poses_for_slots(self._slots)
+
+    def block_dimensions(self) -> np.ndarray:
+        return np.tile(geo.BLOCK_DIMENSIONS, (len(self._slots), 1))
+
+    def block_slots(self) -> list[tuple[int, int]]:
+        return list(self._slots)
+
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._pos.copy(), self._quat.copy()
+
+    def play(self, move: Move, on_frame: FrameSink, fps: float) -> MoveOutcome:
+        why = self.tower.forbidden_reason(move)
+        if why is not None:
+            raise ValueError(f"illegal move {move}: {why}")
+        before = self.tower
+        after = before.play(move)
+        body = self._slots.index((int(move[0]), int(move[1])))
+        frames = 0
+        n_pull = max(2, round(fps * self.seconds * 0.35))
+        level = int(move[0])
+        start_p, start_q = self._pos[body].copy(), self._quat[body].copy()
+        # Pull straight out along the block's long axis (towards -y or +x, the camera side).
+        out_dir = np.array([0.0, -1.0, 0.0]) if level % 2 == 0 else np.array([1.0, 0.0, 0.0])
+        out_p = start_p + out_dir * geo.BLOCK_LENGTH * 1.15
+        for i in range(1, n_pull + 1):
+            self._pos[body] = start_p + (out_p - start_p) * geo.smoothstep(i / n_pull)
+            on_frame(self._pos.copy(), self._quat.copy())
+            frames += 1
+        if after.collapsed:
+            frames += self._fall(level, int(move[1]), body, on_frame, fps)
+            self._slots[body] = (-1, -1)
+            self.tower = after
+            return MoveOutcome(after, True, frames, "rules view: scripted fall, not a simulation")
+        # Lift above the top, carry over, turn to the destination level's direction, lower.
+        dest = placement(before)
+        dest_p, dest_q = geo.slot_pose(*dest)
+        lift_z = (before.height + 1.5) * geo.BLOCK_HEIGHT
+        path = [out_p, np.array([out_p[0], out_p[1], lift_z]),
+                np.array([dest_p[0], dest_p[1], lift_z]) + out_dir * 0.0, dest_p]
+        n_leg = max(2, round(fps * self.seconds * 0.65 / 3))
+        for leg in range(3):
+            a, b = path[leg], path[leg + 1]
+            for i in range(1, n_leg + 1):
+                t = geo.smoothstep(i / n_leg)
+                self._pos[body] = a + (b - a) * t
+                if leg == 1:
+                    self._quat[body] = geo.slerp(start_q, dest_q, t)
+                on_frame(self._pos.copy(), self._quat.copy())
+                frames += 1
+        self._pos[body], self._quat[body] = dest_p, dest_q
+        self._slots[body] = dest
+        self.tower = after
+        return MoveOutcome(after, False, frames)
+
+    def _fall(self, level: int, slot: int, body: int, on_frame: FrameSink, fps: float) -> int:
+        """Tip everything above ``level`` over the edge on the pulled block's side, then drop it."""
+        above = [i for i, (k, _) in enumerate(self._slots) if k > level and i != body]
+        if not above:
+            return 0
+        h = geo.BLOCK_HEIGHT
+        half = 1.5 * geo.BLOCK_WIDTH
+        across = np.array([1.0, 0.0, 0.0]) if level % 2 == 0 else np.array([0.0, 1.0, 0.0])
+        side = -1.0 if slot <= 1 else 1.0
+        pivot = across * side * half + np.array([0.0, 0.0, (level + 1) * h])
+        axis = np.cross(np.array([0.0, 0.0, 1.0]), across * side)
+        base_p, base_q = self._pos[above].copy(), self._quat[above].copy()
+        n_tip = max(3, round(fps * 0.7))
+        n_drop = max(2, round(fps * 0.3))
+        frames = 0
+        angle_end = math.radians(88)
+        for i in range(1, n_tip + n_drop + 1):
+            t_tip = min(1.0, i / n_tip)
+            angle = angle_end * t_tip * t_tip  # accelerating, like a fall
+            q = geo.quat_from_axis_angle(axis, angle)
+            p = pivot + geo.quat_rotate(q, base_p - pivot)
+            if i > n_tip:
+                t = (i - n_tip) / n_drop
+                p = p - np.array([0.0, 0.0, (level + 1) * h * t * t])
+            self._pos[above] = p
+            self._quat[above] = geo.quat_mul(q, base_q)
+            on_frame(self._pos.copy(), self._quat.copy())
+            frames += 1
+        return frames
+
+    def close(self) -> None:
+        pass
+
+
+class PhysicsBackend:
+    """A pybullet tower (``jenga_viz.physics.PhysicsTower``) for one game."""
+
+    name = PHYSICS
+
+    def __init__(self, tower: Tower, extract_mode: str = "teleport", seed: int = 0) -> None:
+        from jenga_viz.physics import PhysicsTower  # imported late: pybullet is heavy
+
+        if extract_mode not in EXTRACT_MODES:
+            raise ValueError(f"unknown extraction mode {extract_mode!r}: choose one of {', '.join(EXTRACT_MODES)}")
+        self.extract_mode = extract_mode
+        self._sim = PhysicsTower.from_tower(tower, seed=seed)
+
+    @property
+    def tower(self) -> Tower:
+        return self._sim.tower
+
+    def block_dimensions(self) -> np.ndarray:
+        return np.asarray(self._sim.block_dimensions(), dtype=float)
+
+    def block_slots(self) -> list[tuple[int, int]]:
+        return [tuple(s) for s in self._sim.block_slots()]
+
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        pos, quat = self._sim.poses()
+        return np.asarray(pos, dtype=float), np.asarray(quat, dtype=float)
+
+    def play(self, move: Move, on_frame: FrameSink, fps: float) -> MoveOutcome:
+        before = self._sim.tower
+        why = before.forbidden_reason(move)
+        if why is not None:
+            raise ValueError(f"illegal move {move}: {why}")
+        frames = 0
+
+        def sink(pos: np.ndarray, quat: np.ndarray) -> None:
+            nonlocal frames
+            frames += 1
+            on_frame(np.asarray(pos, dtype=float), np.asarray(quat, dtype=float))
+
+        result = self._sim.extract(move, mode=self.extract_mode, on_frame=sink, fps=fps)
+        after = self._sim.tower
+        rules_fell = after.collapsed
+        note = ""
+        if result.collapsed and not rules_fell:
+            note = "the simulation toppled where the rules model says the tower stands"
+        elif rules_fell and not result.collapsed:
+            note = f"the rules model says the tower topples ({after.failure}); the simulation kept it standing"
+        return MoveOutcome(after, bool(result.collapsed) or rules_fell, frames, note)
+
+    def close(self) -> None:
+        self._sim.close()
+
+
+def physics_available() -> str | None:
+    """``None`` when pybullet games can be made, else why not."""
+    try:
+        import jenga_viz.physics  # noqa: F401
+    except ImportError as exc:
+        return f"the physics module is not available ({exc})"
+    return None
+
+
+def make_backend(kind: str, tower: Tower, extract_mode: str = "teleport", seed: int = 0) -> Backend:
+    """A backend of ``kind`` (``"pybullet"`` or ``"rules"``) mirroring ``tower``."""
+    if kind == PHYSICS:
+        return PhysicsBackend(tower, extract_mode, seed)
+    if kind == RULES:
+        return RulesBackend(tower)
+    raise ValueError(f"unknown physics {kind!r}: choose pybullet or rules")

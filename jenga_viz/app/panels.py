@@ -1,0 +1,132 @@
+"""One browser tab's control panel (viser GUI): status, buttons, overlays, training.
+
+Only layout and wiring live here; every decision is the session's. Every input is a
+button, a choice from a fixed list, a bounded number, or layout text that the
+rules engine validates; nothing typed in the page names a file or runs code.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES
+from jenga_viz.app.players import STRENGTHS
+
+if TYPE_CHECKING:  # pragma: no cover
+    from jenga_viz.app.session import GameSession
+
+MODES = ("Solo", "Versus", "Watch")
+MIN_LEVELS, MAX_LEVELS = 3, 18
+
+
+def q_colour(t: float) -> tuple[int, int, int]:
+    """0 (lowest Q) red -> 0.5 yellow -> 1 (highest Q) green."""
+    t = float(min(1.0, max(0.0, t)))
+    stops = np.array([(205, 45, 40), (240, 205, 60), (45, 170, 70)], dtype=float)
+    seg = min(1, int(t * 2))
+    local = t * 2 - seg
+    c = stops[seg] + (stops[seg + 1] - stops[seg]) * local
+    return tuple(int(round(v)) for v in c)
+
+
+def legend_html(lo: float, hi: float) -> str:
+    stops = ", ".join(f"rgb{q_colour(t)}" for t in (0.0, 0.5, 1.0))
+    return (
+        "<div style='font-size:0.8em'>"
+        f"<div style='height:10px;border-radius:3px;background:linear-gradient(to right, {stops})'></div>"
+        f"<div style='display:flex;justify-content:space-between'><span>Q {lo:.2f}</span><span>{hi:.2f}</span></div>"
+        "<div><span style='display:inline-block;width:10px;height:10px;background:rgb(128,128,128)'></span>"
+        " forbidden</div></div>"
+    )
+
+
+class Panels:
+    """The GUI handles of one tab, wired to ``session``."""
+
+    def __init__(self, gui, session: "GameSession", *, levels: int, physics: str, extract: str,
+                 training: bool) -> None:
+        self.gui = gui
+        s = session
+        gui.set_panel_label("jenga-viz")
+        with gui.add_folder("Game"):
+            self.status = gui.add_markdown("Moves: 0")
+            self.agent_move = gui.add_button("Agent move", hint="Play the agent's greedy move")
+            self.hint = gui.add_button("Hint", hint="Show the solver's best moves beside the agent's choice")
+            self.undo = gui.add_button("Undo", hint="Take back the last move (in Versus: yours and the agent's)")
+            self.q_toggle = gui.add_checkbox("Q-values", False, hint="Paint every legal block by the agent's Q-value")
+            self.q_legend = gui.add_html("", visible=False)
+            self.q_top = gui.add_markdown("", visible=False)
+            self.hint_text = gui.add_markdown("", visible=False)
+        with gui.add_folder("Mode"):
+            self.mode = gui.add_dropdown("Mode", MODES, initial_value="Solo",
+                                         hint="Solo: the tallest tower. Versus: take turns; who topples loses. Watch: the agent plays")
+            self.strength = gui.add_dropdown("Opponent", STRENGTHS, initial_value="DQN",
+                                             hint="The agent's strength in Versus and Watch")
+            self.speed = gui.add_slider("Speed", min=0.25, max=4.0, step=0.25, initial_value=1.0,
+                                        hint="Animation speed (1 = real time)")
+        with gui.add_folder("New game"):
+            self.levels = gui.add_slider("Levels", min=MIN_LEVELS, max=MAX_LEVELS, step=1, initial_value=levels)
+            self.physics = gui.add_dropdown("Physics", (PHYSICS, RULES), initial_value=physics,
+                                            hint="pybullet simulates the tower; rules shows the rules engine's view")
+            self.extract = gui.add_dropdown("Extraction", EXTRACT_MODES, initial_value=extract,
+                                            hint="teleport: the block leaves at once; push: a finger pushes it out")
+            self.new_game = gui.add_button("New game")
+        with gui.add_folder("Position", expand_by_default=False):
+            self.layout = gui.add_text("Layout", "", hint="Layout notation: groups of three 0/1 digits, top level first")
+            self.export = gui.add_button("Export", hint="Put the current position in the Layout box")
+            self.import_ = gui.add_button("Import", hint="Start a game from the position in the Layout box")
+        with gui.add_folder("Agent"):
+            self.agent_info = gui.add_markdown("")
+            self.plot = None
+            self.pause = self.resume = None
+            if training:
+                self.train_info = gui.add_markdown("Training: starting…")
+                self.plot = gui.add_uplot(
+                    (np.zeros(0), np.zeros(0)),
+                    ({"label": "episodes"}, {"label": "validation moves", "stroke": "#b5651d", "width": 2}),
+                    title="Validation moves vs episodes", aspect=1.6)
+                self.pause = gui.add_button("Pause training")
+                self.resume = gui.add_button("Resume training", disabled=True)
+
+        self.agent_move.on_click(lambda _e: s.agent_move())
+        self.hint.on_click(lambda _e: s.show_hint())
+        self.undo.on_click(lambda _e: s.undo())
+        self.q_toggle.on_update(lambda _e: s.set_q_overlay(bool(self.q_toggle.value)))
+        self.mode.on_update(lambda _e: s.set_mode(str(self.mode.value)))
+        self.strength.on_update(lambda _e: s.set_strength(str(self.strength.value)))
+        self.speed.on_update(lambda _e: s.set_speed(float(self.speed.value)))
+        self.new_game.on_click(lambda _e: s.new_game(int(self.levels.value), str(self.physics.value),
+                                                     str(self.extract.value)))
+        self.export.on_click(lambda _e: s.export_layout())
+        self.import_.on_click(lambda _e: s.import_layout(str(self.layout.value)))
+        if self.pause is not None:
+            self.pause.on_click(lambda _e: s.pause_training(True))
+            self.resume.on_click(lambda _e: s.pause_training(False))
+
+    def show_q(self, legend: str | None, top: str) -> None:
+        if legend is None:
+            self.q_legend.visible = False
+        else:
+            self.q_legend.content = legend
+            self.q_legend.visible = True
+        self.q_top.content = top
+        self.q_top.visible = bool(top)
+
+    def hide_q(self) -> None:
+        self.q_legend.visible = False
+        self.q_top.visible = False
+
+    def show_hint(self, text: str) -> None:
+        self.hint_text.content = text
+        self.hint_text.visible = bool(text)
+
+    def set_training(self, text: str, episodes: list[float], scores: list[float], paused: bool) -> None:
+        if self.plot is None:
+            return
+        self.train_info.content = text
+        if len(episodes) >= 1:
+            self.plot.data = (np.asarray(episodes, dtype=float), np.asarray(scores, dtype=float))
+        self.pause.disabled = paused
+        self.resume.disabled = not paused

@@ -1,0 +1,157 @@
+"""Who chooses moves besides the person: the DQN agent, a random player, the solver.
+
+The app knows nothing of how the agent was trained: it loads checkpoints through
+``jenga_viz.agent.api`` and asks for Q-values and greedy moves. When no trained
+agent is available, the "agent" is a random legal-move player and every label in
+the page says so; it never shows Q-values it does not have.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from jenga_viz.tower import Move, Tower
+
+STRENGTHS = ("random", "DQN", "perfect")
+
+
+@dataclass(frozen=True)
+class AgentInfo:
+    """The agent the page uses now, and how to describe it."""
+
+    agent: Any | None           #: a ``jenga_viz.agent.api.Agent``, or None for the random fallback
+    label: str                  #: one line for the page
+    metadata: dict = field(default_factory=dict)
+    version: int = 0            #: bumps on every swap, so tabs can tell a new checkpoint arrived
+
+    @property
+    def is_fallback(self) -> bool:
+        return self.agent is None
+
+
+def load_agent(path: str | Path) -> Any:
+    """Load a checkpoint; ``ValueError`` (the agent module's ``CheckpointError``) saying what is wrong."""
+    try:
+        from jenga_viz.agent.api import Agent
+    except ImportError as exc:
+        raise ValueError(f"cannot load {path}: the agent module is not available ({exc})") from None
+    return Agent.load(Path(path))
+
+
+def describe(agent: Any, source: str) -> str:
+    md = getattr(agent, "metadata", {}) or {}
+    parts = [f"DQN from {source}"]
+    if md.get("step") is not None:
+        parts.append(f"step {md['step']}")
+    if md.get("validation_score") is not None:
+        parts.append(f"validation {md['validation_score']}")
+    return ", ".join(parts)
+
+
+class AgentSlot:
+    """The one agent all tabs share; swapped whole, under a lock, when a checkpoint lands."""
+
+    FALLBACK_LABEL = "No trained agent loaded: the agent plays random legal moves (fallback)"
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._info = AgentInfo(None, self.FALLBACK_LABEL)
+
+    def get(self) -> AgentInfo:
+        with self._lock:
+            return self._info
+
+    def swap(self, agent: Any, source: str) -> AgentInfo:
+        with self._lock:
+            self._info = AgentInfo(agent, describe(agent, source), dict(getattr(agent, "metadata", {}) or {}),
+                                   self._info.version + 1)
+            return self._info
+
+    def load(self, path: str | Path, source: str | None = None) -> AgentInfo:
+        """Load and swap in ``path``; on failure keep the current agent and raise ``ValueError``."""
+        agent = load_agent(path)
+        return self.swap(agent, source or Path(path).name)
+
+
+def default_checkpoint(levels: int) -> Path | None:
+    """The shipped checkpoint for ``levels``, if the agent module has one on disk."""
+    try:
+        from jenga_viz.agent.api import default_checkpoint as dc
+    except ImportError:
+        return None
+    try:
+        path = Path(dc(levels))
+    except (ValueError, OSError):
+        return None
+    return path if path.exists() else None
+
+
+def q_values(info: AgentInfo, tower: Tower) -> tuple[dict[Move, float] | None, str]:
+    """The agent's Q-values for ``tower``'s legal moves, or ``None`` and why not."""
+    if info.agent is None:
+        return None, "no trained agent is loaded, so there are no Q-values to show"
+    try:
+        q = info.agent.q_values(tower)
+    except ValueError as exc:
+        return None, f"the agent cannot rate this position: {exc}"
+    return {(int(k[0]), int(k[1])): float(v) for k, v in q.items()}, ""
+
+
+def random_move(tower: Tower, rng: random.Random) -> Move | None:
+    moves = tower.legal_moves()
+    return rng.choice(moves) if moves else None
+
+
+def agent_move(info: AgentInfo, tower: Tower, rng: random.Random) -> tuple[Move | None, str]:
+    """The agent's greedy move (random legal move for the fallback) and who chose it."""
+    if info.agent is None:
+        return random_move(tower, rng), "random (no trained agent)"
+    try:
+        move = info.agent.best_move(tower)
+    except ValueError as exc:
+        return random_move(tower, rng), f"random (the agent cannot play this position: {exc})"
+    return (int(move[0]), int(move[1])), "DQN"
+
+
+def solver_analysis(tower: Tower) -> tuple[Any | None, str]:
+    """``jenga_viz.solver.analyse(tower)``, or ``None`` and why not."""
+    try:
+        from jenga_viz.solver import analyse
+    except ImportError as exc:
+        return None, f"the solver is not available ({exc})"
+    try:
+        return analyse(tower), ""
+    except ValueError as exc:
+        return None, f"the solver cannot analyse this position: {exc}"
+
+
+def optimum(tower: Tower) -> int | None:
+    """Most moves that can still be made from ``tower`` without toppling (the solver's answer)."""
+    a, _ = solver_analysis(tower)
+    return None if a is None else int(a.max_moves)
+
+
+def perfect_move(tower: Tower, rng: random.Random) -> tuple[Move | None, str]:
+    """The solver's move for a two-player game: a winning move, else the longest safe one."""
+    a, why = solver_analysis(tower)
+    if a is None:
+        return random_move(tower, rng), f"random ({why})"
+    for pool in (a.winning_moves, a.longest_moves, a.safe_moves):
+        if pool:
+            return tuple(pool[0]), "perfect (solver)"
+    return random_move(tower, rng), "perfect (solver: only toppling moves are left)"
+
+
+def opponent_move(strength: str, info: AgentInfo, tower: Tower, rng: random.Random) -> tuple[Move | None, str]:
+    """A Versus opponent's move at ``strength`` (``random``, ``DQN`` or ``perfect``)."""
+    if strength == "random":
+        return random_move(tower, rng), "random"
+    if strength == "perfect":
+        return perfect_move(tower, rng)
+    if strength == "DQN":
+        return agent_move(info, tower, rng)
+    raise ValueError(f"unknown strength {strength!r}: choose one of {', '.join(STRENGTHS)}")

@@ -1,0 +1,198 @@
+"""The viser server: one ``GameSession`` per browser tab, one shared agent and trainer.
+
+Binds 127.0.0.1 unless told otherwise (viser's own default is 0.0.0.0) and refuses
+a taken port with one clear error instead of viser's silent move to the next one.
+The page is viser's bundled client, served from the installed package: no network
+is needed.
+"""
+
+from __future__ import annotations
+
+import errno
+import socket
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from jenga_viz.app import players
+from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES, physics_available
+from jenga_viz.app.panels import MAX_LEVELS, MIN_LEVELS
+
+if TYPE_CHECKING:  # pragma: no cover
+    from jenga_viz.app.session import GameSession
+    from jenga_viz.app.training import TrainerService
+
+
+@dataclass(frozen=True)
+class AppConfig:
+    """Everything ``jenga-viz serve`` can be told."""
+
+    levels: int = 18
+    host: str = "127.0.0.1"
+    port: int = 8080
+    checkpoint: Path | None = None
+    train: bool = False
+    physics: str = PHYSICS
+    extract: str = "teleport"
+    #: Most tabs running a pybullet game at once (each costs a core while a move plays out).
+    physics_cap: int = 4
+
+    def validate(self) -> None:
+        if not MIN_LEVELS <= self.levels <= MAX_LEVELS:
+            raise ValueError(f"--levels {self.levels} is out of range: choose {MIN_LEVELS} to {MAX_LEVELS}")
+        if not 0 < self.port < 65536:
+            raise ValueError(f"--port {self.port} is out of range: choose 1 to 65535")
+        if self.physics not in (PHYSICS, RULES):
+            raise ValueError(f"--physics {self.physics!r}: choose pybullet or rules")
+        if self.extract not in EXTRACT_MODES:
+            raise ValueError(f"--extract {self.extract!r}: choose one of {', '.join(EXTRACT_MODES)}")
+        if self.physics_cap < 0:
+            raise ValueError("the physics cap must be >= 0")
+
+
+def check_port_free(host: str, port: int) -> None:
+    """``ValueError`` when ``host:port`` cannot be bound (taken, or not an address of this machine)."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as exc:
+        raise ValueError(f"--host {host!r} is not an address this machine can listen on ({exc.strerror})") from None
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(addr)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise ValueError(f"port {port} on {host} is already in use: stop the other server "
+                                 f"or pass --port with a free port") from None
+            raise ValueError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
+
+
+class JengaApp:
+    """The running web app. ``start()`` opens the server; ``stop()`` closes everything."""
+
+    def __init__(self, config: AppConfig) -> None:
+        config.validate()
+        self.config = config
+        self.agents = players.AgentSlot()
+        self.trainer: TrainerService | None = None
+        self.server = None
+        self.sessions: dict[int, GameSession] = {}
+        self._lock = threading.Lock()
+        self._physics_holders: set[int] = set()
+        self._physics_missing = physics_available()
+        self._load_start_agent()
+
+    # agent --------------------------------------------------------------------------
+    def _load_start_agent(self) -> None:
+        """``--checkpoint`` must load (else ValueError, exit 2); the shipped default may be absent."""
+        if self.config.checkpoint is not None:
+            path = Path(self.config.checkpoint)
+            if not path.is_file():
+                raise ValueError(f"--checkpoint {path}: no such file")
+            self.agents.load(path, source=path.name)
+            return
+        default = players.default_checkpoint(self.config.levels)
+        if default is not None:
+            try:
+                self.agents.load(default, source=f"shipped {default.name}")
+            except ValueError as exc:
+                print(f"jenga-viz serve: warning: shipped checkpoint not loaded ({exc}); "
+                      "the agent plays random legal moves")
+
+    def new_checkpoint(self, path: Path, metadata: dict | None = None) -> None:
+        """A checkpoint appeared (from the trainer): swap it in, or keep the old agent and say why."""
+        try:
+            info = self.agents.load(path, source=f"trainer ({Path(path).name})")
+            why = ""
+        except Exception as exc:  # a damaged file must never take the app down
+            info = self.agents.get()
+            why = f"{Path(path).name} could not be loaded ({exc}); keeping {info.label}."
+        for s in self.live_sessions():
+            try:
+                s.agent_changed(info, why)
+            except Exception:  # one dead tab must not stop the others hearing of it
+                pass
+
+    # sessions -----------------------------------------------------------------------
+    def live_sessions(self) -> list["GameSession"]:
+        with self._lock:
+            return list(self.sessions.values())
+
+    def acquire_physics(self, session: "GameSession") -> str | None:
+        """Take a physics slot for ``session``; ``None`` on success, else why not."""
+        if self._physics_missing is not None:
+            return f"Pybullet games are not available: {self._physics_missing}."
+        with self._lock:
+            cid = session.client.client_id
+            if cid in self._physics_holders:
+                return None
+            if len(self._physics_holders) >= self.config.physics_cap:
+                return (f"This server already runs {self.config.physics_cap} physics games "
+                        f"(the cap, one per core's worth of work).")
+            self._physics_holders.add(cid)
+            return None
+
+    def release_physics(self, session: "GameSession") -> None:
+        with self._lock:
+            self._physics_holders.discard(session.client.client_id)
+
+    @property
+    def physics_games(self) -> int:
+        with self._lock:
+            return len(self._physics_holders)
+
+    def _on_connect(self, client) -> None:
+        from jenga_viz.app.session import GameSession
+
+        session = GameSession(client, self)
+        with self._lock:
+            self.sessions[client.client_id] = session
+
+    def _on_disconnect(self, client) -> None:
+        with self._lock:
+            session = self.sessions.pop(client.client_id, None)
+        if session is not None:
+            session.close()
+
+    # lifecycle ----------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        host = self.config.host
+        shown = "localhost" if host in ("0.0.0.0", "::") else (f"[{host}]" if ":" in host else host)
+        return f"http://{shown}:{self.config.port}"
+
+    def start(self) -> "JengaApp":
+        import viser
+
+        check_port_free(self.config.host, self.config.port)
+        if self.config.train:
+            from jenga_viz.app.training import TrainerService
+
+            self.trainer = TrainerService(self)
+        server = viser.ViserServer(host=self.config.host, port=self.config.port, label="jenga-viz", verbose=False)
+        if server.get_port() != self.config.port:  # viser moved to another port after all
+            server.stop()
+            raise ValueError(f"port {self.config.port} on {self.config.host} is already in use: "
+                             "pass --port with a free port")
+        self.server = server
+        server.gui.configure_theme(control_width="medium", show_share_button=False, dark_mode=False,
+                                   brand_color=(181, 101, 29))
+        server.scene.set_up_direction("+z")
+        server.initial_camera.position = (0.35, -0.42, 0.3)
+        server.initial_camera.look_at = (0.0, 0.0, 0.12)
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
+        if self.trainer is not None:
+            self.trainer.start()
+        return self
+
+    def stop(self) -> None:
+        if self.trainer is not None:
+            self.trainer.stop()
+        for s in self.live_sessions():
+            s.close()
+        if self.server is not None:
+            self.server.stop()
+            self.server = None

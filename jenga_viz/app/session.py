@@ -1,0 +1,463 @@
+"""One browser tab's game: its tower, its history, its scene and panel.
+
+viser runs callbacks on a thread pool, so two clicks can arrive at once. Every
+action that changes the game takes the session's ``busy`` lock without waiting;
+an action that finds it held is refused with a notification ("a move is still
+playing out"), so moves are never interleaved and the backend (a pybullet client)
+has one owner at a time.
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+
+from jenga_viz.app import players
+from jenga_viz.app.backends import PHYSICS, RULES, Backend, MoveOutcome, make_backend
+from jenga_viz.app.panels import MAX_LEVELS, MIN_LEVELS, MODES, Panels, legend_html, q_colour
+from jenga_viz.app.scene import GREY, TowerScene
+from jenga_viz.tower import Move, Tower
+
+if TYPE_CHECKING:  # pragma: no cover
+    from jenga_viz.app.server import JengaApp
+
+DISPLAY_FPS = 30.0
+
+
+@dataclass
+class MoveTiming:
+    """Timings of the last move played, for ``jenga-viz bench serve``."""
+
+    started: float = 0.0            #: perf_counter when the action began (click callback entry)
+    first_frame: float | None = None  #: perf_counter when the first frame was sent
+    frame_times: list[float] = field(default_factory=list)
+    finished: float = 0.0
+    cpu_seconds: float = 0.0        #: process CPU time spent while the move played out
+    collapsed: bool = False
+
+
+def fmt_move(move: Move) -> str:
+    return f"level {move[0]}, slot {move[1]}"
+
+
+class GameSession:
+    """The game in one tab. Created on connect, closed on disconnect."""
+
+    def __init__(self, client, app: "JengaApp") -> None:
+        self.client = client
+        self.app = app
+        cfg = app.config
+        self.busy = threading.Lock()
+        self.rng = random.Random(client.client_id)
+        self.mode = "Solo"
+        self.strength = "DQN"
+        self.speed = 1.0
+        self.extract = cfg.extract
+        self.q_overlay = False
+        self.closed = False
+        self.timing = MoveTiming()
+        self.history: list[Tower] = []
+        self.moves: list[tuple[Move, str]] = []
+        self.game_over: str | None = None
+        self.note = ""
+        self.start_optimum: int | None = None
+        self._watch_stop = threading.Event()
+        self._watch_thread: threading.Thread | None = None
+        self._agent_version = -1
+        self.backend: Backend | None = None
+        self.scene = TowerScene(client, self._on_block_click)
+        self.panels = Panels(client.gui, self, levels=cfg.levels, physics=cfg.physics, extract=cfg.extract,
+                             training=app.trainer is not None)
+        kind = self._claim_engine(cfg.physics, announce=True)
+        self._start(Tower.initial(cfg.levels), kind)
+        self.scene.frame_camera(cfg.levels)
+        self.agent_changed(app.agents.get(), "")
+        if app.trainer is not None:
+            app.trainer.refresh_session(self)
+
+    # helpers --------------------------------------------------------------------
+    @property
+    def tower(self) -> Tower:
+        assert self.backend is not None
+        return self.backend.tower
+
+    def notify(self, title: str, body: str, colour: str | None = None, seconds: float = 6.0) -> None:
+        if not self.closed:
+            self.client.add_notification(title, body, auto_close_seconds=seconds, color=colour)
+
+    def _claim_engine(self, wanted: str, announce: bool) -> str:
+        """Take a physics slot if ``wanted`` is pybullet and one is free; else fall back to rules."""
+        holding = self.backend is not None and self.backend.name == PHYSICS
+        if wanted == PHYSICS and not holding:
+            why = self.app.acquire_physics(self)
+            if why is not None:
+                if announce:
+                    self.notify("Physics unavailable", f"{why} This tab uses the rules engine instead; "
+                                "choose Physics → pybullet and New game to try again.", "yellow", 12)
+                self.panels.physics.value = RULES
+                return RULES
+        if wanted != PHYSICS and holding:
+            self.app.release_physics(self)
+        return wanted
+
+    def _start(self, tower: Tower, kind: str, history: list[Tower] | None = None,
+               moves: list[tuple[Move, str]] | None = None) -> None:
+        """Make a fresh backend for ``tower`` (closing the old one) and show it."""
+        old = self.backend
+        try:
+            self.backend = make_backend(kind, tower, self.extract, seed=len(history or []))
+        except Exception as exc:  # a broken physics start must not take the tab down
+            if kind == PHYSICS:
+                self.app.release_physics(self)
+            self.notify("Physics failed to start", f"{exc}. Using the rules engine.", "red", 12)
+            self.backend = make_backend(RULES, tower)
+            self.panels.physics.value = RULES
+        if old is not None:
+            old.close()
+        if history is None:
+            self.history, self.moves = [], []
+            self.start_optimum = players.optimum(tower)
+        else:
+            self.history, self.moves = history, moves or []
+        self.game_over = None
+        self.note = ""
+        self.panels.show_hint("")
+        self.scene.build(self.backend.block_dimensions(), *self.backend.poses())
+        self.panels.layout.value = tower.layout()
+        self._refresh()
+
+    def _refresh(self) -> None:
+        """Status text, overlay and buttons after anything changed."""
+        t = self.tower
+        engine = "pybullet" + f" ({self.extract})" if self.backend.name == PHYSICS else \
+            "rules engine (scripted animation, not a simulation)"
+        lines = [f"**{self.mode}** · Moves: {len(self.moves)} · Blocks: {t.block_count} · Height: {t.height} levels"]
+        if self.mode == "Solo":
+            best = "unknown (solver unavailable)" if self.start_optimum is None else str(self.start_optimum)
+            lines.append(f"Optimum from this start: {best} moves")
+        if self.mode == "Versus" and self.game_over is None:
+            lines.append(f"Your turn (opponent: {self.strength})")
+        if self.moves:
+            (m, who) = self.moves[-1]
+            lines.append(f"Last move: {fmt_move(m)} by {who}")
+        if self.game_over:
+            lines.append(f"**{self.game_over}**")
+        elif not t.has_safe_move():
+            lines.append("No safe move is left: any pull topples the tower.")
+        if self.note:
+            lines.append(f"_{self.note}_")
+        lines.append(f"Engine: {engine}")
+        self.panels.status.content = "\n\n".join(lines)
+        self.panels.undo.disabled = not self.history
+        if self.q_overlay:
+            self._paint_q()
+
+    # agent updates (from the server) -----------------------------------------------
+    def agent_changed(self, info: players.AgentInfo, why: str) -> None:
+        self._agent_version = info.version
+        text = f"**Agent:** {info.label}"
+        if info.metadata:
+            md = info.metadata
+            text += f"\n\nversion {info.version} · levels {md.get('levels', '?')} · step {md.get('step', '?')}" \
+                    f" · validation score {md.get('validation_score', '?')}"
+        self.panels.agent_info.content = text
+        if why:
+            self.notify("Checkpoint not loaded", why, "red", 15)
+        if self.q_overlay:
+            self._paint_q()
+
+    # moves ------------------------------------------------------------------------
+    def _frame_sink(self, t0: float) -> Callable[[np.ndarray, np.ndarray], None]:
+        """Send frames at DISPLAY_FPS wall-clock: the simulation runs ahead, we pace it."""
+        k = 0
+
+        def sink(pos: np.ndarray, quat: np.ndarray) -> None:
+            nonlocal k
+            if self.closed:
+                return
+            due = t0 + k / DISPLAY_FPS
+            now = time.perf_counter()
+            if due > now:
+                time.sleep(due - now)
+            self.scene.set_poses(pos, quat)
+            now = time.perf_counter()
+            if self.timing.first_frame is None:
+                self.timing.first_frame = now
+            self.timing.frame_times.append(now)
+            k += 1
+
+        return sink
+
+    def _play(self, move: Move, who: str) -> MoveOutcome:
+        """Play one legal move through the backend, streaming frames; caller holds ``busy``."""
+        before = self.tower
+        cpu0 = time.process_time()
+        t0 = time.perf_counter()
+        self.timing.first_frame = None
+        self.timing.frame_times = []
+        self.panels.show_hint("")
+        out = self.backend.play(move, self._frame_sink(t0), fps=DISPLAY_FPS / self.speed)
+        self.scene.set_poses(*self.backend.poses())  # the settled end state
+        self.timing.finished = time.perf_counter()
+        self.timing.cpu_seconds = time.process_time() - cpu0
+        self.timing.collapsed = out.collapsed
+        self.history.append(before)
+        self.moves.append((move, who))
+        self.note = out.note
+        if out.collapsed:
+            why = f" ({out.tower.failure})" if out.tower.failure else ""
+            if self.mode == "Versus":
+                self.game_over = ("You toppled the tower: the agent wins" if who == "you"
+                                  else "The agent toppled the tower: you win") + why
+            else:
+                best = "" if self.start_optimum is None else f" (optimum {self.start_optimum})"
+                self.game_over = f"The tower fell after {len(self.moves)} moves{best}{why}"
+        elif not self.tower.legal_moves():
+            self.game_over = "No legal move is left"
+        self._refresh()
+        return out
+
+    def _refuse_if_busy(self) -> bool:
+        if self.busy.acquire(blocking=False):
+            return False
+        self.notify("Please wait", "A move is still playing out; try again when it has finished.", "yellow", 3)
+        return True
+
+    def _refuse_if_over(self) -> bool:
+        if self.game_over:
+            self.notify("Game over", f"{self.game_over}. Press New game or Undo.", "yellow")
+            return True
+        return False
+
+    def _on_block_click(self, body: int) -> None:
+        self.timing.started = time.perf_counter()
+        if self._refuse_if_busy():
+            return
+        try:
+            if self._refuse_if_over():
+                return
+            if self.mode == "Watch":
+                self.notify("Watch mode", "The agent is playing; switch Mode to Solo or Versus to play yourself.")
+                return
+            slots = self.backend.block_slots()
+            if not 0 <= body < len(slots):
+                return
+            move = tuple(int(v) for v in slots[body])
+            why = self.tower.forbidden_reason(move)
+            if why is not None:
+                self.notify("You can't take that block", f"{why[0].upper()}{why[1:]}.", "red", 5)
+                return
+            self._play(move, "you")
+            if self.mode == "Versus" and not self.game_over:
+                self._opponent_turn()
+        finally:
+            self.busy.release()
+
+    def _opponent_turn(self) -> None:
+        move, who = players.opponent_move(self.strength, self.app.agents.get(), self.tower, self.rng)
+        if move is None:
+            self.game_over = "The agent has no legal move: you win"
+            self._refresh()
+            return
+        self._play(move, f"the agent ({who})")
+
+    def agent_move(self) -> None:
+        """The "Agent move" button: the agent's greedy move (random legal for the fallback)."""
+        self.timing.started = time.perf_counter()
+        if self._refuse_if_busy():
+            return
+        try:
+            if self._refuse_if_over():
+                return
+            if self.mode == "Watch":
+                self.notify("Watch mode", "The agent is already playing on its own.")
+                return
+            if self.mode == "Versus":
+                move, who = players.opponent_move(self.strength, self.app.agents.get(), self.tower, self.rng)
+            else:
+                move, who = players.agent_move(self.app.agents.get(), self.tower, self.rng)
+            if move is None:
+                self.notify("No move", "There is no legal move left.")
+                return
+            self._play(move, f"the agent ({who})")
+            if self.mode == "Versus" and not self.game_over:
+                # The agent moved for you; now it is its own turn.
+                self._opponent_turn()
+        finally:
+            self.busy.release()
+
+    # overlays ---------------------------------------------------------------------
+    def set_q_overlay(self, on: bool) -> None:
+        self.q_overlay = on
+        if on:
+            self._paint_q()
+        else:
+            self.scene.set_colours([None] * self.scene.block_count)
+            self.panels.hide_q()
+
+    def _paint_q(self) -> None:
+        t = self.tower
+        q, why = players.q_values(self.app.agents.get(), t)
+        slots = self.backend.block_slots()
+        if q is None:
+            self.scene.set_colours([None] * len(slots))
+            self.panels.show_q(None, f"Q-values: {why}.")
+            return
+        lo, hi = (min(q.values()), max(q.values())) if q else (0.0, 1.0)
+        span = hi - lo if hi > lo else 1.0
+        colours = []
+        for slot in slots:
+            slot = tuple(slot)
+            if slot in q:
+                colours.append(q_colour((q[slot] - lo) / span))
+            else:
+                colours.append(GREY)
+        self.scene.set_colours(colours)
+        top = sorted(q.items(), key=lambda kv: -kv[1])[:3]
+        lines = ["**Top moves (Q)**"] + [f"{i + 1}. {fmt_move(m)}: {v:.3f}" for i, (m, v) in enumerate(top)]
+        if not q:
+            lines = ["No legal move to rate."]
+        self.panels.show_q(legend_html(lo, hi), "\n\n".join(lines))
+
+    def show_hint(self) -> None:
+        t = self.tower
+        if self.game_over:
+            self.panels.show_hint("The game is over.")
+            return
+        a, why = players.solver_analysis(t)
+        lines = ["**Hint**"]
+        if a is None:
+            lines.append(f"Solver: {why}.")
+        else:
+            best = a.winning_moves if self.mode == "Versus" else a.longest_moves
+            label = "winning moves" if self.mode == "Versus" else f"moves keeping the optimum ({a.max_moves} more)"
+            if self.mode == "Versus" and not best:
+                best, label = a.longest_moves, "no winning move; longest-lasting moves"
+            shown = ", ".join(f"({m[0]}, {m[1]})" for m in list(best)[:6]) or "none (every pull topples)"
+            lines.append(f"Solver's {label}: {shown}")
+        move, who = players.agent_move(self.app.agents.get(), t, self.rng)
+        lines.append(f"Agent's choice ({who}): {'none' if move is None else f'({move[0]}, {move[1]})'}")
+        self.panels.show_hint("\n\n".join(lines))
+
+    # settings ---------------------------------------------------------------------
+    def set_speed(self, speed: float) -> None:
+        self.speed = float(min(4.0, max(0.25, speed)))
+
+    def set_strength(self, strength: str) -> None:
+        if strength in players.STRENGTHS:
+            self.strength = strength
+            self._refresh()
+
+    def set_mode(self, mode: str) -> None:
+        if mode not in MODES:
+            return
+        self.mode = mode
+        self._watch_stop.set()
+        if mode == "Watch":
+            self._watch_stop = threading.Event()
+            self._watch_thread = threading.Thread(target=self._watch_loop, args=(self._watch_stop,),
+                                                  name=f"watch-{self.client.client_id}", daemon=True)
+            self._watch_thread.start()
+        self._refresh()
+
+    def _watch_loop(self, stop: threading.Event) -> None:
+        """Watch mode: the agent plays; a finished game restarts after a pause."""
+        while not stop.is_set() and not self.closed:
+            if not self.busy.acquire(timeout=0.5):
+                continue
+            try:
+                if stop.is_set():
+                    break
+                if self.game_over:
+                    pass
+                else:
+                    move, who = players.opponent_move(self.strength, self.app.agents.get(), self.tower, self.rng)
+                    if move is None:
+                        self.game_over = "No legal move is left"
+                        self._refresh()
+                    else:
+                        self._play(move, f"the agent ({who})")
+            finally:
+                self.busy.release()
+            if stop.wait(0.6 / self.speed):
+                break
+            if self.game_over and not stop.wait(2.5 / self.speed):
+                with self.busy:
+                    if not stop.is_set():
+                        self._start(Tower.initial(int(self.panels.levels.value)), self.backend.name)
+
+    # game controls ----------------------------------------------------------------
+    def new_game(self, levels: int, physics: str, extract: str) -> None:
+        if self._refuse_if_busy():
+            return
+        try:
+            if not MIN_LEVELS <= levels <= MAX_LEVELS:
+                self.notify("Bad level count", f"Choose {MIN_LEVELS} to {MAX_LEVELS} levels.", "red")
+                return
+            if physics not in (PHYSICS, RULES) or extract not in ("teleport", "push"):
+                return
+            self.extract = extract
+            kind = self._claim_engine(physics, announce=True)
+            self._start(Tower.initial(levels), kind)
+            self.scene.frame_camera(levels)
+        finally:
+            self.busy.release()
+
+    def undo(self) -> None:
+        if self._refuse_if_busy():
+            return
+        try:
+            if not self.history:
+                self.notify("Nothing to undo", "No move has been made yet.")
+                return
+            plies = 2 if self.mode == "Versus" and len(self.history) >= 2 and self.moves[-1][1] != "you" else 1
+            history, moves = self.history[:-plies], self.moves[:-plies]
+            target = self.history[-plies]
+            self._start(target, self.backend.name, history, moves)
+        finally:
+            self.busy.release()
+
+    def export_layout(self) -> None:
+        self.panels.layout.value = self.tower.layout()
+        self.notify("Position exported", f"Layout: {self.tower.layout()}", seconds=8)
+
+    def import_layout(self, text: str) -> None:
+        if self._refuse_if_busy():
+            return
+        try:
+            if len(text) > 400:
+                self.notify("Layout not imported", "That text is too long for a tower.", "red")
+                return
+            try:
+                tower = Tower.from_layout(text, self.tower.stability)
+            except ValueError as exc:
+                self.notify("Layout not imported", str(exc), "red", 10)
+                return
+            if tower.height > 3 * MAX_LEVELS:
+                self.notify("Layout not imported", f"A tower of {tower.height} levels is taller than this app shows.",
+                            "red")
+                return
+            self._start(tower, self.backend.name)
+            self.scene.frame_camera(tower.height)
+            self.notify("Position imported", tower.layout(), seconds=5)
+        finally:
+            self.busy.release()
+
+    def pause_training(self, pause: bool) -> None:
+        if self.app.trainer is not None:
+            self.app.trainer.set_paused(pause)
+
+    def close(self) -> None:
+        """The tab went away: stop watching, free the physics slot."""
+        self.closed = True
+        self._watch_stop.set()
+        with self.busy:
+            if self.backend is not None:
+                if self.backend.name == PHYSICS:
+                    self.app.release_physics(self)
+                self.backend.close()

@@ -1,0 +1,40 @@
+"""``jenga-viz serve``: the web app - a live 3D tower to play, with the agent beside you."""
+
+from __future__ import annotations
+
+import argparse
+import threading
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--levels", type=int, default=18, help="starting levels of a new game, 3-18 (default 18)")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 for everyone)")
+    parser.add_argument("--port", type=int, default=8080, help="port to listen on (default 8080)")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="agent checkpoint to load (default: the shipped one for --levels, if any)")
+    parser.add_argument("--train", action=argparse.BooleanOptionalAction, default=False,
+                        help="train a DQN in the background and load each new checkpoint (default: off)")
+    parser.add_argument("--physics", choices=("pybullet", "rules"), default="pybullet",
+                        help="pybullet simulates the tower; rules shows the rules engine's view (default pybullet)")
+    parser.add_argument("--extract", choices=("teleport", "push"), default="teleport",
+                        help="how a pulled block leaves the tower in the simulation (default teleport)")
+    parser.add_argument("--physics-cap", type=int, default=4,
+                        help="most tabs with a pybullet game at once; later tabs get the rules engine (default 4)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from jenga_viz.app.server import AppConfig, JengaApp
+
+    app = JengaApp(AppConfig(levels=args.levels, host=args.host, port=args.port, checkpoint=args.checkpoint,
+                             train=args.train, physics=args.physics, extract=args.extract,
+                             physics_cap=args.physics_cap))
+    app.start()
+    print(f"jenga-viz serve: open {app.url} in a browser (Ctrl-C to stop)", flush=True)
+    print(f"jenga-viz serve: agent: {app.agents.get().label}", flush=True)
+    try:
+        threading.Event().wait()
+    finally:
+        app.stop()
+    return 0
