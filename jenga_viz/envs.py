@@ -255,7 +255,9 @@ class JengaEnv(gymnasium.Env):
     * ``stability`` ("zwick" | "com"): the rules' stability model (see ``jenga_viz.tower``).
     * ``physics`` ("rules" | "pybullet"): who decides whether a move topples. "pybullet"
       plays each move in :class:`jenga_viz.physics.PhysicsTower` (same observations,
-      actions and mask; the simulation's ``ExtractResult.collapsed`` decides the fall).
+      actions and mask; the simulation's ``ExtractResult.collapsed`` decides the fall, the
+      rules still decide legality and the goal; a ``physics.PhysicsError`` from a broken
+      simulation propagates, since it is not an outcome of the game).
     * ``reward`` ("local" | "ros", or a ``tower.RewardConfig``): the reward constants.
     * ``observation`` ("occupancy" | "direction"): see Observation Space.
     * ``render_mode`` (None | "ansi"): "ansi" makes :meth:`render` return the tower as text.
@@ -368,32 +370,13 @@ class JengaEnv(gymnasium.Env):
         move = game.move_of(action)
         before = game.tower
         result = self._sim.extract(move)
+        # PhysicsTower keeps its rules state in step with the simulation's verdict: the
+        # block is placed when the tower stood, and collapsed is the physics' call.
         after = self._sim.tower
-        if after.collapsed and not result.collapsed:
-            # The simulation kept standing what the rules model called a fall: carry on
-            # from the rules' position with the block placed, as the simulation has it.
-            after = _place_pulled(before, move)
         game.apply(before, after, move[0])
         if result.collapsed:
-            why = after.failure if after.collapsed else None
-            return Outcome(False, True, False, "the simulated tower fell" + (f" ({why})" if why else ""))
-        return Outcome(False, False, not after.has_safe_move(), None)
-
-
-def _place_pulled(before: Tower, move: tuple[int, int]) -> Tower:
-    """``before.play(move)`` as if the tower stood: the physics overruled the rules model.
-
-    Placement is the rules' (Tower.play on a copy whose pulled level stays standing under
-    the zwick model), so no rule is re-decided here.
-    """
-    level, slot = move
-    levels = list(before.levels)
-    # Play the same move on a zwick tower where the pulled level cannot topple, then put
-    # the real pattern of the pulled level back.
-    proxy = Tower(tuple(0b111 if k == level else p for k, p in enumerate(levels)), "zwick")
-    placed = list(proxy.play(move).levels)
-    placed[level] = levels[level] & ~(1 << slot)
-    return Tower(tuple(placed), before.stability)
+            return Outcome(False, True, False, f"the simulated tower fell: {result.reason or after.failure}")
+        return _STOOD if after.has_safe_move() else _GOAL
 
 
 # --- two players ---------------------------------------------------------------------

@@ -347,3 +347,25 @@ def test_pybullet_env_matches_rules_encodings() -> None:
         assert term and info["illegal"] and r == -10.0
     finally:
         env.close()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("jenga_viz.physics") is None, reason="jenga_viz.physics not built yet")
+def test_pybullet_env_passes_the_checker_and_plays_out() -> None:
+    env = gymnasium.make("jenga_viz/Jenga-v0", levels=3, physics="pybullet").unwrapped
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            check_env(env, skip_render_check=True)
+        rng = np.random.default_rng(0)
+        obs, info = env.reset(seed=0)
+        for _ in range(30):  # a 3-level game is over long before this
+            obs, r, term, _, info = env.step(int(rng.choice(np.flatnonzero(info["action_mask"]))))
+            # Whatever the simulation decided, the encodings are the rules state's.
+            assert (obs[0] == env.tower.board(7)).all()
+            assert env.tower.collapsed == info["fell"]
+            if term:
+                break
+        assert term and (r == -10.0) == info["fell"] and (r == 10.0) == info["goal"]
+    finally:
+        env.close()
