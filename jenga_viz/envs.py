@@ -18,7 +18,6 @@ import numpy as np
 from gymnasium import spaces
 
 from jenga_viz.tower import (
-    REWARD_PRESETS,
     STABILITY_MODELS,
     Tower,
     direction_channel,
@@ -108,11 +107,11 @@ class _Game:
 
     def set_tower(self, tower: Tower, moves: int = 0) -> None:
         """Jump to ``tower`` (rebuilds board and mask from scratch)."""
-        self.tower = tower
-        self.moves = moves
         h = self.h_max
         if tower.height > h:
             raise ValueError(f"a tower of {tower.height} levels does not fit a board of H_max={h}")
+        self.tower = tower
+        self.moves = moves
         rows = b"".join([_ROW_BYTES[p] for p in reversed(tower.levels)])
         self._cells[:3 * h] = _EMPTY_ROW * (h - tower.height) + rows
         self._refresh_mask()
@@ -508,9 +507,14 @@ class VersusEnv(AECEnv):  # type: ignore[misc,valid-type]
         self._accumulate_rewards()
 
     def render(self) -> str | None:
-        if self.render_mode == "ansi":
-            return self._game.render_text()
-        return None
+        if self.render_mode != "ansi":
+            return None
+        if self.winner is not None:
+            loser = self.possible_agents[1 - self.possible_agents.index(self.winner)]
+            status = f"{self.winner} wins, {loser} loses"
+        else:
+            status = f"{self.agent_selection} to move"
+        return self._game.render_text() + status + "\n"
 
     def close(self) -> None:
         pass

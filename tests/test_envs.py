@@ -285,7 +285,13 @@ def test_versus_game_left_without_safe_move_loses() -> None:
     obs, r, term, _, _ = env.last()
     assert term and r == -1  # player_0 is told they lost
     assert (obs["observation"][0] == rows("110", "111", "101", "101")).all()
+    assert env.render() is None
     _finish(env)
+    env = versus_env(levels=3, render_mode="ansi")
+    assert env.render().endswith("player_0 to move\n")
+    env.step(19)
+    env.step(16)
+    assert env.render().endswith("player_1 wins, player_0 loses\n")
 
 
 def test_versus_game_toppling_player_loses() -> None:
@@ -328,6 +334,39 @@ def test_versus_reset_with_layout() -> None:
     env.reset(options={"layout": "001 111 011 010 101"})
     obs = env.observe("player_0")
     assert obs["action_mask"].dtype == np.int8 and obs["action_mask"].sum() == 5
+
+
+# --- the solver as an oracle (OpenSpiel style), when it is there ------------------
+
+needs_solver = pytest.mark.skipif(importlib.util.find_spec("jenga_viz.solver") is None,
+                                  reason="jenga_viz.solver not built yet")
+
+
+@needs_solver
+@pytest.mark.parametrize("levels", range(2, 9))
+def test_versus_perfect_play_winner_is_the_solvers(levels: int) -> None:
+    from jenga_viz.solver import analyse, mover_wins
+    env = versus_env(levels=levels)
+    env.reset()
+    first_wins = mover_wins(env.tower)
+    while not any(env.terminations.values()):
+        a = analyse(env.tower)
+        move = (a.winning_moves or a.safe_moves)[0]  # the losing side stalls with a safe move
+        env.step(action_index(move, env.h_max))
+    assert env.winner == ("player_0" if first_wins else "player_1")
+
+
+@needs_solver
+@pytest.mark.parametrize("levels", [3, 5, 8])
+def test_longest_play_reaches_the_goal_after_the_solvers_optimum(levels: int) -> None:
+    from jenga_viz.solver import analyse
+    env = JengaEnv(levels=levels)
+    env.reset()
+    best = analyse(env.tower).max_moves
+    for made in range(1, best + 1):
+        _, r, term, _, info = env.step(action_index(analyse(env.tower).longest_moves[0], env.h_max))
+        assert term == (made == best) and not info["fell"]
+    assert info["goal"] and r == 10.0 and info["moves"] == best
 
 
 # --- physics (only when the physics module is there) ------------------------------
