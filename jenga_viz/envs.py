@@ -92,6 +92,16 @@ class _Game:
         self.moves = 0
         self.set_tower(self.tower)
 
+    # A memoryview cannot be pickled or deep-copied: drop it and rebuild it over the copy's array.
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        del state["_cells"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._cells = memoryview(self.obs).cast("B")
+
     # positions --------------------------------------------------------------------
     def start_tower(self, layout: str | None) -> Tower:
         """The starting tower: a fresh one, or ``layout`` (checked to fit and to be playable)."""

@@ -16,7 +16,7 @@ from gymnasium.utils.env_checker import check_env
 
 import jenga_viz
 from jenga_viz.envs import JengaEnv, versus_env
-from jenga_viz.tower import Tower, action_index
+from jenga_viz.tower import Tower, action_index, direction_channel
 
 
 def rows(*layout_top_first: str) -> np.ndarray:
@@ -160,6 +160,21 @@ def test_observation_is_a_copy() -> None:
     info["action_mask"][:] = 0
     obs2, _, _, _, info2 = env.step(19)
     assert obs2[0].sum() == 9 and len(legal(info2)) == 5
+
+
+def test_copies_play_on_independently() -> None:
+    import copy
+    import pickle
+    env = JengaEnv(levels=3, observation="direction")
+    env.reset()
+    env.step(19)
+    for twin in (copy.deepcopy(env), pickle.loads(pickle.dumps(env))):
+        obs, r, term, _, info = twin.step(16)  # the twin reaches the goal ...
+        assert term and info["goal"] and (obs[0] == rows("110", "111", "101", "101")).all()
+        assert (obs[1] == direction_channel(7)).all()
+    assert env.tower.layout() == "100 111 111 101"  # ... the original has not moved
+    obs, r, term, _, _ = env.step(18)  # and its own board still updates
+    assert (obs[0] == rows("100", "111", "111", "001")).all() and term and r == -10.0
 
 
 @pytest.mark.parametrize("stability", ["zwick", "com"])
