@@ -1,0 +1,580 @@
+"""A pybullet mirror of one :class:`~jenga_viz.tower.Tower`: a wooden tower that stands, wobbles and falls.
+
+The rules (which moves are legal, where a pulled block goes) come from ``Tower``; the
+physics only decides whether the tower stood. ``PhysicsTower.tower`` is the rules state
+kept in step with the bodies, its ``collapsed`` flag set by the physics verdict.
+
+Recipe (measurements and reasons in ``docs/physics.md``):
+
+* **Blocks** from measured Jenga statistics (mean 74.77 x 25.05 x 14.64 mm, 12.9 g) with
+  seeded per-block variation (sigma 0.24 / 0.23 / 0.04 mm, 2.1 g, clipped at 2 sigma);
+  blocks of a level lie side by side with a 0.5 mm gap. Wood on wood friction 0.45,
+  block on table 0.5 (Bullet multiplies the two bodies' coefficients, so each body gets
+  the square root). A plane is the table.
+* **A 10x world with g unchanged.** Lengths are multiplied by ``SCALE`` = 10, masses and
+  g are not: statics (which tower stands) are unchanged, motion runs ``sqrt(10)`` times
+  slower, so a 240 Hz step is a 1.3 ms step of the real tower, and Bullet's fixed
+  tolerances become ten times smaller relative to a block. Everything this module
+  returns is in real units: metres, seconds of real time, newtons.
+* **Contacts**: rigid bodies in maximal coordinates, ``frictionAnchor`` on, contact and
+  friction ERP 0.5, 20 solver iterations, deterministic pair ordering.
+
+Collapse (see :meth:`PhysicsTower.settle`): a block other than the one in hand tilts more
+than ``TILT_DEG`` (15 degrees), drops more than half a block height below its rest pose,
+or touches the table while not on level 0.
+
+Threads: a ``PhysicsTower`` belongs to one owner thread. Every public method takes the
+tower's lock, so a call from a second thread waits until the running one finishes; calls
+never interleave. ``on_frame`` callbacks run on the calling thread while the lock is held
+(they may call :meth:`poses`, but must not hand the tower to another thread).
+
+Determinism: each tower has its own ``p.DIRECT`` client, fixed step counts and seeded
+variation, and nothing depends on wall-clock time, so the same seed and moves give the
+same verdicts and poses bit for bit (on the same machine and pybullet build).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import numpy as np
+import pybullet as p
+
+from .tower import FULL, Move, Tower, _lowest_free_slot
+
+# --- block statistics (real units) ----------------------------------------------
+BLOCK_MEAN = (0.07477, 0.02505, 0.01464)  #: length, width, height in metres
+BLOCK_SIGMA = (0.00024, 0.00023, 0.00004)
+MASS_MEAN = 0.0129  #: kg
+MASS_SIGMA = 0.0021
+SIDE_GAP = 0.0005  #: gap between neighbouring blocks of a level, metres
+BUILD_GAP = 0.0  #: vertical gap between levels when the tower is built
+FRICTION_WOOD = 0.45  #: block on block
+FRICTION_TABLE = 0.5  #: block on table
+
+# --- simulation recipe ----------------------------------------------------------
+SCALE = 10.0  #: world lengths are SCALE times real; g and masses unchanged
+STEP_HZ = 240.0  #: steps per simulated second of the scaled world
+SOLVER_ITERATIONS = 20
+CONTACT_ERP = 0.5
+FRICTION_ERP = 0.5
+TIME_SCALE = math.sqrt(SCALE)  #: scaled-world seconds per real second
+REAL_DT = 1.0 / (STEP_HZ * TIME_SCALE)  #: real seconds per step (~1.32 ms)
+STEPS_PER_SECOND = STEP_HZ * TIME_SCALE  #: steps per real second (~759)
+
+# --- collapse and rest thresholds (real units) ----------------------------------
+TILT_DEG = 15.0  #: a block tilted more than this has fallen
+DROP_M = BLOCK_MEAN[2] / 2  #: ... or dropped more than half a block height
+REST_SPEED = 0.01  #: m/s: below this (and REST_SPIN) every block counts as at rest
+REST_SPIN = 0.2  #: rad/s
+REST_WINDOW = 0.05  #: seconds every block must stay at rest before settle stops early
+MIN_SETTLE = 0.1  #: settle never stops earlier than this (a topple takes time to show)
+CHECK_EVERY = 4  #: steps between checks
+MOVED_M = 0.001  #: a block that moved more than this, or tilted more than MOVED_DEG, "moved"
+MOVED_DEG = 2.0
+PLACE_SECONDS = 1.5  #: at most this long to settle after placing
+DROP_GAP = 0.0005  #: a placed block is released this far above its support
+ABSURD_M = 5.0  #: a pose farther than this from the tower's foot means the simulation blew up
+
+# --- push (real units) ----------------------------------------------------------
+PUSH_SPEED = 0.05  #: m/s, steady pusher speed along the block's long axis
+PUSH_MAX_FORCE = 50.0  #: N, the pusher's strength
+PUSH_BEYOND = 0.004  #: m the block's centre is pushed past the tower's side before the hand takes it
+PUSHER_SIZE = (0.012, 0.010, 0.008)  #: across, along, height (metres)
+FORCE_WINDOW = 8  #: steps; peak force is the peak of this moving average (~10 ms)
+
+FrameCallback = Callable[[np.ndarray, np.ndarray], None]
+
+
+class PhysicsError(RuntimeError):
+    """The simulation produced a NaN, infinite or absurd pose; rebuild from the rules state."""
+
+
+@dataclass(frozen=True)
+class ExtractResult:
+    """What one move did in the physics.
+
+    ``collapsed`` is the physics verdict; ``rules_collapsed`` what ``Tower.play`` says.
+    ``moved_blocks`` lists bodies (other than the pulled one) that moved more than 1 mm
+    or tilted more than 2 degrees. ``peak_force_n`` is the peak push force (0.0 for a
+    teleport). ``sim_seconds`` is real-time-equivalent simulated time.
+    """
+
+    collapsed: bool
+    moved_blocks: tuple[int, ...]
+    peak_force_n: float
+    sim_seconds: float
+    wall_seconds: float
+    rules_collapsed: bool = False
+    reason: str | None = None
+    placed: Move | None = None
+    max_drift_mm: float = 0.0
+
+
+@dataclass(frozen=True)
+class SettleResult:
+    """``collapsed``; ``max_drift_mm``, the largest displacement of a block from its rest pose."""
+
+    collapsed: bool
+    max_drift_mm: float
+    sim_seconds: float = 0.0
+    at_rest: bool = False
+    reason: str | None = None
+
+
+def _placed_levels(levels: list[int]) -> tuple[list[int], Move]:
+    """Where the pulled block goes (the rule of ``Tower.play``): the lowest free top slot."""
+    levels = list(levels)
+    if levels[-1] == FULL:
+        levels.append(0b001)
+        return levels, (len(levels) - 1, 0)
+    slot = _lowest_free_slot(levels[-1])
+    levels[-1] |= 1 << slot
+    return levels, (len(levels) - 1, slot)
+
+
+def _tilt_deg(quat_xyzw: tuple[float, float, float, float]) -> float:
+    """Angle between a block's up axis and the world's up axis (either way up)."""
+    x, y, _, _ = quat_xyzw
+    cos = 1.0 - 2.0 * (x * x + y * y)  # z-z element of the rotation matrix
+    return math.degrees(math.acos(min(1.0, abs(cos))))
+
+
+class PhysicsTower:
+    """A pybullet tower mirroring a :class:`Tower`; see the module docstring for the recipe.
+
+    Build one with :meth:`from_tower` or :meth:`from_layout`; call :meth:`close` (or use
+    it as a context manager) when done. Body ``i`` keeps its identity for the tower's
+    life: the pulled block is the same body, now on top.
+    """
+
+    # construction ---------------------------------------------------------------
+    def __init__(self, tower: Tower, seed: int = 0, variation: bool = True) -> None:
+        if not isinstance(tower, Tower):
+            raise ValueError(f"PhysicsTower needs a Tower, got {type(tower).__name__}")
+        if tower.collapsed:
+            raise ValueError("cannot build a physics tower from a collapsed Tower: start from a standing one")
+        self._lock = threading.RLock()
+        self._seed = int(seed)
+        self.tower = tower
+        self._client = p.connect(p.DIRECT)
+        try:
+            self._build(tower, np.random.default_rng(self._seed), variation)
+            result = self._settle(3.0, hand=None)
+            if result.collapsed:
+                raise ValueError(f"layout {tower.layout()!r} does not stand in the physics: {result.reason}")
+        except BaseException:
+            self.close()
+            raise
+
+    @classmethod
+    def from_tower(cls, tower: Tower, seed: int = 0, variation: bool = True) -> "PhysicsTower":
+        """A physics tower for ``tower``; ``variation=False`` makes every block the mean block."""
+        return cls(tower, seed=seed, variation=variation)
+
+    @classmethod
+    def from_layout(cls, text: str, seed: int = 0, variation: bool = True,
+                    stability: str = "zwick") -> "PhysicsTower":
+        """From layout notation (top level first); refuses what ``Tower.from_layout`` refuses."""
+        return cls(Tower.from_layout(text, stability), seed=seed, variation=variation)
+
+    def _build(self, tower: Tower, rng: np.random.Generator, variation: bool) -> None:
+        c = self._client
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setPhysicsEngineParameter(fixedTimeStep=1.0 / STEP_HZ, numSolverIterations=SOLVER_ITERATIONS,
+                                    deterministicOverlappingPairs=1, physicsClientId=c)
+        plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
+        self._table = p.createMultiBody(0, plane, useMaximalCoordinates=True, physicsClientId=c)
+        self._wood = math.sqrt(FRICTION_WOOD)
+        p.changeDynamics(self._table, -1, lateralFriction=FRICTION_TABLE / self._wood, physicsClientId=c)
+        dims, masses, slots, bodies = [], [], [], []
+        z = 0.0
+        for level, pattern in enumerate(tower.levels):
+            # Three blocks are drawn per level, present or not, so a layout's blocks do not
+            # depend on which slots are empty.
+            draw = rng.standard_normal((3, 4)).clip(-2, 2) * float(variation)
+            level_dims = np.array(BLOCK_MEAN) + draw[:, :3] * BLOCK_SIGMA
+            level_mass = MASS_MEAN + draw[:, 3] * MASS_SIGMA
+            top = 0.0
+            for slot in range(3):
+                if not pattern >> slot & 1:
+                    continue
+                d = level_dims[slot]
+                pos, orn = self._slot_pose(level, slot, z + d[2] / 2, d[1])
+                half = (d[1] / 2, d[0] / 2, d[2] / 2)  # long axis along y before rotation
+                col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[v * SCALE for v in half],
+                                             physicsClientId=c)
+                body = p.createMultiBody(float(level_mass[slot]), col,
+                                         basePosition=[v * SCALE for v in pos], baseOrientation=orn,
+                                         useMaximalCoordinates=True, physicsClientId=c)
+                p.changeDynamics(body, -1, lateralFriction=self._wood, frictionAnchor=1, physicsClientId=c)
+                bodies.append(body)
+                dims.append(d)
+                masses.append(float(level_mass[slot]))
+                slots.append((level, slot))
+                top = max(top, d[2])
+            z += top + BUILD_GAP
+        # Contact ERP applies to contacts made from now on.
+        p.setPhysicsEngineParameter(contactERP=CONTACT_ERP, frictionERP=FRICTION_ERP, physicsClientId=c)
+        self._bodies = bodies
+        self._dims = np.array(dims, dtype=float)
+        self._masses = masses
+        self._slots: list[Move] = slots
+        self._pusher: int | None = None
+        self._pusher_constraint: int | None = None
+        self._rest = self._positions_orns()
+        self._closed = False
+
+    def _slot_pose(self, level: int, slot: int, z: float, width: float) -> tuple[tuple[float, float, float], tuple]:
+        """Nominal pose of a block of ``width`` in ``(level, slot)`` with its centre at height ``z``."""
+        offset = (slot - 1) * (BLOCK_MEAN[1] / 2 + width / 2 + SIDE_GAP)
+        if level % 2 == 0:  # even levels: long axis along y, slots across x
+            return (offset, 0.0, z), (0.0, 0.0, 0.0, 1.0)
+        return (0.0, offset, z), p.getQuaternionFromEuler((0.0, 0.0, math.pi / 2))
+
+    # views ----------------------------------------------------------------------
+    @property
+    def block_count(self) -> int:
+        """Number of bodies (blocks) in the tower; constant for its life."""
+        return len(self._bodies)
+
+    @property
+    def seed(self) -> int:
+        return self._seed
+
+    def block_dimensions(self) -> np.ndarray:
+        """``(N, 3)`` length, width, height of each body in metres."""
+        return self._dims.copy()
+
+    def block_masses(self) -> np.ndarray:
+        """``(N,)`` mass of each body in kilograms."""
+        return np.array(self._masses)
+
+    def block_slots(self) -> list[Move]:
+        """The rules position ``(level, slot)`` of each body, index-aligned with :meth:`poses`."""
+        with self._lock:
+            return list(self._slots)
+
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Positions ``(N, 3)`` in metres and orientations as ``(N, 4)`` wxyz quaternions."""
+        with self._lock:
+            self._check_open()
+            pos, orn = self._positions_orns()
+            return pos, orn[:, [3, 0, 1, 2]]
+
+    def _positions_orns(self) -> tuple[np.ndarray, np.ndarray]:
+        c = self._client
+        pos = np.empty((len(self._bodies), 3))
+        orn = np.empty((len(self._bodies), 4))
+        for i, b in enumerate(self._bodies):
+            x, q = p.getBasePositionAndOrientation(b, physicsClientId=c)
+            pos[i] = x
+            orn[i] = q
+        pos /= SCALE
+        if not (np.isfinite(pos).all() and np.isfinite(orn).all()) or np.abs(pos).max() > ABSURD_M:
+            raise PhysicsError("the physics blew up (a block pose is not finite or absurdly far): "
+                               "rebuild the PhysicsTower from its rules state")
+        return pos, orn
+
+    # simulation core ------------------------------------------------------------
+    def _check(self, hand: int | None, rest_pos: np.ndarray) -> tuple[str | None, bool, float]:
+        """(collapse reason or None, every block at rest, largest drift in metres)."""
+        c = self._client
+        reason = None
+        at_rest = True
+        drift = 0.0
+        for i, b in enumerate(self._bodies):
+            if i == hand:
+                continue
+            x, q = p.getBasePositionAndOrientation(b, physicsClientId=c)
+            if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])) \
+                    or max(abs(x[0]), abs(x[1]), abs(x[2])) > ABSURD_M * SCALE:
+                raise PhysicsError(f"the physics blew up (block {i} at {x}): rebuild the PhysicsTower "
+                                   "from its rules state")
+            r = rest_pos[i]
+            dx, dy, dz = x[0] / SCALE - r[0], x[1] / SCALE - r[1], x[2] / SCALE - r[2]
+            drift = max(drift, math.sqrt(dx * dx + dy * dy + dz * dz))
+            if reason is None:
+                tilt = _tilt_deg(q)
+                if tilt > TILT_DEG:
+                    reason = f"block {i} (level {self._slots[i][0]}, slot {self._slots[i][1]}) tilted {tilt:.0f} degrees"
+                elif -dz > DROP_M:
+                    reason = (f"block {i} (level {self._slots[i][0]}, slot {self._slots[i][1]}) dropped "
+                              f"{-dz * 1e3:.1f} mm")
+            if at_rest:
+                v, w = p.getBaseVelocity(b, physicsClientId=c)
+                # scaled -> real: speeds divide by sqrt(SCALE), spins multiply by it
+                if (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) > (REST_SPEED * TIME_SCALE) ** 2 or \
+                        (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) > (REST_SPIN / TIME_SCALE) ** 2:
+                    at_rest = False
+        if reason is None:
+            for contact in p.getContactPoints(bodyA=self._table, physicsClientId=c):
+                body = contact[2]
+                i = self._index.get(body)
+                if i is not None and i != hand and self._slots[i][0] != 0:
+                    reason = (f"block {i} (level {self._slots[i][0]}, slot {self._slots[i][1]}) "
+                              "touched the table")
+                    break
+        return reason, at_rest, drift
+
+    @property
+    def _index(self) -> dict[int, int]:
+        idx = getattr(self, "_index_cache", None)
+        if idx is None:
+            idx = self._index_cache = {b: i for i, b in enumerate(self._bodies)}
+        return idx
+
+    def _run(self, max_seconds: float, hand: int | None, on_frame: FrameCallback | None, fps: float,
+             per_step: Callable[[int], bool] | None = None, early_stop: bool = True) -> tuple[SettleResult, int]:
+        """Step until rest (if ``early_stop``), collapse, ``per_step`` returns True, or ``max_seconds``."""
+        c = self._client
+        rest_pos = self._rest[0]
+        max_steps = max(1, int(round(max_seconds * STEPS_PER_SECOND)))
+        min_steps = int(round(MIN_SETTLE * STEPS_PER_SECOND))
+        window = int(round(REST_WINDOW * STEPS_PER_SECOND))
+        frame_every = STEPS_PER_SECOND / fps if on_frame is not None else math.inf
+        next_frame = 0.0
+        rest_since: int | None = None
+        reason, at_rest, drift = None, False, 0.0
+        step = 0
+        stop = False
+        if on_frame is not None:
+            on_frame(*self._frame())
+            next_frame = frame_every
+        while step < max_steps:
+            p.stepSimulation(physicsClientId=c)
+            step += 1
+            if per_step is not None and per_step(step):
+                stop = True
+            if on_frame is not None and step >= next_frame:
+                on_frame(*self._frame())
+                next_frame += frame_every
+            if step % CHECK_EVERY == 0 or stop or step == max_steps:
+                reason, at_rest, d = self._check(hand, rest_pos)
+                drift = max(drift, d)
+                if reason is not None:
+                    break
+                if at_rest:
+                    rest_since = step if rest_since is None else rest_since
+                else:
+                    rest_since = None
+                if early_stop and rest_since is not None and step >= min_steps and step - rest_since >= window:
+                    break
+            if stop:
+                break
+        collapsed = reason is not None
+        return SettleResult(collapsed, drift * 1e3, step * REAL_DT,
+                            bool(at_rest and not collapsed), reason), step
+
+    def _frame(self) -> tuple[np.ndarray, np.ndarray]:
+        pos, orn = self._positions_orns()
+        return pos, orn[:, [3, 0, 1, 2]]
+
+    def _settle(self, max_seconds: float, hand: int | None, on_frame: FrameCallback | None = None,
+                fps: float = 30.0, early_stop: bool = True) -> SettleResult:
+        result, _ = self._run(max_seconds, hand, on_frame, fps, early_stop=early_stop)
+        if not result.collapsed:
+            self._rest = self._positions_orns()
+        return result
+
+    # public simulation ----------------------------------------------------------
+    def settle(self, max_seconds: float = 2.0, on_frame: FrameCallback | None = None, fps: float = 30.0,
+               early_stop: bool = True) -> SettleResult:
+        """Simulate until every block is at rest, a collapse is seen, or ``max_seconds`` pass.
+
+        At rest: every block slower than 5 mm/s and 0.05 rad/s for 0.05 s (checked after at
+        least 0.1 s). Collapse: a block tilts more than 15 degrees, drops more than half a
+        block height below its rest pose (the pose at the end of the last settle that
+        stood), or touches the table while not on level 0. ``max_drift_mm`` is the largest
+        displacement from the rest pose seen. A collapse found here sets
+        ``tower.collapsed``. ``early_stop=False`` runs the full ``max_seconds``.
+        """
+        if not (isinstance(max_seconds, (int, float)) and math.isfinite(max_seconds) and max_seconds > 0):
+            raise ValueError(f"max_seconds must be a positive number of seconds, got {max_seconds!r}")
+        _check_fps(fps)
+        with self._lock:
+            self._check_open()
+            result = self._settle(float(max_seconds), None, on_frame, fps, early_stop)
+            if result.collapsed and not self.tower.collapsed:
+                self.tower = Tower(self.tower.levels, self.tower.stability, True, f"pybullet: {result.reason}")
+            return result
+
+    def extract(self, move: Move, mode: Literal["teleport", "push"] = "teleport",
+                on_frame: FrameCallback | None = None, fps: float = 30.0) -> ExtractResult:
+        """Pull ``move`` = ``(level, slot)`` out and place it on top, as the rules say.
+
+        ``teleport`` (the seed's method): the block vanishes into the hand, the tower is
+        simulated standing without it, then it is dropped onto the top. ``push``: a
+        pusher drives the block out along its long axis at 50 mm/s while the tower reacts
+        through friction, recording the peak push force; once clear the block is placed
+        on top. ``on_frame(positions, wxyz)`` is called every ``1/fps`` simulated seconds.
+        Illegal moves raise ``ValueError`` and change nothing.
+        """
+        if mode not in ("teleport", "push"):
+            raise ValueError(f"unknown extract mode {mode!r}: choose 'teleport' or 'push'")
+        _check_fps(fps)
+        with self._lock:
+            self._check_open()
+            why = self.tower.forbidden_reason(move)
+            if why is not None:
+                raise ValueError(f"illegal move {move!r}: {why}")
+            level, slot = int(move[0]), int(move[1])
+            start = time.perf_counter()
+            rules_collapsed = self.tower.play((level, slot)).collapsed
+            index = self._slots.index((level, slot))
+            before = self._rest[0].copy(), self._rest[1].copy()
+            removed = list(self.tower.levels)
+            removed[level] &= ~(1 << slot)
+            peak = 0.0
+            steps_sim = 0.0
+            if mode == "push":
+                hold, peak = self._push(index, on_frame, fps)
+                steps_sim += hold.sim_seconds
+                drift = hold.max_drift_mm
+            else:
+                hold = SettleResult(False, 0.0)
+                drift = 0.0
+            if hold.collapsed:
+                self.tower = Tower(tuple(removed), self.tower.stability, True, f"pybullet: {hold.reason}")
+                return self._result(True, index, before, peak, steps_sim, start, rules_collapsed,
+                                    hold.reason, None, drift)
+            placed_levels, placed = _placed_levels(removed)
+            self._place(index, placed, placed_levels)
+            after = self._settle(PLACE_SECONDS, None, on_frame, fps)
+            steps_sim += after.sim_seconds
+            drift = max(drift, after.max_drift_mm)
+            self.tower = Tower(tuple(placed_levels), self.tower.stability, after.collapsed,
+                               f"pybullet: {after.reason}" if after.collapsed else None)
+            return self._result(after.collapsed, index, before, peak, steps_sim, start, rules_collapsed,
+                                after.reason, placed, drift)
+
+    def _result(self, collapsed: bool, index: int, before: tuple[np.ndarray, np.ndarray], peak: float,
+                sim: float, start: float, rules_collapsed: bool, reason: str | None, placed: Move | None,
+                drift: float) -> ExtractResult:
+        pos, orn = self._positions_orns()
+        moved = []
+        for i in range(len(self._bodies)):
+            if i == index:
+                continue
+            dist = float(np.linalg.norm(pos[i] - before[0][i]))
+            dot = min(1.0, abs(float(np.dot(orn[i], before[1][i]))))
+            angle = math.degrees(2 * math.acos(dot))
+            if dist > MOVED_M or angle > MOVED_DEG:
+                moved.append(i)
+        return ExtractResult(collapsed, tuple(moved), float(peak), sim, time.perf_counter() - start,
+                             rules_collapsed, reason, placed, drift)
+
+    # moving blocks ----------------------------------------------------------------
+    def _place(self, index: int, target: Move, placed_levels: list[int]) -> None:
+        """Drop body ``index`` into ``target`` on top of the tower."""
+        c = self._client
+        b = self._bodies[index]
+        level, slot = target
+        pos, _ = self._positions_orns()
+        below = [i for i, (lv, _) in enumerate(self._slots) if lv == level - 1 and i != index]
+        base = max((pos[i, 2] + self._dims[i, 2] / 2 for i in below), default=0.0)
+        # The tower's nominal axis: creep is well under a millimetre while the tower stands.
+        xyz, orn = self._slot_pose(level, slot, base + DROP_GAP + self._dims[index, 2] / 2, self._dims[index, 1])
+        p.resetBasePositionAndOrientation(b, [v * SCALE for v in xyz], orn, physicsClientId=c)
+        p.resetBaseVelocity(b, (0, 0, 0), (0, 0, 0), physicsClientId=c)
+        p.changeDynamics(b, -1, mass=self._masses[index], physicsClientId=c)
+        p.setCollisionFilterGroupMask(b, -1, 1, -1, physicsClientId=c)
+        self._slots[index] = target
+        # the placed block's rest pose is where it was released
+        rest_pos, rest_orn = self._rest
+        rest_pos[index] = xyz
+        rest_orn[index] = orn
+
+    def _push(self, index: int, on_frame: FrameCallback | None, fps: float) -> tuple[SettleResult, float]:
+        """Push body ``index`` out along its long axis; returns (result with it clear, peak force N)."""
+        c = self._client
+        b = self._bodies[index]
+        pos, orn = self._positions_orns()
+        start = pos[index].copy()
+        level = self._slots[index][0]
+        axis = np.array([0.0, 1.0, 0.0]) if level % 2 == 0 else np.array([1.0, 0.0, 0.0])
+        length = self._dims[index, 0]
+        across, along, height = PUSHER_SIZE
+        if self._pusher is None:
+            half = (across / 2, along / 2, height / 2)
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[v * SCALE for v in half], physicsClientId=c)
+            # A one-body multibody: pybullet cannot pin a maximal-coordinate body to the world.
+            self._pusher = p.createMultiBody(0.1, col, basePosition=(0, 0, -10 * SCALE), physicsClientId=c)
+            p.setCollisionFilterGroupMask(self._pusher, -1, 0, 0, physicsClientId=c)
+            p.changeDynamics(self._pusher, -1, lateralFriction=0.0, physicsClientId=c)  # a fingertip pushes, it does not drag
+            self._pusher_constraint = p.createConstraint(self._pusher, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0),
+                                                         (0, 0, 0), (0, 0, -10 * SCALE), physicsClientId=c)
+        pusher, cid = self._pusher, self._pusher_constraint
+        p.setCollisionFilterPair(pusher, b, -1, -1, 1, physicsClientId=c)
+        yaw = 0.0 if level % 2 == 0 else math.pi / 2
+        porn = p.getQuaternionFromEuler((0, 0, yaw))
+        begin = start - axis * (length / 2 + along / 2 + 0.0002)
+        p.resetBasePositionAndOrientation(pusher, begin * SCALE, porn, physicsClientId=c)
+        p.resetBaseVelocity(pusher, (0, 0, 0), (0, 0, 0), physicsClientId=c)
+        # Pushed out past half its length (its centre just beyond the tower's side), the
+        # block would tip over the edge: there the hand takes it, as a player would.
+        distance = length / 2 + PUSH_BEYOND
+        per_step = PUSH_SPEED * REAL_DT
+        total_steps = int(math.ceil((distance + 0.002) / per_step))  # the pusher lags its target a little
+        forces: list[float] = []
+        peak = 0.0
+
+        def drive(step: int) -> bool:
+            nonlocal peak
+            target = begin + axis * per_step * min(step, total_steps)
+            p.changeConstraint(cid, jointChildPivot=(target * SCALE).tolist(), jointChildFrameOrientation=porn,
+                               maxForce=PUSH_MAX_FORCE, physicsClientId=c)
+            force = sum(cp[9] for cp in p.getContactPoints(pusher, b, physicsClientId=c))
+            forces.append(force)
+            if len(forces) >= FORCE_WINDOW:
+                peak = max(peak, sum(forces[-FORCE_WINDOW:]) / FORCE_WINDOW)
+            x, _ = p.getBasePositionAndOrientation(b, physicsClientId=c)
+            moved = float(np.dot(np.array(x) / SCALE - start, axis))
+            return moved >= distance
+
+        drive(0)
+        result, _ = self._run(3.0 * total_steps * REAL_DT + 0.5, index, on_frame, fps, per_step=drive,
+                              early_stop=False)
+        p.setCollisionFilterPair(pusher, b, -1, -1, 0, physicsClientId=c)
+        p.resetBasePositionAndOrientation(pusher, (0, 0, -10 * SCALE), porn, physicsClientId=c)
+        p.changeConstraint(cid, jointChildPivot=(0, 0, -10 * SCALE), maxForce=PUSH_MAX_FORCE, physicsClientId=c)
+        if result.collapsed:
+            return result, peak
+        return result, peak
+
+    # lifetime -------------------------------------------------------------------
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError("this PhysicsTower is closed: build a new one")
+
+    def close(self) -> None:
+        """Disconnect the pybullet client; the tower is unusable afterwards."""
+        with self._lock:
+            if getattr(self, "_closed", False):
+                return
+            self._closed = True
+            try:
+                p.disconnect(physicsClientId=self._client)
+            except p.error:
+                pass
+
+    def __enter__(self) -> "PhysicsTower":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:  # pragma: no cover - best effort
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+def _check_fps(fps: float) -> None:
+    if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps must be a positive number of frames per second, got {fps!r}")

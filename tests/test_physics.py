@@ -1,0 +1,242 @@
+"""The pybullet tower: it stands when it should, falls when it should, and says so.
+
+Every test asserts the physics verdict a user would see (the tower standing or falling in
+the web app), not just that code ran.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from jenga_viz.physics import BLOCK_MEAN, PhysicsTower
+from jenga_viz.tower import Tower
+
+FULL18 = Tower.initial(18)
+
+
+@pytest.fixture(scope="module")
+def fresh18() -> PhysicsTower:
+    """An untouched 18-level tower, shared read-only by tests that do not move blocks."""
+    pt = PhysicsTower.from_tower(FULL18, seed=0)
+    yield pt
+    pt.close()
+
+
+def test_untouched_tower_stands_and_stays_put_long() -> None:
+    # The issue asks for 60 s; 60 simulated seconds cost about a minute here, so the
+    # default suite checks 12 s and test_untouched_tower_stands_60_seconds (slow) the rest.
+    with PhysicsTower.from_tower(FULL18, seed=0) as pt:
+        start, _ = pt.poses()
+        result = pt.settle(12.0, early_stop=False)
+        end, _ = pt.poses()
+        assert not result.collapsed
+        assert result.max_drift_mm < 1.0
+        assert np.abs(end - start).max() < 0.001
+        assert not pt.tower.collapsed
+
+
+@pytest.mark.slow
+def test_untouched_tower_stands_60_seconds() -> None:
+    with PhysicsTower.from_tower(FULL18, seed=0) as pt:
+        start, _ = pt.poses()
+        result = pt.settle(60.0, early_stop=False)
+        end, _ = pt.poses()
+        assert not result.collapsed
+        assert result.max_drift_mm < 1.0
+        assert np.linalg.norm(end - start, axis=1).max() < 0.001
+
+
+def test_every_centre_pulled_from_levels_0_to_15_stands() -> None:
+    with PhysicsTower.from_tower(FULL18, seed=0) as pt:
+        for level in range(16):
+            result = pt.extract((level, 1))
+            assert not result.collapsed, f"pulling the centre of level {level} toppled it: {result.reason}"
+        assert pt.tower.levels[:16] == (0b101,) * 16
+        stand = pt.settle(10.0, early_stop=False)
+        assert not stand.collapsed, stand.reason
+        assert not pt.tower.collapsed
+
+
+def test_twelve_centre_only_levels_under_six_full_levels_stand() -> None:
+    with PhysicsTower.from_layout(" ".join(["111"] * 6 + ["010"] * 12), seed=0) as pt:
+        result = pt.settle(10.0, early_stop=False)
+        assert not result.collapsed, result.reason
+        assert not pt.tower.collapsed
+
+
+def test_lone_side_block_at_level_3_collapses_within_3_seconds() -> None:
+    with PhysicsTower.from_tower(FULL18, seed=0) as pt:
+        first = pt.extract((3, 1))
+        assert not first.collapsed  # a side pair still holds everything
+        second = pt.extract((3, 2))  # level 3 is now [1,0,0]
+        assert second.rules_collapsed
+        assert second.collapsed, "the physics kept a tower on a lone side block standing"
+        assert second.sim_seconds <= 3.0
+        assert pt.tower.collapsed
+        assert len(second.moved_blocks) > 20  # the top of the tower came down
+        assert pt.settle(3.0).collapsed  # and settle says so: blocks are far from their rest poses
+
+
+def test_same_seed_same_verdicts_and_poses_bit_for_bit() -> None:
+    moves = [(0, 1), (4, 0), (7, 2)]
+
+    def play(seed: int) -> tuple[list[bool], np.ndarray, np.ndarray]:
+        with PhysicsTower.from_tower(FULL18, seed=seed) as pt:
+            verdicts = [pt.extract(m).collapsed for m in moves]
+            return verdicts, *pt.poses()
+
+    v1, p1, q1 = play(5)
+    v2, p2, q2 = play(5)
+    assert v1 == v2
+    assert np.array_equal(p1, p2) and np.array_equal(q1, q2)
+    _, p3, _ = play(6)
+    assert not np.array_equal(p1, p3)  # the seed matters: other blocks, other poses
+
+
+def test_push_needs_more_force_low_in_the_tower() -> None:
+    # Mean blocks (variation off): with variation, which block is tight is chance, exactly
+    # as with a real tower; here only the load above differs.
+    forces = {}
+    for level in (1, 15):
+        with PhysicsTower.from_tower(FULL18, seed=0, variation=False) as pt:
+            result = pt.extract((level, 0), mode="push")
+            assert not result.collapsed, result.reason
+            assert result.placed == (18, 0)
+            forces[level] = result.peak_force_n
+    assert forces[1] > 2 * forces[15] > 0
+
+
+def test_teleport_moves_the_same_body_to_the_top(fresh18: PhysicsTower) -> None:
+    with PhysicsTower.from_tower(FULL18, seed=1) as pt:
+        index = pt.block_slots().index((2, 0))
+        result = pt.extract((2, 0))
+        assert not result.collapsed
+        assert result.placed == (18, 0)
+        assert pt.block_slots()[index] == (18, 0)
+        pos, quat = pt.poses()
+        top = BLOCK_MEAN[2] * 18
+        assert pos[index, 2] > top  # it sits on the old top
+        assert pt.tower.levels[2] == 0b110 and pt.tower.levels[-1] == 0b001
+        assert np.allclose(np.linalg.norm(quat, axis=1), 1.0)
+
+
+def test_poses_are_real_metres_and_wxyz(fresh18: PhysicsTower) -> None:
+    pos, quat = fresh18.poses()
+    assert pos.shape == (54, 3) and quat.shape == (54, 4)
+    dims = fresh18.block_dimensions()
+    assert dims.shape == (54, 3)
+    assert np.allclose(dims.mean(axis=0), BLOCK_MEAN, atol=2e-4)
+    height = pos[:, 2].max() + dims[:, 2].max() / 2
+    assert 0.25 < height < 0.28  # 18 levels of 14.6 mm
+    assert np.abs(quat[:, 0]).min() > 0.7  # w first: blocks are upright, yawed 0 or 90 degrees
+    levels = [lv for lv, _ in fresh18.block_slots()]
+    assert levels == sorted(levels) and levels[0] == 0 and levels[-1] == 17
+
+
+def test_frames_come_at_the_chosen_rate() -> None:
+    frames: list[tuple[np.ndarray, np.ndarray]] = []
+    with PhysicsTower.from_tower(Tower.initial(6), seed=0) as pt:
+        result = pt.settle(1.0, early_stop=False, on_frame=lambda a, b: frames.append((a, b)), fps=30.0)
+    assert abs(len(frames) - (1 + 30 * result.sim_seconds)) <= 1
+    assert frames[0][0].shape == (18, 3) and frames[0][1].shape == (18, 4)
+
+
+def test_variation_off_gives_identical_blocks() -> None:
+    with PhysicsTower.from_tower(Tower.initial(3), variation=False) as pt:
+        assert np.allclose(pt.block_dimensions(), BLOCK_MEAN)
+        assert np.allclose(pt.block_masses(), 0.0129)
+    with PhysicsTower.from_tower(Tower.initial(3), seed=0) as pt:
+        assert not np.allclose(pt.block_dimensions(), BLOCK_MEAN)
+
+
+# --- bad input -------------------------------------------------------------------------
+
+@pytest.mark.parametrize("move, words", [((17, 0), "top level"), ((20, 0), "out of range"),
+                                         ((2, 3), "slot 3"), ("a", "pair")])
+def test_forbidden_move_is_refused_and_changes_nothing(fresh18: PhysicsTower, move, words: str) -> None:
+    before_pos, before_quat = fresh18.poses()
+    before_tower = fresh18.tower
+    with pytest.raises(ValueError, match=words):
+        fresh18.extract(move)
+    after_pos, after_quat = fresh18.poses()
+    assert fresh18.tower == before_tower
+    assert np.array_equal(before_pos, after_pos) and np.array_equal(before_quat, after_quat)
+
+
+def test_empty_slot_is_refused_and_changes_nothing() -> None:
+    with PhysicsTower.from_layout("111 111 111 101 111", seed=0) as pt:
+        before = pt.poses()
+        tower = pt.tower
+        with pytest.raises(ValueError, match="no block at level 1, slot 1"):
+            pt.extract((1, 1))
+        assert pt.tower == tower
+        assert np.array_equal(before[0], pt.poses()[0])
+
+
+def test_layout_that_cannot_stand_is_refused_like_tower_from_layout() -> None:
+    with pytest.raises(ValueError) as rules:
+        Tower.from_layout("111 001 111")
+    with pytest.raises(ValueError) as physics:
+        PhysicsTower.from_layout("111 001 111")
+    assert str(physics.value) == str(rules.value)
+    with pytest.raises(ValueError, match="digit"):
+        PhysicsTower.from_layout("111 1x1")
+
+
+def test_bad_mode_fps_and_seconds_are_refused(fresh18: PhysicsTower) -> None:
+    tower = fresh18.tower
+    with pytest.raises(ValueError, match="mode"):
+        fresh18.extract((0, 0), mode="yank")
+    with pytest.raises(ValueError, match="fps"):
+        fresh18.extract((0, 0), fps=0)
+    with pytest.raises(ValueError, match="max_seconds"):
+        fresh18.settle(-1)
+    assert fresh18.tower == tower
+
+
+def test_collapsed_tower_refuses_further_moves() -> None:
+    with PhysicsTower.from_tower(FULL18, seed=0) as pt:
+        pt.extract((3, 1))
+        assert pt.extract((3, 2)).collapsed
+        with pytest.raises(ValueError, match="collapsed"):
+            pt.extract((0, 0))
+
+
+def test_closed_tower_refuses_calls() -> None:
+    pt = PhysicsTower.from_tower(Tower.initial(3))
+    pt.close()
+    with pytest.raises(ValueError, match="closed"):
+        pt.poses()
+
+
+def test_second_thread_waits_for_the_first() -> None:
+    """Two threads calling at once never interleave: the second waits for the lock."""
+    with PhysicsTower.from_tower(Tower.initial(9), seed=0) as pt:
+        inside = threading.Event()
+        release = threading.Event()
+        order: list[str] = []
+
+        def slow_frame(pos: np.ndarray, quat: np.ndarray) -> None:
+            if not inside.is_set():
+                inside.set()
+                release.wait(5)
+
+        def first() -> None:
+            pt.settle(0.2, early_stop=False, on_frame=slow_frame)
+            order.append("settle")
+
+        t = threading.Thread(target=first)
+        t.start()
+        inside.wait(5)
+        got: list[str] = []
+        t2 = threading.Thread(target=lambda: (pt.poses(), got.append("poses")))
+        t2.start()
+        t2.join(0.3)
+        assert got == []  # still waiting: the settle holds the tower
+        release.set()
+        t.join(10)
+        t2.join(10)
+        assert order == ["settle"] and got == ["poses"]
