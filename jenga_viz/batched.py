@@ -21,8 +21,8 @@ What :meth:`~BatchedTowers.step` does with actions that ``Tower.play`` would ref
   that tower's game as the Gymnasium environment does: the tower is marked collapsed,
   its blocks stay where they are, and ``StepResult.illegal`` and ``.collapsed`` are
   True for it;
-* a tower that had already collapsed before the step is left untouched (its action is
-  ignored) and reports False in all three ``StepResult`` fields.
+* a tower that had already collapsed before the step is left untouched (its action,
+  whatever the number, is ignored) and reports False in all three ``StepResult`` fields.
 
 ``moves`` counts the legal moves played since the tower's reset, the toppling one
 included; an illegal action does not count.
@@ -345,7 +345,12 @@ class BatchedTowers:
         if a.dtype.kind not in "iu":
             raise ValueError(f"actions must be whole numbers, got dtype {a.dtype}")
         if a.min() < 0 or a.max() >= self.n_actions:
-            raise ValueError(f"actions must lie in 0..{self.n_actions - 1} (3 * h_max - 1)")
+            # Only collapsed towers may be sent anything (e.g. sample_actions' -1): they ignore it.
+            out_of_range = (a < 0) | (a >= self.n_actions)
+            if (out_of_range & ~self.collapsed).any():
+                raise ValueError(f"actions must lie in 0..{self.n_actions - 1} (3 * h_max - 1) "
+                                 "for every tower still standing")
+            a = np.where(out_of_range, 0, a)
         flat = self._flat
         level = self._level_of.take(a)
         bit = self._bit_of.take(a)
