@@ -26,6 +26,8 @@ FrameSink = Callable[[np.ndarray, np.ndarray], None]
 PHYSICS = "pybullet"
 RULES = "rules"
 EXTRACT_MODES = ("teleport", "push")
+#: How long a fall keeps playing after the simulation calls the collapse (real seconds).
+FALL_SECONDS = 1.6
 
 
 @dataclass(frozen=True)
@@ -108,7 +110,7 @@ class RulesBackend:
         dest_p, dest_q = geo.slot_pose(*dest)
         lift_z = (before.height + 1.5) * geo.BLOCK_HEIGHT
         path = [out_p, np.array([out_p[0], out_p[1], lift_z]),
-                np.array([dest_p[0], dest_p[1], lift_z]) + out_dir * 0.0, dest_p]
+                np.array([dest_p[0], dest_p[1], lift_z]), dest_p]
         n_leg = max(2, round(fps * self.seconds * 0.65 / 3))
         for leg in range(3):
             a, b = path[leg], path[leg + 1]
@@ -176,7 +178,8 @@ class PhysicsBackend:
         return self._sim.tower
 
     def block_dimensions(self) -> np.ndarray:
-        return np.asarray(self._sim.block_dimensions(), dtype=float)
+        # The simulation reports (length, width, height); its bodies lie long along local y.
+        return np.asarray(self._sim.block_dimensions(), dtype=float)[:, [1, 0, 2]]
 
     def block_slots(self) -> list[tuple[int, int]]:
         return [tuple(s) for s in self._sim.block_slots()]
@@ -199,13 +202,41 @@ class PhysicsBackend:
 
         result = self._sim.extract(move, mode=self.extract_mode, on_frame=sink, fps=fps)
         after = self._sim.tower
-        rules_fell = after.collapsed
+        rules_fell = bool(getattr(result, "rules_collapsed", False))
         note = ""
         if result.collapsed and not rules_fell:
             note = "the simulation toppled where the rules model says the tower stands"
         elif rules_fell and not result.collapsed:
-            note = f"the rules model says the tower topples ({after.failure}); the simulation kept it standing"
-        return MoveOutcome(after, bool(result.collapsed) or rules_fell, frames, note)
+            note = "the rules model says this move topples the tower; the simulation kept it standing"
+        if result.collapsed:
+            frames += self._fall(on_frame, fps)
+        # The physics decides whether the tower stood.
+        return MoveOutcome(after, bool(result.collapsed), frames, note)
+
+    def _fall(self, on_frame: FrameSink, fps: float, seconds: float = FALL_SECONDS) -> int:
+        """Keep simulating after a collapse so the page shows the whole fall.
+
+        ``PhysicsTower.settle`` stops at the first sign of collapse (right for a
+        verdict, too early for a picture), so this steps the tower's own pybullet
+        client for ``seconds`` more, under the tower's lock. Uses a public
+        ``fall(seconds, on_frame, fps)`` if the physics module grows one.
+        """
+        sim = self._sim
+        if hasattr(sim, "fall"):
+            return int(sim.fall(seconds, on_frame=on_frame, fps=fps) or 0)
+        import pybullet as p
+
+        from jenga_viz import physics
+
+        steps_per_frame = max(1, round(physics.STEPS_PER_SECOND / fps))
+        frames = 0
+        with sim._lock:
+            for _ in range(max(1, round(seconds * fps))):
+                for _ in range(steps_per_frame):
+                    p.stepSimulation(physicsClientId=sim._client)
+                on_frame(*sim._frame())
+                frames += 1
+        return frames
 
     def close(self) -> None:
         self._sim.close()

@@ -51,7 +51,7 @@ class Panels:
         s = session
         gui.set_panel_label("jenga-viz")
         with gui.add_folder("Game"):
-            self.status = gui.add_markdown("Moves: 0")
+            self.status = gui.add_markdown("Loading the tower…")
             self.agent_move = gui.add_button("Agent move", hint="Play the agent's greedy move")
             self.hint = gui.add_button("Hint", hint="Show the solver's best moves beside the agent's choice")
             self.undo = gui.add_button("Undo", hint="Take back the last move (in Versus: yours and the agent's)")

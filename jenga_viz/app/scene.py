@@ -138,12 +138,16 @@ class TowerScene:
     def frame_camera(self, levels: int) -> None:
         """Point this client's camera at the whole tower."""
         height = max(levels, 3) * geo.BLOCK_HEIGHT
-        look = np.array([0.0, 0.0, height * 0.45])
-        dist = 0.12 + 1.35 * height
+        look = np.array([0.0, 0.0, height * 0.5])
+        dist = 0.08 + 1.0 * height
+        direction = np.array([0.55, -0.78, 0.30])
+        direction /= np.linalg.norm(direction)
+        #: Where the camera was sent (the browser reports its camera back asynchronously).
+        self.camera_target = (look + dist * direction, look)
         cam = self._client.camera
-        cam.look_at = look
-        cam.position = look + dist * np.array([0.62, -0.72, 0.32])
         cam.up_direction = (0.0, 0.0, 1.0)
+        cam.position = self.camera_target[0]  # position first: setting it drags look_at along
+        cam.look_at = look
 
     # blocks ---------------------------------------------------------------------
     def build(self, dims: np.ndarray, positions: np.ndarray, wxyz: np.ndarray) -> None:

@@ -193,7 +193,7 @@ class GameSession:
 
         return sink
 
-    def _play(self, move: Move, who: str) -> MoveOutcome:
+    def _play(self, move: Move, who: str) -> MoveOutcome | None:
         """Play one legal move through the backend, streaming frames; caller holds ``busy``."""
         before = self.tower
         cpu0 = time.process_time()
@@ -201,8 +201,14 @@ class GameSession:
         self.timing.first_frame = None
         self.timing.frame_times = []
         self.panels.show_hint("")
-        out = self.backend.play(move, self._frame_sink(t0), fps=DISPLAY_FPS / self.speed)
-        self.scene.set_poses(*self.backend.poses())  # the settled end state
+        try:
+            out = self.backend.play(move, self._frame_sink(t0), fps=DISPLAY_FPS / self.speed)
+            self.scene.set_poses(*self.backend.poses())  # the settled end state
+        except Exception as exc:  # a failed simulation must not take the tab down
+            self.notify("The simulation failed", f"{type(exc).__name__}: {exc}. The tower was rebuilt "
+                        "from the rules state before the move.", "red", 12)
+            self._start(before, self.backend.name, self.history, self.moves)
+            return None
         self.timing.finished = time.perf_counter()
         self.timing.cpu_seconds = time.process_time() - cpu0
         self.timing.collapsed = out.collapsed
