@@ -291,3 +291,21 @@ def test_console_script_end_to_end() -> None:
     bad = subprocess.run([sys.executable, "-m", "jenga_viz.cli", "solve", "--layout", "111 000 111"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "Traceback" not in bad.stderr
+
+
+# --- slow: bigger oracle runs (RUN_SLOW=1 or -m slow) ----------------------------------
+
+@pytest.mark.slow
+def test_six_levels_agree_with_brute_force() -> None:
+    tower = Tower.initial(6)
+    assert brute(tower.levels) == (26, False)
+    assert (max_moves(tower), mover_wins(tower)) == brute(tower.levels)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(20))
+def test_more_played_positions_agree_with_brute_force(seed: int) -> None:
+    rng = random.Random(1000 + seed)
+    for tower in random_game(8 + seed % 8, rng):
+        if live_levels(tower) <= 5:
+            assert (max_moves(tower), mover_wins(tower)) == brute(tower.levels), tower.layout()
