@@ -197,8 +197,10 @@ class BatchedTowers:
         """Start fresh full towers of ``levels`` levels: all of them, or those ``which`` selects
         (a boolean mask of shape ``(n,)`` or an array of indices)."""
         sel = self._which(which)
-        if isinstance(sel, np.ndarray) and sel.dtype == bool and not sel.any():
-            return
+        if isinstance(sel, np.ndarray) and sel.dtype == bool:
+            sel = np.flatnonzero(sel)  # index arrays assign rows faster than boolean masks
+            if sel.size == 0:
+                return
         self.patterns[sel] = self._initial_row
         self.heights[sel] = self.levels
         self.collapsed[sel] = False
@@ -413,19 +415,30 @@ class BatchedTowers:
         ``rounds`` rounds of rejection sampling over the takeable ``(level, slot)`` cells
         (cheap, no mask built) settle most towers; the rest get an exact draw.
         """
-        out = np.full(self.n, -1, dtype=np.int64)
-        hc = np.where(self.collapsed, 0, self._highest_completed())
-        todo = np.flatnonzero(hc > 0)
+        hc = self._highest_completed()
+        hc *= ~self.collapsed
+        if rounds < 1:
+            out = np.full(self.n, -1, dtype=np.int64)
+            todo = np.flatnonzero(hc > 0)
+            out[todo] = self._exact_sample(todo, hc.take(todo), rng)
+            return out
+        # Round one on every tower at once, without index arrays (most towers hit here).
+        cell = (rng.random(self.n) * (3 * hc)).astype(np.int64)
+        level = cell // 3
+        slot = cell - 3 * level
+        hit = (self._flat.take(self._base + level) >> slot.astype(np.uint8)) & 1 != 0
+        hit &= hc > 0
+        out = np.where(hit, (3 * self.h_max - 3) - 3 * level + slot, -1)
+        todo = np.flatnonzero(~hit & (hc > 0))
         hc = hc.take(todo)
-        flat = self._flat
-        for _ in range(rounds):
+        for _ in range(rounds - 1):
             if todo.size == 0:
                 return out
             cell = (rng.random(todo.size) * (3 * hc)).astype(np.int64)
             level = cell // 3
             slot = cell - 3 * level
-            hit = (flat.take(self._base.take(todo) + level) >> slot.astype(np.uint8)) & 1 != 0
-            out[todo[hit]] = (self.h_max - 1 - level[hit]) * 3 + slot[hit]
+            hit = (self._flat.take(self._base.take(todo) + level) >> slot.astype(np.uint8)) & 1 != 0
+            out[todo[hit]] = (3 * self.h_max - 3) - 3 * level[hit] + slot[hit]
             miss = ~hit
             todo, hc = todo[miss], hc[miss]
         if todo.size:

@@ -286,3 +286,18 @@ def test_sample_actions_is_uniform_over_legal_moves(rounds: int) -> None:
     assert np.all(np.abs(counts - n / 4) < 200), counts
     bt.collapsed[0] = True
     assert bt.sample_actions(np.random.default_rng(0), rounds=rounds)[0] == -1
+
+
+def test_bench_rules_prints_its_figures_as_json(capsys: pytest.CaptureFixture[str]) -> None:
+    """The benchmark command runs end to end (a smoke run: no speed is asserted here)."""
+    import json
+
+    from jenga_viz.cli import main
+
+    assert main(["bench", "rules", "--json", "--levels", "4", "--seconds", "0.05", "--repeats", "1",
+                 "--batch", "8", "32"]) == 0
+    figures = json.loads(capsys.readouterr().out)
+    assert figures["batch_size"] == 32 and set(figures["batched_by_size"]) == {"8", "32"}
+    assert figures["single_env_steps_per_s"] > 0 and figures["batched_moves_per_s"] > 0
+    assert figures["machine"]["nproc"] >= 1 and figures["levels"] == 4
+    assert main(["bench", "rules", "--seconds", "0"]) == 2
