@@ -76,6 +76,8 @@ _HAS_SAFE = (_SAFE_SLOTS != 0).astype(np.int32)
 #: new level holding slot 0 (written one level higher).
 _PLACE = np.array([p | (1 << next(s for s in range(3) if not p >> s & 1)) if p != FULL else 0b001
                    for p in _PATTERNS], dtype=np.uint8)
+#: The slot the placed block takes (a full top: slot 0 of a new level).
+_PLACE_SLOT = np.array([next((s for s in range(3) if not p >> s & 1), 0) for p in _PATTERNS], dtype=np.int64)
 _BECOMES_FULL = np.array([p != FULL and _PLACE[p] == FULL for p in _PATTERNS], dtype=bool)
 # com: block count, summed offsets (slot - 1) and the support bounds of each pattern
 # (see tower._com_failure: the centre of mass of the n blocks above, with offset sum t,
@@ -91,28 +93,122 @@ _SLOT_BITS = np.array([[p >> s & 1 for s in range(3)] for p in _PATTERNS], dtype
 _NTH_SLOT = np.array([(_bits(p) + [0, 0, 0])[:3] for p in _PATTERNS], dtype=np.int64)
 
 
+def _suffix_after(a: np.ndarray) -> np.ndarray:
+    """Along axis 0 (levels): the sum over the levels strictly above each one."""
+    return np.cumsum(a[::-1], axis=0)[::-1] - a
+
+
+def _prefix_before(a: np.ndarray) -> np.ndarray:
+    """Along axis 0 (levels): the sum over the levels strictly below each one."""
+    return np.cumsum(a, axis=0) - a
+
+
 def _com_stands(patterns: np.ndarray, heights: np.ndarray) -> np.ndarray:
     """Whether each tower (rows of ``patterns``) stands under the com model: ``(m,)`` bool.
 
-    Integer arithmetic, the same inequality as ``tower._com_failure``.
+    Integer arithmetic, the same inequality as ``tower._com_failure``: level ``k`` below the
+    top stands when ``lo * n < 2 * t < hi * n`` for the ``n`` blocks above it, ``t`` their
+    summed offsets along ``k``'s axis. Level-major and cropped to the tallest tower, so
+    the running sums run across towers.
     """
-    m, h = patterns.shape
+    m = patterns.shape[0]
     if m == 0:
         return np.zeros(0, dtype=bool)
-    count = _COUNT[patterns]
-    offset = _OFFSET[patterns]
-    parity = (np.arange(h) % 2).astype(bool)
-    # Suffix sums over the levels strictly above k (levels past the top hold 0 blocks).
-    count_above = np.cumsum(count[:, ::-1], axis=1)[:, ::-1] - count
-    even = np.where(parity, 0, offset)
-    odd = offset - even
-    even_above = np.cumsum(even[:, ::-1], axis=1)[:, ::-1] - even
-    odd_above = np.cumsum(odd[:, ::-1], axis=1)[:, ::-1] - odd
-    # Offsets of the blocks above measured along level k's own axis (x on even, y on odd).
-    twice = 2 * np.where(parity, odd_above, even_above)
-    ok = (_LO[patterns] * count_above < twice) & (twice < _HI[patterns] * count_above)
-    checked = np.arange(h)[None, :] < (heights[:, None] - 1)
-    return ~np.any(checked & ~ok, axis=1)
+    h = int(heights.max())
+    p = np.ascontiguousarray(patterns[:, :h].T)            # (h, m)
+    odd = np.arange(h)[:, None] % 2 == 1
+    count, offset = _COUNT[p], _OFFSET[p]
+    n = _suffix_after(count)
+    even_off = np.where(odd, 0, offset)
+    twice_t = 2 * np.where(odd, _suffix_after(offset - even_off), _suffix_after(even_off))
+    ok = (_LO[p] * n < twice_t) & (twice_t < _HI[p] * n)
+    checked = np.arange(h)[:, None] < (heights - 1)[None, :]
+    return ~np.any(checked & ~ok, axis=0)
+
+
+def _com_safe_slots(patterns: np.ndarray, heights: np.ndarray) -> np.ndarray:
+    """com model, every legal move at once: ``(m, h)`` uint8, bit ``s`` of level ``k`` set when
+    pulling ``(k, s)`` is legal and the tower stands both with the block in hand and once
+    it is placed on top (the two checks of ``Tower.play``).
+
+    Rather than re-checking each candidate tower (h levels per move), it uses what a move
+    changes: pulling ``(k, s)`` takes one block of offset ``c = s - 1`` out of the mass
+    above every level below ``k`` (the offset counts on levels sharing ``k``'s axis) and
+    changes level ``k``'s own pattern; placing adds one block of offset ``e`` (on the top
+    level's axis) above every level. So each level's check is evaluated once per
+    possible shift of the mass above it, and prefix/suffix counts of failing levels
+    combine them per candidate. Same inequality as ``_com_stands``. Works level-major
+    (levels on axis 0) so the running sums run across towers, cropped to the tallest tower.
+    """
+    m, h_full = patterns.shape
+    out = np.zeros((m, h_full), dtype=np.uint8)
+    if m == 0:
+        return out
+    h = int(heights.max())
+    p = np.ascontiguousarray(patterns[:, :h].T)            # (h, m)
+    lv = np.arange(h)[:, None]
+    odd = lv % 2 == 1
+    count, offset = _COUNT[p], _OFFSET[p]
+    lo, hi = _LO[p], _HI[p]
+    n = _suffix_after(count)                               # blocks above each level
+    even_off = np.where(odd, 0, offset)
+    t = np.where(odd, _suffix_after(offset - even_off), _suffix_after(even_off))
+    top_level = (heights - 1)[None, :]
+    top = p[heights - 1, np.arange(m)]
+    grows = top == FULL
+    place_level = top_level + grows                        # L: where the pulled block goes
+    e = (_PLACE_SLOT[top] - 1).astype(np.int32)[None, :]   # its offset across its level
+    below_top = lv < top_level                             # checked with the block in hand
+    below_place = lv < place_level                         # checked once it is placed
+    axis_of_place = odd == (place_level % 2 == 1)          # level shares L's axis
+    e_here = e * axis_of_place                             # placed offset along each level's axis
+    twice_t = 2 * t
+
+    def fails(lo_: np.ndarray, hi_: np.ndarray, n_: np.ndarray, twice_: np.ndarray) -> np.ndarray:
+        return (lo_ * n_ >= twice_) | (twice_ >= hi_ * n_)
+
+    def none_above(bad: np.ndarray) -> np.ndarray:
+        return _suffix_after(bad.astype(np.int32)) == 0
+
+    def none_below_same(bad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(no failing level below k on k's axis, none on the other axis)."""
+        b = bad.astype(np.int32)
+        even_bad = np.where(odd, 0, b)
+        before_even = _prefix_before(even_bad) == 0
+        before_odd = _prefix_before(b - even_bad) == 0
+        return np.where(odd, before_odd, before_even), np.where(odd, before_even, before_odd)
+
+    # In hand: levels above k unchanged; below k one block (offset c on k's axis) less.
+    above_ok = none_above(fails(lo, hi, n, twice_t) & below_top)
+    same_rem, other_rem = {}, {}
+    for c in (-1, 0, 1):
+        same_rem[c], other_rem[c] = none_below_same(fails(lo, hi, n - 1, twice_t - 2 * c) & below_top)
+    # Placed: above k one block more (offset e on L's axis) ...
+    placed_above_ok = none_above(fails(lo, hi, n + 1, twice_t + 2 * e_here) & below_place)
+    # ... below k as many blocks, shifted by -c (on k's axis) + e (on L's axis).
+    same_sh, other_sh = {}, {}
+    for d in (-2, -1, 0, 1, 2):
+        same_sh[d], other_sh[d] = none_below_same(fails(lo, hi, n, twice_t + 2 * d) & below_place)
+    d_other = e * ~axis_of_place                           # levels off k's axis see only the placement
+    other_ok = np.zeros((h, m), dtype=bool)
+    for d in (-1, 0, 1):
+        other_ok |= (d_other == d) & other_sh[d]
+    legal_level = lv < place_level - 1                     # below the highest completed level
+    base_ok = above_ok & other_rem[0] & placed_above_ok & other_ok & legal_level
+    result = np.zeros((h, m), dtype=np.uint8)
+    for s in range(3):
+        c = s - 1
+        pulled = p & np.uint8(~(1 << s) & 0xFF)
+        plo, phi = _LO[pulled], _HI[pulled]
+        ok = base_ok & (p >> s & 1).astype(bool) & same_rem[c]
+        ok &= ~fails(plo, phi, n, twice_t) & ~fails(plo, phi, n + 1, twice_t + 2 * e_here)
+        d_same = -c + e_here                               # levels on k's axis: pull and placement
+        same_ok = np.zeros((h, m), dtype=bool)
+        for d in (-2, -1, 0, 1, 2):
+            same_ok |= (d_same == d) & same_sh[d]
+        result |= (ok & same_ok).astype(np.uint8) << s
+    out[:, :h] = result.T
+    return out
 
 
 class BatchedTowers:
@@ -293,10 +389,8 @@ class BatchedTowers:
         if self.stability == "zwick":
             safe = _SAFE_SLOTS.take(self.patterns) * self._takeable()
             return self._unpack(safe).reshape(self.n, self.n_actions).view(bool)
-        mask = np.zeros((self.n, self.n_actions), dtype=bool)
-        towers, actions, safe = self._com_candidates(np.arange(self.n))
-        mask[towers[safe], actions[safe]] = True
-        return mask
+        safe = _com_safe_slots(self.patterns, self.heights) * ~self.collapsed[:, None]
+        return self._unpack(safe).reshape(self.n, self.n_actions).view(bool)
 
     def has_safe_move(self) -> np.ndarray:
         """``(n,)`` bool: the tower stands and some legal move keeps it standing."""
@@ -304,36 +398,9 @@ class BatchedTowers:
             return ~self.collapsed & (self._safe_levels > 0)
         return self._com_has_safe(np.arange(self.n))
 
-    # --- com: trying every legal move ---------------------------------------------------
-    def _com_candidates(self, idx: np.ndarray, chunk: int = 1 << 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Every legal move of the towers ``idx``: (tower index, flat action, stays standing)."""
-        idx = idx[~self.collapsed[idx]]
-        pats, hts = self.patterns[idx], self.heights[idx]
-        top = pats[np.arange(idx.size), hts - 1]
-        hc = hts - 2 + (top == FULL)
-        legal = np.where(self._level_index[None, :] < hc[:, None], pats, 0)
-        bits = np.unpackbits(legal[:, :, None], axis=2, count=3, bitorder="little").astype(bool)
-        rows, levels, slots = np.nonzero(bits)
-        safe = np.zeros(rows.size, dtype=bool)
-        for start in range(0, rows.size, chunk):
-            r, lv, sl = rows[start:start + chunk], levels[start:start + chunk], slots[start:start + chunk]
-            cand = pats[r]
-            cand[np.arange(r.size), lv] &= ~(1 << sl).astype(np.uint8)
-            h = hts[r]
-            ok = _com_stands(cand, h)
-            t = top[r]
-            grow = t == FULL
-            cand[np.arange(r.size), h - 1 + grow] = _PLACE[t]
-            ok &= _com_stands(cand, h + grow)
-            safe[start:start + chunk] = ok
-        actions = (self.h_max - 1 - levels) * 3 + slots
-        return idx[rows], actions, safe
-
     def _com_has_safe(self, idx: np.ndarray) -> np.ndarray:
-        towers, _, safe = self._com_candidates(idx)
-        out = np.zeros(self.n, dtype=bool)
-        out[towers[safe]] = True
-        return out[idx]
+        safe = _com_safe_slots(self.patterns[idx], self.heights[idx])
+        return ~self.collapsed[idx] & safe.any(axis=1)
 
     # --- playing ----------------------------------------------------------------------
     def step(self, actions: np.ndarray) -> StepResult:

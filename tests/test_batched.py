@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from jenga_viz.batched import BatchedTowers, _com_stands
+from jenga_viz.batched import BatchedTowers, _com_safe_slots, _com_stands
 from jenga_viz.tower import Tower, action_index, h_max_for, move_from_action, stability_failure
 
 
@@ -130,6 +130,23 @@ def test_long_safe_games_match_tower(stability: str) -> None:
         for i in np.flatnonzero(done):
             towers[i], moves[i] = Tower.initial(levels, stability), 0
     assert goals >= n // 2
+
+
+@settings(max_examples=200, deadline=None)
+@given(levels=st.lists(st.integers(0, 7), min_size=2, max_size=10).filter(lambda lv: lv[-1] != 0))
+def test_com_safe_moves_agree_with_tower_play(levels: list[int]) -> None:
+    """The all-moves-at-once com analysis marks exactly the legal moves Tower.play survives,
+    even on towers that could not stand (built directly, not from a layout)."""
+    tower = Tower(tuple(levels), "com")
+    h = len(levels) + 3
+    patterns = np.zeros((1, h), dtype=np.uint8)
+    patterns[0, : len(levels)] = levels
+    got = _com_safe_slots(patterns, np.array([len(levels)]))[0]
+    expected = np.zeros(h, dtype=np.uint8)
+    for k, s in tower.legal_moves():
+        if not tower.play((k, s)).collapsed:
+            expected[k] |= 1 << s
+    np.testing.assert_array_equal(got, expected)
 
 
 def test_hand_played_zwick_game() -> None:
