@@ -62,6 +62,7 @@ STEP_HZ = 240.0  #: steps per simulated second of the scaled world
 SOLVER_ITERATIONS = 20
 CONTACT_ERP = 0.5
 FRICTION_ERP = 0.5
+FRICTION_ANCHOR = True  #: Bullet's anchored friction: a contact at rest does not creep
 TIME_SCALE = math.sqrt(SCALE)  #: scaled-world seconds per real second
 REAL_DT = 1.0 / (STEP_HZ * TIME_SCALE)  #: real seconds per step (~1.32 ms)
 STEPS_PER_SECOND = STEP_HZ * TIME_SCALE  #: steps per real second (~759)
@@ -73,7 +74,7 @@ REST_SPEED = 0.01  #: m/s: below this (and REST_SPIN) every block counts as at r
 REST_SPIN = 0.2  #: rad/s
 REST_WINDOW = 0.05  #: seconds every block must stay at rest before settle stops early
 MIN_SETTLE = 0.1  #: settle never stops earlier than this (a topple takes time to show)
-CHECK_EVERY = 4  #: steps between checks
+CHECK_EVERY = 8  #: steps between checks (~10 ms)
 MOVED_M = 0.001  #: a block that moved more than this, or tilted more than MOVED_DEG, "moved"
 MOVED_DEG = 2.0
 PLACE_SECONDS = 1.5  #: at most this long to settle after placing
@@ -211,7 +212,7 @@ class PhysicsTower:
                 body = p.createMultiBody(float(level_mass[slot]), col,
                                          basePosition=[v * SCALE for v in pos], baseOrientation=orn,
                                          useMaximalCoordinates=True, physicsClientId=c)
-                p.changeDynamics(body, -1, lateralFriction=self._wood, frictionAnchor=1, physicsClientId=c)
+                p.changeDynamics(body, -1, lateralFriction=self._wood, frictionAnchor=int(FRICTION_ANCHOR), physicsClientId=c)
                 bodies.append(body)
                 dims.append(d)
                 masses.append(float(level_mass[slot]))
@@ -520,6 +521,7 @@ class PhysicsTower:
         distance = length / 2 + PUSH_BEYOND
         per_step = PUSH_SPEED * REAL_DT
         total_steps = int(math.ceil((distance + 0.002) / per_step))  # the pusher lags its target a little
+        grace = int(0.1 * STEPS_PER_SECOND)
         forces: list[float] = []
         peak = 0.0
 
@@ -534,10 +536,12 @@ class PhysicsTower:
                 peak = max(peak, sum(forces[-FORCE_WINDOW:]) / FORCE_WINDOW)
             x, _ = p.getBasePositionAndOrientation(b, physicsClientId=c)
             moved = float(np.dot(np.array(x) / SCALE - start, axis))
-            return moved >= distance
+            # Out far enough, or the pusher reached its end and the block lags (jammed or
+            # turned): either way the hand takes it now.
+            return moved >= distance or step >= total_steps + grace
 
         drive(0)
-        result, _ = self._run(3.0 * total_steps * REAL_DT + 0.5, index, on_frame, fps, per_step=drive,
+        result, _ = self._run((total_steps + grace + 1) * REAL_DT, index, on_frame, fps, per_step=drive,
                               early_stop=False)
         p.setCollisionFilterPair(pusher, b, -1, -1, 0, physicsClientId=c)
         p.resetBasePositionAndOrientation(pusher, (0, 0, -10 * SCALE), porn, physicsClientId=c)

@@ -11,7 +11,9 @@ import threading
 import numpy as np
 import pytest
 
-from jenga_viz.physics import BLOCK_MEAN, PhysicsTower
+import pybullet
+
+from jenga_viz.physics import BLOCK_MEAN, PhysicsError, PhysicsTower
 from jenga_viz.tower import Tower
 
 FULL18 = Tower.initial(18)
@@ -81,11 +83,16 @@ def test_lone_side_block_at_level_3_collapses_within_3_seconds() -> None:
 
 
 def test_same_seed_same_verdicts_and_poses_bit_for_bit() -> None:
-    moves = [(0, 1), (4, 0), (7, 2)]
+    moves = [((0, 1), "teleport"), ((4, 0), "push"), ((7, 2), "teleport")]
 
-    def play(seed: int) -> tuple[list[bool], np.ndarray, np.ndarray]:
+    def play(seed: int) -> tuple[list[tuple[bool, float]], np.ndarray, np.ndarray]:
         with PhysicsTower.from_tower(FULL18, seed=seed) as pt:
-            verdicts = [pt.extract(m).collapsed for m in moves]
+            verdicts = []
+            for move, mode in moves:
+                if pt.tower.collapsed:
+                    break
+                r = pt.extract(move, mode=mode)
+                verdicts.append((r.collapsed, r.peak_force_n, r.sim_seconds))
             return verdicts, *pt.poses()
 
     v1, p1, q1 = play(5)
@@ -240,3 +247,28 @@ def test_second_thread_waits_for_the_first() -> None:
         t.join(10)
         t2.join(10)
         assert order == ["settle"] and got == ["poses"]
+
+
+def test_exploded_pose_raises_physics_error() -> None:
+    with PhysicsTower.from_tower(Tower.initial(3), seed=0) as pt:
+        # What a blown-up solver leaves behind: a block kilometres away.
+        pybullet.resetBasePositionAndOrientation(pt._bodies[0], (1e4, 0, 0), (0, 0, 0, 1),
+                                                 physicsClientId=pt._client)
+        with pytest.raises(PhysicsError, match="rebuild"):
+            pt.poses()
+        with pytest.raises(PhysicsError):
+            pt.settle(0.1)
+
+
+def test_agreement_study_counts_add_up() -> None:
+    from jenga_viz.benchmarks.physics import agreement_study
+
+    study = agreement_study(games=2, levels=6, seed=0)
+    rows = study["per_pattern_left"].values()
+    assert sum(r["moves"] for r in rows) == study["moves"] > 0
+    assert 0.0 <= study["zwick_agreement"] <= 1.0 and 0.0 <= study["com_agreement"] <= 1.0
+    assert sum(study["confusion"]["zwick"].values()) == study["moves"]
+    # a level left empty or on one side block is where the games end: pybullet says fallen
+    for key in ("000", "100", "001"):
+        if key in study["per_pattern_left"]:
+            assert study["per_pattern_left"][key]["physics_collapse_rate"] > 0.5

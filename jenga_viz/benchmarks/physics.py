@@ -1,0 +1,167 @@
+"""``jenga-viz bench physics``: pybullet move timings, frame-rate headroom, and rules-vs-physics agreement.
+
+Figures (medians, wall seconds on this machine):
+
+* ``teleport_move_s``: one teleport move including its settle on the 18-level tower (goal <= 0.25 s);
+* ``push_move_s``: the same for a push move;
+* ``sim_per_wall_30fps``: simulated seconds per wall second while producing 30 frames/s
+  (above 1 the web app can play a move out in real time);
+* the agreement study: ``--games`` random legal games (uniform over the rules' legal
+  moves) played in the physics; every move is also judged by the zwick and com rules on
+  the same position, and the table says how often each agrees with pybullet, per move
+  and per pattern the pulled block leaves on its level.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from ..tower import Tower, pattern_to_digits
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--games", type=int, default=20, help="random games in the agreement study (default 20)")
+    parser.add_argument("--levels", type=int, default=18, help="tower height (default 18)")
+    parser.add_argument("--moves", type=int, default=12, help="timed teleport moves (default 12)")
+    parser.add_argument("--push-moves", type=int, default=4, help="timed push moves (default 4)")
+    parser.add_argument("--seed", type=int, default=0, help="seed for block variation and move choice")
+
+
+def _timed_moves(levels: int, count: int, mode: str, seed: int) -> list[float]:
+    """Wall seconds of ``count`` rules-safe moves in ``mode``, rebuilding the tower if it falls."""
+    from ..physics import PhysicsTower
+
+    rng = np.random.default_rng(seed)
+    times: list[float] = []
+    pt = PhysicsTower.from_tower(Tower.initial(levels), seed=seed)
+    try:
+        while len(times) < count:
+            safe = pt.tower.safe_moves()
+            if pt.tower.collapsed or not safe:
+                pt.close()
+                seed += 1
+                pt = PhysicsTower.from_tower(Tower.initial(levels), seed=seed)
+                continue
+            move = safe[int(rng.integers(len(safe)))]
+            result = pt.extract(move, mode=mode)
+            times.append(result.wall_seconds)
+    finally:
+        pt.close()
+    return times
+
+
+def _frames_rate(levels: int, seed: int, seconds: float = 3.0, fps: float = 30.0) -> dict:
+    """Simulated seconds per wall second for a settle that hands out ``fps`` frames per simulated second."""
+    from ..physics import PhysicsTower
+
+    frames: list[tuple[np.ndarray, np.ndarray]] = []
+    with PhysicsTower.from_tower(Tower.initial(levels), seed=seed) as pt:
+        start = time.perf_counter()
+        result = pt.settle(seconds, early_stop=False, on_frame=lambda a, b: frames.append((a, b)), fps=fps)
+        wall = time.perf_counter() - start
+    return {"sim_seconds": result.sim_seconds, "wall_seconds": wall, "frames": len(frames),
+            "sim_per_wall": result.sim_seconds / wall}
+
+
+def agreement_study(games: int, levels: int, seed: int) -> dict:
+    """Play ``games`` random legal games in pybullet; judge every move by the rules too."""
+    from ..physics import PhysicsTower
+
+    rng = np.random.default_rng(seed + 1000)
+    moves = 0
+    agree = {"zwick": 0, "com": 0}
+    per_pattern: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    confusion = {m: defaultdict(int) for m in agree}
+    game_lengths = []
+    wall = time.perf_counter()
+    for g in range(games):
+        with PhysicsTower.from_tower(Tower.initial(levels), seed=seed + g) as pt:
+            length = 0
+            while True:
+                legal = pt.tower.legal_moves()
+                if not legal:
+                    break
+                move = legal[int(rng.integers(len(legal)))]
+                level, slot = move
+                left = pt.tower.levels[level] & ~(1 << slot)
+                verdicts = {m: Tower(pt.tower.levels, m).play(move).collapsed for m in agree}
+                result = pt.extract(move)
+                length += 1
+                moves += 1
+                key = pattern_to_digits(left)
+                row = per_pattern[key]
+                row["moves"] += 1
+                row["physics_collapsed"] += int(result.collapsed)
+                for m, v in verdicts.items():
+                    same = v == result.collapsed
+                    agree[m] += int(same)
+                    row[f"{m}_agree"] += int(same)
+                    confusion[m][f"rules_{'fell' if v else 'stood'}_physics_{'fell' if result.collapsed else 'stood'}"] += 1
+                if result.collapsed:
+                    break
+            game_lengths.append(length)
+    wall = time.perf_counter() - wall
+    table = {k: {"moves": r["moves"], "physics_collapse_rate": r["physics_collapsed"] / r["moves"],
+                 "zwick_agreement": r["zwick_agree"] / r["moves"], "com_agreement": r["com_agree"] / r["moves"]}
+             for k, r in sorted(per_pattern.items())}
+    return {"games": games, "moves": moves, "wall_seconds": wall,
+            "mean_game_length": statistics.fmean(game_lengths) if game_lengths else 0.0,
+            "zwick_agreement": agree["zwick"] / moves if moves else float("nan"),
+            "com_agreement": agree["com"] / moves if moves else float("nan"),
+            "confusion": {m: dict(c) for m, c in confusion.items()},
+            "per_pattern_left": table}
+
+
+def run(args: argparse.Namespace) -> int:
+    for name in ("games", "levels", "moves", "push_moves"):
+        value = getattr(args, name)
+        if value < (1 if name != "games" else 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be at least {1 if name != 'games' else 0}, got {value}")
+    if args.levels < 3:
+        raise ValueError(f"--levels must be at least 3 to have a legal move, got {args.levels}")
+    import pybullet
+
+    load_before = os.getloadavg()
+    teleport = _timed_moves(args.levels, args.moves, "teleport", args.seed)
+    push = _timed_moves(args.levels, args.push_moves, "push", args.seed)
+    frames = _frames_rate(args.levels, args.seed)
+    study = agreement_study(args.games, args.levels, args.seed) if args.games else None
+    out = {
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
+                    "pybullet_api": pybullet.getAPIVersion(), "load_avg_before": load_before,
+                    "load_avg_after": os.getloadavg()},
+        "levels": args.levels,
+        "teleport_move_s": statistics.median(teleport),
+        "teleport_move_s_all": teleport,
+        "push_move_s": statistics.median(push),
+        "push_move_s_all": push,
+        "sim_per_wall_30fps": frames["sim_per_wall"],
+        "frames": frames,
+        "agreement": study,
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    m = out["machine"]
+    print(f"machine: {m['cpus']} CPUs, load {m['load_avg_before'][0]:.1f} -> {m['load_avg_after'][0]:.1f}")
+    print(f"teleport move incl. settle ({args.levels} levels): median {out['teleport_move_s']:.3f} s "
+          f"over {len(teleport)} moves (goal <= 0.25 s)")
+    print(f"push move incl. settle: median {out['push_move_s']:.3f} s over {len(push)} moves")
+    print(f"simulated s per wall s at 30 frames/s: {out['sim_per_wall_30fps']:.2f}")
+    if study:
+        print(f"agreement over {study['games']} random games, {study['moves']} moves "
+              f"({study['wall_seconds']:.0f} s): zwick {study['zwick_agreement']:.1%}, com {study['com_agreement']:.1%}")
+        print(f"{'level left':>10} {'moves':>6} {'pybullet fell':>13} {'zwick agrees':>12} {'com agrees':>10}")
+        for key, row in study["per_pattern_left"].items():
+            print(f"{key:>10} {row['moves']:>6} {row['physics_collapse_rate']:>13.0%} "
+                  f"{row['zwick_agreement']:>12.0%} {row['com_agreement']:>10.0%}")
+    return 0
