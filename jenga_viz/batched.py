@@ -89,6 +89,9 @@ _LO = np.array([2 * _bits(p)[0] - 3 if p else 0 for p in _PATTERNS], dtype=np.in
 _HI = np.array([2 * _bits(p)[-1] - 1 if p else 0 for p in _PATTERNS], dtype=np.int32)
 #: Pattern -> its three slots as 0/1 bytes (one board row).
 _SLOT_BITS = np.array([[p >> s & 1 for s in range(3)] for p in _PATTERNS], dtype=np.uint8)
+_ROW_DTYPE = np.dtype("V3")
+#: Pattern -> its board row as one 3-byte element.
+_ROW_CELLS = _SLOT_BITS.view(_ROW_DTYPE).reshape(8)
 #: The slot of the k-th block of a pattern (0 where there is none).
 _NTH_SLOT = np.array([(_bits(p) + [0, 0, 0])[:3] for p in _PATTERNS], dtype=np.int64)
 
@@ -224,6 +227,13 @@ class BatchedTowers:
 
     Actions are the seed's flat indices ``(h_max - 1 - level) * 3 + slot``, with
     ``h_max = 3 * levels - 2`` unless a larger board is asked for (padding).
+
+    Treat the arrays as read-only: change positions through :meth:`reset` and
+    :meth:`set_tower`, which also keep the zwick safe-move count in step.
+    Speed: ``step`` costs a fixed number of whole-array operations (no Python loop over
+    towers); ``sample_actions`` draws random legal moves without building masks. Under
+    ``"com"``, the goal test (any safe move left?) evaluates every legal move at once
+    from running sums (:func:`_com_safe_slots`), some 10x the cost of a zwick step.
     """
 
     def __init__(self, n: int, levels: int, stability: str = "zwick", h_max: int | None = None) -> None:
@@ -249,6 +259,8 @@ class BatchedTowers:
         self.moves = np.zeros(self.n, dtype=np.int64)
         # zwick: how many takeable levels offer a safe removal (kept up to date by step).
         self._safe_levels = np.zeros(self.n, dtype=np.int32)
+        # The seed's boards, kept in step (a move rewrites two levels) so boards() is a copy.
+        self._board = np.zeros((self.n, self.h_max, 3), dtype=np.uint8)
         self._init_constants()
         self.reset()
 
@@ -264,6 +276,16 @@ class BatchedTowers:
         self._initial_row = np.zeros(h, dtype=np.uint8)
         self._initial_row[: self.levels] = FULL
         self._initial_safe = int(_HAS_SAFE[FULL]) * max(self.levels - 1, 0)
+        self._initial_board = _SLOT_BITS[self._initial_row[::-1]]
+        # Board cell (3 bytes) of the level at flat pattern index j: mirror[i] - j.
+        self._mirror = 2 * self._base + h - 1
+        #: row k: True on the flat actions of the k lowest levels (the board's last 3k cells).
+        self._mask_rows = np.arange(3 * h)[None, :] >= 3 * (h - np.arange(h + 1))[:, None]
+        self._bind_board()
+
+    def _bind_board(self) -> None:
+        # One 3-byte void element per board row, so a level is written in one assignment.
+        self._cells = self._board.reshape(-1).view(_ROW_DTYPE)
 
     # --- state ----------------------------------------------------------------------
     def __len__(self) -> int:
@@ -302,6 +324,7 @@ class BatchedTowers:
         self.collapsed[sel] = False
         self.moves[sel] = 0
         self._safe_levels[sel] = self._initial_safe
+        self._board[sel] = self._initial_board
 
     def _check_index(self, i: int) -> int:
         if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not -self.n <= i < self.n:
@@ -328,6 +351,7 @@ class BatchedTowers:
         self.collapsed[i] = tower.collapsed
         self.moves[i] = 0
         self._safe_levels[i] = self._count_safe_levels(i)
+        self._board[i] = _SLOT_BITS[row[::-1]]
 
     def _count_safe_levels(self, i: int) -> int:
         hc = self._highest_completed()[i]
@@ -343,8 +367,9 @@ class BatchedTowers:
         """An independent copy (arrays copied)."""
         new = object.__new__(BatchedTowers)
         new.__dict__.update(self.__dict__)
-        for name in ("patterns", "heights", "collapsed", "moves", "_safe_levels"):
+        for name in ("patterns", "heights", "collapsed", "moves", "_safe_levels", "_board"):
             setattr(new, name, getattr(self, name).copy())
+        new._bind_board()
         return new
 
     # --- derived views ----------------------------------------------------------------
@@ -375,14 +400,20 @@ class BatchedTowers:
         C-contiguous array of that shape, of any numeric dtype (float32 for a network), to
         fill instead.
         """
-        if out is not None and (out.shape != (self.n, self.h_max, 3) or not out.flags.c_contiguous):
-            raise ValueError(f"out must be a C-contiguous array of shape ({self.n}, {self.h_max}, 3), got {out.shape}")
-        return self._unpack(self.patterns, out)
+        if out is None:
+            return self._board.copy()
+        if out.shape != (self.n, self.h_max, 3):
+            raise ValueError(f"out must have shape ({self.n}, {self.h_max}, 3), got {out.shape}")
+        np.copyto(out, self._board, casting="unsafe")  # 0/1 values fit any numeric dtype
+        return out
 
     def action_masks(self) -> np.ndarray:
         """``(n, 3*h_max)`` bool: True where the flat action is a legal move (toppling ones included)."""
-        legal = self.patterns * self._takeable()
-        return self._unpack(legal).reshape(self.n, self.n_actions).view(bool)
+        hc = self._highest_completed()
+        hc *= ~self.collapsed
+        np.maximum(hc, 0, out=hc)
+        # Legal = a block present (the board) on a takeable level (the board's last 3*hc cells).
+        return self._board.reshape(self.n, self.n_actions).view(bool) & self._mask_rows.take(hc, axis=0)
 
     def safe_action_masks(self) -> np.ndarray:
         """``(n, 3*h_max)`` bool: True where the move is legal and leaves the tower standing."""
@@ -433,6 +464,7 @@ class BatchedTowers:
         illegal = live & ~legal
         removed = p ^ (bit * legal)  # unchanged where not legal
         flat[at] = removed
+        self._cells[self._mirror - at] = _ROW_CELLS.take(removed)
         if self.stability == "zwick":
             fell = legal & _TOPPLE.take(removed)
             moved = legal & ~fell
@@ -452,7 +484,10 @@ class BatchedTowers:
     def _place(self, moved: np.ndarray, top: np.ndarray, top_at: np.ndarray, full: np.ndarray) -> None:
         """Put the pulled block on top where ``moved``; other towers get their top written back."""
         grow = moved & full
-        self._flat[top_at + grow] = np.where(moved, _PLACE.take(top), top)
+        at = top_at + grow
+        value = np.where(moved, _PLACE.take(top), top)
+        self._flat[at] = value
+        self._cells[self._mirror - at] = _ROW_CELLS.take(value)
         self.heights += grow
 
     def _step_com(self, legal: np.ndarray, top: np.ndarray, top_at: np.ndarray,

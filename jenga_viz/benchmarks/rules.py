@@ -5,7 +5,8 @@
   Only the time inside ``step`` counts; choosing the action and ``reset`` do not.
 * batched: :class:`jenga_viz.batched.BatchedTowers` moves/s, a random legal move in
   every tower each step (``sample_actions``, counted), finished towers reset (counted).
-  ``step_only`` leaves sampling and resets out.
+  ``step_only`` leaves sampling and resets out. Also the cost of one ``boards()`` and
+  one ``action_masks()`` call at each batch size (what a trainer pays per step on top).
 
 Each figure is the median of ``--repeats`` runs of ``--seconds`` wall seconds. Rates use
 wall time; ``cpu`` rates divide by this process's CPU time instead, which tells what
@@ -103,8 +104,18 @@ def _run_batched(n: int, levels: int, stability: str, seconds: float, seed: int)
         steps += 1
     wall, used = clock() - t0, cpu() - c0
     moves = steps * n
+    # What a trainer also pays per step: the observations and the legal-action masks.
+    calls = max(1, min(200, steps))
+    b0 = clock()
+    for _ in range(calls):
+        bt.boards()
+    b1 = clock()
+    for _ in range(calls):
+        bt.action_masks()
+    b2 = clock()
     return {"moves_per_s": moves / wall, "moves_per_cpu_s": moves / max(used, 1e-9),
-            "step_only_moves_per_s": moves / in_step}
+            "step_only_moves_per_s": moves / in_step,
+            "boards_us_per_call": (b1 - b0) / calls * 1e6, "action_masks_us_per_call": (b2 - b1) / calls * 1e6}
 
 
 def measure(levels: int = 18, stability: str = "zwick", seconds: float = 1.0, repeats: int = 5,
@@ -156,6 +167,7 @@ def run(args: argparse.Namespace) -> int:
           f"({figures['single_env_steps_per_cpu_s']:,} per CPU second; goal 50,000)")
     for n, row in figures["batched_by_size"].items():
         print(f"batched, {int(n):>6} towers: {row['moves_per_s']:>12,} moves/s "
-              f"({row['moves_per_cpu_s']:,} per CPU second; step alone {row['step_only_moves_per_s']:,})")
+              f"({row['moves_per_cpu_s']:,} per CPU second; step alone {row['step_only_moves_per_s']:,}); "
+              f"boards() {row['boards_us_per_call']:,} us, action_masks() {row['action_masks_us_per_call']:,} us")
     print(f"headline batched (batch {figures['batch_size']}): {figures['batched_moves_per_s']:,} moves/s (goal 5,000,000)")
     return 0
