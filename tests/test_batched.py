@@ -274,6 +274,11 @@ def test_reset_which_and_copy_are_independent() -> None:
     assert twin.moves.tolist() == [1, 1, 1] and twin.tower(0) != Tower.initial(3)
     bt.reset([1])
     assert all(bt.tower(i) == Tower.initial(3) for i in range(3))
+    # Stepping the copy changes the copy's boards and masks only.
+    twin.step(np.full(3, action_index((1, 1), twin.h_max)))
+    towers = [Tower.initial(3).play((0, 1)).play((1, 1))] * 3
+    assert_matches(twin, towers, [2, 2, 2])
+    assert_matches(bt, [Tower.initial(3)] * 3, [0, 0, 0])
 
 
 def test_boards_into_float_buffer() -> None:
