@@ -228,6 +228,9 @@ class Tower:
         """Why ``move`` is not a legal move here, or ``None`` if it is."""
         if self.collapsed:
             return "the tower has collapsed"
+        # Only sequences: an iterator or a set would unpack here and then fail to index in play().
+        if not isinstance(move, (tuple, list, np.ndarray)):
+            return f"a move is a (level, slot) pair, got {move!r}"
         try:
             level, slot = move
         except (TypeError, ValueError):
