@@ -69,6 +69,7 @@ __all__ = [
     "train_versus",
     "value_kept_on_random_positions",
     "versus_targets",
+    "episode_backups",
 ]
 
 #: Starting heights the shipped model covers.
@@ -105,21 +106,55 @@ def _check_levels(levels: Iterable[int]) -> list[int]:
 # --- the learning rule -----------------------------------------------------------------
 
 def versus_targets(rewards: torch.Tensor, dones: torch.Tensor, next_q_target: torch.Tensor,
-                   next_mask: torch.Tensor, next_q_online: torch.Tensor | None = None) -> torch.Tensor:
-    """Zero-sum one-step targets from the mover's view.
+                   next_mask: torch.Tensor, next_q_online: torch.Tensor | None = None,
+                   signs: torch.Tensor | None = None) -> torch.Tensor:
+    """Zero-sum targets from the mover's view.
 
-    ``rewards``: ``-1`` where the move toppled, ``+1`` where the opponent is left with no
-    safe move, ``0`` otherwise; ``dones``: the game ended. For positions that go on, the
-    target is ``-Q_target(s', a*)`` with ``a*`` the opponent's best legal move (picked by
-    ``next_q_online`` when given: Double DQN), illegal moves masked by a large negative
-    finite value, so a terminal row with an all-false mask stays finite.
+    One step (``signs`` None): ``rewards`` is ``-1`` where the move toppled, ``+1`` where
+    the opponent is left with no safe move, ``0`` otherwise; ``dones``: the game ended.
+    For positions that go on, the target is ``-Q_target(s', a*)`` with ``a*`` the
+    opponent's best legal move (picked by ``next_q_online`` when given: Double DQN),
+    illegal moves masked by a large negative finite value, so a terminal row with an
+    all-false mask stays finite.
+
+    Multi-step (:func:`episode_backups`): ``rewards`` is the signed outcome of a chain of
+    greedy replies and ``signs`` is ``-1`` or ``+1``, the sign of the bootstrap position's
+    best value from the mover's view (``-1`` when it is the opponent's move).
     """
     chooser = next_q_target if next_q_online is None else next_q_online
     best = masked(chooser, next_mask).argmax(dim=1, keepdim=True)
-    opp_value = next_q_target.gather(1, best).squeeze(1)
-    opp_value = torch.where(next_mask.any(dim=1), opp_value, torch.zeros_like(opp_value))
+    boot_value = next_q_target.gather(1, best).squeeze(1)
+    boot_value = torch.where(next_mask.any(dim=1), boot_value, torch.zeros_like(boot_value))
     cont = (~dones.bool()).float()
-    return (rewards + cont * -opp_value).clamp(-1.0, 1.0)
+    sign = -torch.ones_like(rewards) if signs is None else signs
+    return (rewards + cont * sign * boot_value).clamp(-1.0, 1.0)
+
+
+def episode_backups(rewards: Sequence[float], dones: Sequence[bool], greedy: Sequence[bool],
+                    n_step: int) -> list[tuple[float, float, int]]:
+    """Multi-step zero-sum backups for one finished game (Watkins-style cut at non-greedy replies).
+
+    Move ``j`` was played from position ``j``; ``rewards[j]``/``dones[j]`` as in
+    :func:`versus_targets`; ``greedy[j]`` says move ``j`` was the current network's greedy
+    choice. For each move returns ``(c, sign, k)``: the target is ``c`` plus ``sign`` times
+    the best Q-value of position ``k`` (``sign`` 0: no bootstrap, the game ended). A chain
+    follows the reply while it was greedy -- then ``-(value of the reply)`` is a sample of
+    ``-max Q`` -- for at most ``n_step`` plies; a non-greedy reply (exploration, the random
+    player, a past snapshot) cuts it, bootstrapping at the position that reply was made in.
+    ``n_step=1`` is the one-step target.
+    """
+    n = len(rewards)
+    out: list[tuple[float, float, int]] = [(0.0, 0.0, 0)] * n
+    length = [0] * n
+    for j in range(n - 1, -1, -1):
+        if dones[j]:
+            out[j], length[j] = (float(rewards[j]), 0.0, j), 1
+        elif j + 1 < n and greedy[j + 1] and length[j + 1] < n_step:
+            c, sign, k = out[j + 1]
+            out[j], length[j] = (-c, -sign, k), length[j + 1] + 1
+        else:
+            out[j], length[j] = (0.0, -1.0, j + 1), 1
+    return out
 
 
 # --- the agent for apps and evaluation -----------------------------------------------
@@ -213,10 +248,13 @@ class VersusTrainConfig:
     buffer_size: int = 200_000
     #: Steps of pure random play before learning starts.
     start_learning: int = 200
-    lr: float = 5e-4
+    lr: float = 1e-3
     #: Steps between copies of the online network into the target network.
-    target_update: int = 250
+    target_update: int = 100
     double: bool = True
+    #: Longest chain of greedy replies a backup follows before bootstrapping
+    #: (:func:`episode_backups`); 1 is the plain one-step target.
+    n_step: int = 16
     #: Epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_steps``
     #: steps (absolute, so a resumed run with more ``steps`` keeps the same schedule).
     eps_start: float = 1.0
@@ -225,6 +263,8 @@ class VersusTrainConfig:
     #: Opponent seat, drawn per game: the learner itself, the random player, a past snapshot.
     p_self: float = 0.5
     p_random: float = 0.2
+    #: Share of games that start after a random number of random safe moves (exploring starts).
+    p_random_start: float = 0.5
     #: Steps between snapshots added to the opponent pool, and how many are kept.
     snapshot_every: int = 1000
     pool_size: int = 6
@@ -237,7 +277,7 @@ class VersusTrainConfig:
 
     def validate(self) -> None:
         _check_levels(self.levels)
-        for name in ("steps", "n_envs", "batch_size", "buffer_size", "target_update", "snapshot_every", "eps_decay_steps",
+        for name in ("steps", "n_envs", "batch_size", "buffer_size", "target_update", "snapshot_every", "eps_decay_steps", "n_step",
                      "pool_size", "eval_every", "checkpoint_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -256,29 +296,33 @@ class VersusTrainConfig:
 
 
 class _Replay:
-    """Ring buffer of transitions as level patterns (encoded at sampling time)."""
+    """Ring buffer of backed-up transitions, positions as level patterns (encoded when sampled).
+
+    Each entry: position ``s``, action ``a``, and the target's parts ``c``, ``sign`` and
+    bootstrap position ``b`` (see :func:`episode_backups`).
+    """
 
     def __init__(self, capacity: int, h: int):
         self.capacity, self.size, self.pos = capacity, 0, 0
         self.s = np.zeros((capacity, h), np.uint8)
         self.sh = np.zeros(capacity, np.int64)
         self.a = np.zeros(capacity, np.int64)
-        self.r = np.zeros(capacity, np.float32)
-        self.d = np.zeros(capacity, bool)
-        self.s2 = np.zeros((capacity, h), np.uint8)
-        self.s2h = np.zeros(capacity, np.int64)
+        self.c = np.zeros(capacity, np.float32)
+        self.sign = np.zeros(capacity, np.float32)
+        self.b = np.zeros((capacity, h), np.uint8)
+        self.bh = np.zeros(capacity, np.int64)
 
-    def add(self, s, sh, a, r, d, s2, s2h) -> None:
+    def add(self, s, sh, a, c, sign, b, bh) -> None:
         n = len(a)
         idx = (self.pos + np.arange(n)) % self.capacity
-        self.s[idx], self.sh[idx], self.a[idx], self.r[idx] = s, sh, a, r
-        self.d[idx], self.s2[idx], self.s2h[idx] = d, s2, s2h
+        self.s[idx], self.sh[idx], self.a[idx], self.c[idx] = s, sh, a, c
+        self.sign[idx], self.b[idx], self.bh[idx] = sign, b, bh
         self.pos = (self.pos + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
     def sample(self, rng: np.random.Generator, n: int):
         i = rng.integers(0, self.size, n)
-        return self.s[i], self.sh[i], self.a[i], self.r[i], self.d[i], self.s2[i], self.s2h[i]
+        return self.s[i], self.sh[i], self.a[i], self.c[i], self.sign[i], self.b[i], self.bh[i]
 
 
 def _random_legal(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -405,7 +449,17 @@ def train_versus(levels: Iterable[int] = DEFAULT_LEVELS, steps: int = 20000, see
     pool: list[VersusQNet] = []
 
     def new_game(i: int) -> None:
-        envs.set_tower(i, Tower.initial(int(rng.choice(levels_arr))))
+        tower = Tower.initial(int(rng.choice(levels_arr)))
+        if rng.random() < cfg.p_random_start:
+            # Exploring starts: begin after random safe moves, so positions late in the
+            # game (where values are first learned) are met often at every height.
+            for _ in range(int(rng.integers(0, 4 * tower.height + 1))):
+                safe = tower.safe_moves()
+                nxt = tower.play(safe[rng.integers(len(safe))]) if safe else tower
+                if not nxt.has_safe_move():
+                    break
+                tower = nxt
+        envs.set_tower(i, tower)
         learner_seat[i] = rng.integers(2)
         u = rng.random()
         if u < cfg.p_self or not pool and u >= cfg.p_self + cfg.p_random:
@@ -428,6 +482,7 @@ def train_versus(levels: Iterable[int] = DEFAULT_LEVELS, steps: int = 20000, see
     for i in range(cfg.n_envs):
         new_game(i)
     replay = _Replay(cfg.buffer_size, h)
+    episodes: list[list[tuple]] = [[] for _ in range(cfg.n_envs)]
     val_towers, val_winning = _validation_set(cfg.levels, cfg.val_per_height, seed=12345)
     val_agent = VersusAgent(net)
 
@@ -499,28 +554,41 @@ def train_versus(levels: Iterable[int] = DEFAULT_LEVELS, steps: int = 20000, see
             explore |= ~mover_is_learner & (opp_kind >= 2) & (rng.random(cfg.n_envs) < 0.05)
             rand = _random_legal(mask, rng)
             actions = np.where(explore, rand, actions)
+            # Greedy for the current network: what a multi-step backup may follow.
+            greedy = ~explore & (mover_is_learner | (opp_kind == 0))
             res = envs.step(actions.astype(np.int64))
             r = np.where(res.collapsed, -1.0, np.where(res.goal, 1.0, 0.0)).astype(np.float32)
             d = res.collapsed | res.goal
-            replay.add(s, sh, actions, r, d, envs.patterns.copy(), envs.heights.copy())
+            for i in range(cfg.n_envs):
+                episodes[i].append((s[i], sh[i], int(actions[i]), float(r[i]), bool(d[i]), bool(greedy[i])))
             for i in np.flatnonzero(d):
                 won = (r[i] > 0) == bool(mover_is_learner[i])
                 if opp_kind[i] >= 1:
                     results[1 if opp_kind[i] == 1 else 2].append(won)
                 games_done += 1
+                ep = episodes[i]
+                final = envs.patterns[i].copy(), int(envs.heights[i])
+                backups = episode_backups([e[3] for e in ep], [e[4] for e in ep], [e[5] for e in ep], cfg.n_step)
+                boot = [(ep[k][0], ep[k][1]) if k < len(ep) else final for _, _, k in backups]
+                replay.add(np.stack([e[0] for e in ep]), np.array([e[1] for e in ep]),
+                           np.array([e[2] for e in ep]), np.array([b[0] for b in backups], np.float32),
+                           np.array([b[1] for b in backups], np.float32), np.stack([b[0] for b in boot]),
+                           np.array([b[1] for b in boot]))
+                episodes[i] = []
                 new_game(int(i))
 
             if step >= cfg.start_learning and replay.size >= cfg.batch_size:
-                bs, bsh, ba, br, bd, bs2, bs2h = replay.sample(rng, cfg.batch_size)
+                bs, bsh, ba, bc, bsign, bs2, bs2h = replay.sample(rng, cfg.batch_size)
                 e1 = encode(bs, bsh, cfg.net)
                 e2 = encode(bs2, bs2h, cfg.net)
+                bd = bsign == 0
                 q_all = net.q_encoded(e1)
                 q_sa = q_all.gather(1, torch.from_numpy(ba)[:, None]).squeeze(1)
                 with torch.no_grad():
                     nq_t = target.q_encoded(e2)
                     nq_o = net.q_encoded(e2) if cfg.double else None
-                    y = versus_targets(torch.from_numpy(br), torch.from_numpy(bd), nq_t,
-                                       torch.from_numpy(e2.mask), nq_o)
+                    y = versus_targets(torch.from_numpy(bc), torch.from_numpy(bd), nq_t,
+                                       torch.from_numpy(e2.mask), nq_o, torch.from_numpy(bsign))
                 loss = F.smooth_l1_loss(q_sa, y)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()

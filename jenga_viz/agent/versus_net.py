@@ -19,16 +19,25 @@ Inputs, all computed from the level patterns (nothing from the solver):
   unfinished top. These are counts of board patterns, not solver output; the network
   still has to learn from self-play which counts win.
 
+*move* features (switchable, ``move_features``): for each action, the counts of full
+  and side-gap takeable levels the removal leaves, and whether it topples. What a
+  removal does to a level's pattern is asked of ``Tower.play`` once per (pattern, slot)
+  (:func:`removal_table`), never re-decided here; the effect of the placed block on the
+  top is left for the network to learn from the top features.
+
 Output head: the Q-value of taking slot ``s`` from level ``k`` is
-``W_s . relu(A g + E[row code of k]) + b_s`` where ``g`` is the global embedding and
-the row code is (level pattern, takeable, direction). The same weights serve every
-level, which is what lets one model cover towers of 6 to 18 levels on one padded board.
-Outputs are in the seed's flat action order: index ``(H - 1 - level) * 3 + slot``.
+``out(relu(W2 relu(A g + E[code(k), s] + M_full[n_full'] + M_gap[n_gap'])))``, where ``g``
+is the global embedding, ``code(k)`` = (level pattern, takeable, direction) and
+``n_full'``/``n_gap'`` the counts after the removal (move features). The same weights
+serve every level, which is what lets one model cover towers of 6 to 18 levels on one
+padded board. Outputs are in the seed's flat action order: index
+``(H - 1 - level) * 3 + slot``.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -60,11 +69,13 @@ class VersusNetConfig:
     #: Extra one-hot counts of full / side-gap takeable levels and the top's state.
     count_features: bool = True
     #: Convolution channels.
-    conv_channels: int = 8
+    conv_channels: int = 4
     #: Width of the global embedding.
     hidden: int = 96
     #: Width of the per-level head's hidden layer.
     row_hidden: int = 64
+    #: Counts of full / side-gap takeable levels after each move, as head inputs.
+    move_features: bool = True
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -89,6 +100,8 @@ class Encoded:
     counts: np.ndarray     # (B, n_counts) float32 (zeros-width when disabled)
     row_code: np.ndarray   # (B, H) int64, bottom level first
     mask: np.ndarray       # (B, 3H) bool, seed flat order: legal actions
+    n_full: np.ndarray     # (B,) int64: takeable full levels
+    n_gap: np.ndarray      # (B,) int64: takeable side-gap levels
 
     def to_torch(self) -> dict[str, torch.Tensor]:
         return {
@@ -96,7 +109,34 @@ class Encoded:
             "heu": torch.from_numpy(self.heu),
             "counts": torch.from_numpy(self.counts),
             "row_code": torch.from_numpy(self.row_code),
+            "n_full": torch.from_numpy(self.n_full),
+            "n_gap": torch.from_numpy(self.n_gap),
         }
+
+
+@lru_cache(maxsize=None)
+def removal_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What taking slot ``s`` from a takeable level of pattern ``p`` does, asked of ``Tower.play``.
+
+    Returns ``(d_full (8, 3), d_gap (8, 3), topples (8, 3))``: the change in the number of
+    full and of side-gap levels, and whether the tower falls (0 where no block is there).
+    """
+    from jenga_viz.tower import Tower
+
+    d_full = np.zeros((8, 3), np.int64)
+    d_gap = np.zeros((8, 3), np.int64)
+    topples = np.zeros((8, 3), bool)
+    for p in range(8):
+        for slot in range(3):
+            if not p >> slot & 1:
+                continue
+            # The level sits under two full levels: takeable, and nothing else can fall.
+            after = Tower((p, _FULL, _FULL), "zwick").play((0, slot))
+            q = after.levels[0]
+            topples[p, slot] = after.collapsed
+            d_full[p, slot] = int(q == _FULL) - int(p == _FULL)
+            d_gap[p, slot] = int(q in _GAP_PATTERNS) - int(p in _GAP_PATTERNS)
+    return d_full, d_gap, topples
 
 
 def count_width(h_max: int) -> int:
@@ -174,9 +214,9 @@ def encode(patterns: np.ndarray, heights: np.ndarray, cfg: VersusNetConfig) -> E
     if not cfg.heu:
         heu = np.zeros_like(heu)
 
+    n_full = ((patterns == _FULL) & takeable).sum(1)
+    n_gap = (np.isin(patterns, _GAP_PATTERNS) & takeable).sum(1)
     if cfg.count_features:
-        n_full = ((patterns == _FULL) & takeable).sum(1)
-        n_gap = (np.isin(patterns, _GAP_PATTERNS) & takeable).sum(1)
         top_blocks = _POPCOUNT[top_pat]
         under = patterns[idx, np.maximum(top - 1, 0)]
         under_kind = np.where(top_full | (top < 1), 3,
@@ -194,7 +234,8 @@ def encode(patterns: np.ndarray, heights: np.ndarray, cfg: VersusNetConfig) -> E
     if not cfg.dir:
         row_code = row_code - parity
     mask = levels_mask_to_flat(takeable[:, :, None] & bits.astype(bool))
-    return Encoded(board, heu, counts, row_code, np.ascontiguousarray(mask))
+    return Encoded(board, heu, counts, row_code, np.ascontiguousarray(mask),
+                   n_full.astype(np.int64), n_gap.astype(np.int64))
 
 
 # --- network -------------------------------------------------------------------------
@@ -214,24 +255,40 @@ class VersusQNet(nn.Module):
         n_counts = count_width(h) if cfg.count_features else 0
         self.trunk = nn.Sequential(nn.Linear(hid + 16 + n_counts, hid), nn.ReLU(),
                                    nn.Linear(hid, hid), nn.ReLU())
-        self.row_embed = nn.Embedding(8 * 4, cfg.row_hidden)
-        self.row_from_global = nn.Linear(hid, cfg.row_hidden)
-        self.out = nn.Linear(cfg.row_hidden, 3)
+        r = cfg.row_hidden
+        self.row_embed = nn.Embedding(8 * 4 * 3, r)          # (row code, slot)
+        self.row_from_global = nn.Linear(hid, r)
+        if cfg.move_features:
+            self.full_after = nn.Embedding(h + 2, r)
+            self.gap_after = nn.Embedding(h + 2, r)
+            d_full, d_gap, topples = removal_table()
+            codes = np.arange(32)
+            pat = codes // 4
+            self.register_buffer("d_full", torch.from_numpy(d_full[pat]).reshape(1, 32 * 3), persistent=False)
+            self.register_buffer("d_gap", torch.from_numpy(d_gap[pat]).reshape(1, 32 * 3), persistent=False)
+        self.hidden2 = nn.Linear(r, r)
+        self.out = nn.Linear(r, 1)
 
     def forward(self, board: torch.Tensor, heu: torch.Tensor, counts: torch.Tensor,
-                row_code: torch.Tensor) -> torch.Tensor:
+                row_code: torch.Tensor, n_full: torch.Tensor | None = None,
+                n_gap: torch.Tensor | None = None) -> torch.Tensor:
         """Q-values ``(B, 3H)`` in the seed's flat action order (unmasked)."""
         b = board.shape[0]
+        h = self.cfg.h_max
         x = self.conv(board).reshape(b, -1)
         parts = [self.conv_fc(x), self.heu_fc(heu)]
         if self.cfg.count_features:
             parts.append(counts)
         g = self.trunk(torch.cat(parts, dim=1))
-        # Every level with the same row code gets the same head output, so evaluate the
-        # head once per code (32) rather than once per row (H), then look rows up.
-        per_code = torch.relu(self.row_from_global(g)[:, None, :] + self.row_embed.weight[None])  # (B, 32, r)
-        q_codes = self.out(per_code)                                                             # (B, 32, 3)
-        q_levels = q_codes.gather(1, row_code[:, :, None].expand(-1, -1, 3))                     # (B, H, 3)
+        # Every (row code, slot) pair gets the same head output within a position, so the
+        # head runs once per pair (96) rather than once per action (3H); rows look it up.
+        pre = self.row_from_global(g)[:, None, :] + self.row_embed.weight[None]        # (B, 96, r)
+        if self.cfg.move_features:
+            f_after = (n_full[:, None] + self.d_full).clamp(0, h + 1)
+            g_after = (n_gap[:, None] + self.d_gap).clamp(0, h + 1)
+            pre = pre + self.full_after(f_after) + self.gap_after(g_after)
+        q_pairs = self.out(torch.relu(self.hidden2(torch.relu(pre)))).reshape(b, 32, 3)
+        q_levels = q_pairs.gather(1, row_code[:, :, None].expand(-1, -1, 3))           # (B, H, 3)
         return q_levels.flip(1).reshape(b, -1)
 
     def q_encoded(self, enc: Encoded) -> torch.Tensor:
