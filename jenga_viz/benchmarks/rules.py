@@ -1,8 +1,9 @@
 """``jenga-viz bench rules``: how fast the rules run.
 
 * single environment: ``JengaEnv(levels).step`` steps/s (built directly, so without
-  Gymnasium's checker wrappers), random legal actions, resetting finished episodes.
-  Only the time inside ``step`` counts; choosing the action and ``reset`` do not.
+  Gymnasium's checker wrappers) on random legal games: recorded once, then replayed
+  (the rules are deterministic), the clocks read around each game's steps, so only
+  ``step`` counts, not choosing actions or ``reset``.
 * batched: :class:`jenga_viz.batched.BatchedTowers` moves/s, a random legal move in
   every tower each step (``sample_actions``, counted), finished towers reset (counted).
   ``step_only`` leaves sampling and resets out. Also the cost of one ``boards()`` and
@@ -60,28 +61,50 @@ def machine() -> dict[str, Any]:
             "numpy": np.__version__, "load_average": load}
 
 
-def _run_single(levels: int, stability: str, seconds: float, seed: int) -> tuple[float, float]:
-    """(steps per wall second inside step, steps per CPU second inside step)."""
+def _record_games(levels: int, stability: str, steps: int, seed: int) -> list[list[int]]:
+    """Random legal games (action lists), ``steps`` actions in all; replayed by ``_run_single``."""
     from jenga_viz.envs import JengaEnv
 
     env = JengaEnv(levels=levels, stability=stability)
     rng = random.Random(seed)
-    _, info = env.reset(seed=seed)
-    legal = np.flatnonzero(info["action_mask"]).tolist()
+    games: list[list[int]] = []
+    total = 0
+    while total < steps:
+        _, info = env.reset()
+        game: list[int] = []
+        while True:
+            legal = np.flatnonzero(info["action_mask"]).tolist()
+            game.append(legal[int(rng.random() * len(legal))])
+            _, _, terminated, truncated, info = env.step(game[-1])
+            if terminated or truncated:
+                break
+        games.append(game)
+        total += len(game)
+    env.close()
+    return games
+
+
+def _run_single(levels: int, stability: str, seconds: float, games: list[list[int]]) -> tuple[float, float]:
+    """(steps per wall second inside step, per CPU second): replays recorded games, the
+    clocks read once per game around its steps, so neither reset nor choosing counts."""
+    from jenga_viz.envs import JengaEnv
+
+    env = JengaEnv(levels=levels, stability=stability)
     step = env.step
     clock, cpu = time.perf_counter, time.process_time
     steps, in_step, in_step_cpu = 0, 0.0, 0.0
     end = clock() + seconds
     while clock() < end:
-        action = legal[int(rng.random() * len(legal))]
-        t0, c0 = clock(), cpu()
-        _, _, terminated, truncated, info = step(action)
-        in_step += clock() - t0
-        in_step_cpu += cpu() - c0
-        steps += 1
-        if terminated or truncated:
-            _, info = env.reset()
-        legal = np.flatnonzero(info["action_mask"]).tolist()
+        for game in games:
+            env.reset()
+            t0, c0 = clock(), cpu()
+            for action in game:
+                step(action)
+            in_step += clock() - t0
+            in_step_cpu += cpu() - c0
+            steps += len(game)
+            if clock() >= end:
+                break
     env.close()
     return steps / in_step, steps / max(in_step_cpu, 1e-9)
 
@@ -129,9 +152,10 @@ def measure(levels: int = 18, stability: str = "zwick", seconds: float = 1.0, re
         raise ValueError(f"--repeats must be >= 1, got {repeats!r}")
     if not batches or any(b < 1 for b in batches):
         raise ValueError(f"--batch sizes must be >= 1, got {list(batches)!r}")
+    games = _record_games(levels, stability, 20_000, seed)
     # A short warm-up so first-call costs (imports, caches) stay out of the figures.
-    _run_single(levels, stability, min(0.2, seconds), seed)
-    single = [_run_single(levels, stability, seconds, seed + r) for r in range(repeats)]
+    _run_single(levels, stability, min(0.2, seconds), games)
+    single = [_run_single(levels, stability, seconds, games) for _ in range(repeats)]
     per_batch: dict[str, dict[str, float]] = {}
     for n in sorted(set(batches)):
         _run_batched(n, levels, stability, min(0.2, seconds), seed)
