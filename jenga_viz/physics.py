@@ -248,7 +248,10 @@ class PhysicsTower:
         return self._seed
 
     def block_dimensions(self) -> np.ndarray:
-        """``(N, 3)`` length, width, height of each body in metres."""
+        """``(N, 3)`` length, width, height of each body in metres.
+
+        In a body's own frame the width lies along x, the length along y, the height along z.
+        """
         return self._dims.copy()
 
     def block_masses(self) -> np.ndarray:
@@ -404,6 +407,31 @@ class PhysicsTower:
                 self.tower = Tower(self.tower.levels, self.tower.stability, True, f"pybullet: {result.reason}")
             return result
 
+    def fall(self, seconds: float = 2.0, on_frame: FrameCallback | None = None, fps: float = 30.0) -> int:
+        """Keep simulating for ``seconds`` with no checks and no early stop: to show a fall.
+
+        :meth:`settle` and :meth:`extract` stop at the first sign of collapse (right for a
+        verdict, too early for a picture). Returns how many frames ``on_frame`` received.
+        Changes no verdict and no rules state.
+        """
+        if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
+            raise ValueError(f"seconds must be a positive number of seconds, got {seconds!r}")
+        _check_fps(fps)
+        with self._lock:
+            self._check_open()
+            steps = max(1, int(round(seconds * STEPS_PER_SECOND)))
+            frame_every = STEPS_PER_SECOND / fps
+            next_frame = frame_every
+            frames = 0
+            for step in range(1, steps + 1):
+                p.stepSimulation(physicsClientId=self._client)
+                if on_frame is not None and step >= next_frame:
+                    on_frame(*self._frame())
+                    frames += 1
+                    next_frame += frame_every
+            self._positions_orns()  # the explosion guard
+            return frames
+
     def extract(self, move: Move, mode: Literal["teleport", "push"] = "teleport",
                 on_frame: FrameCallback | None = None, fps: float = 30.0) -> ExtractResult:
         """Pull ``move`` = ``(level, slot)`` out and place it on top, as the rules say.
@@ -471,15 +499,36 @@ class PhysicsTower:
 
     # moving blocks ----------------------------------------------------------------
     def _place(self, index: int, target: Move, placed_levels: list[int]) -> None:
-        """Drop body ``index`` into ``target`` on top of the tower."""
+        """Drop body ``index`` into ``target`` on top of the tower, where the tower actually is.
+
+        The tower creeps and leans a little (a millimetre or two after many moves), so the
+        block is laid over the real centre of the level below, beside its real neighbour,
+        rather than at the nominal position (which could land it overlapping a neighbour).
+        """
         c = self._client
         b = self._bodies[index]
         level, slot = target
         pos, _ = self._positions_orns()
         below = [i for i, (lv, _) in enumerate(self._slots) if lv == level - 1 and i != index]
+        beside = {s: i for i, (lv, s) in enumerate(self._slots) if lv == level and i != index}
         base = max((pos[i, 2] + self._dims[i, 2] / 2 for i in below), default=0.0)
-        # The tower's nominal axis: creep is well under a millimetre while the tower stands.
-        xyz, orn = self._slot_pose(level, slot, base + DROP_GAP + self._dims[index, 2] / 2, self._dims[index, 1])
+        width = self._dims[index, 1]
+        across = 0 if level % 2 == 0 else 1  # the horizontal axis the slots of this level run along
+        # Centre of the tower under the new block: each block below, less its nominal offset.
+        centre = np.zeros(2)
+        if below:
+            for i in below:
+                nominal, _ = self._slot_pose(level - 1, self._slots[i][1], 0.0, self._dims[i, 1])
+                centre += pos[i, :2] - np.array(nominal[:2])
+            centre /= len(below)
+        xyz, orn = self._slot_pose(level, slot, base + DROP_GAP + self._dims[index, 2] / 2, width)
+        xyz = [xyz[0] + centre[0], xyz[1] + centre[1], xyz[2]]
+        for side, sign in ((slot - 1, 1.0), (slot + 1, -1.0)):  # next to a neighbour, if there is one
+            n = beside.get(side)
+            if n is not None:
+                xyz[across] = pos[n, across] + sign * (self._dims[n, 1] / 2 + width / 2 + SIDE_GAP)
+                break
+        xyz = tuple(float(v) for v in xyz)
         p.resetBasePositionAndOrientation(b, [v * SCALE for v in xyz], orn, physicsClientId=c)
         p.resetBaseVelocity(b, (0, 0, 0), (0, 0, 0), physicsClientId=c)
         p.changeDynamics(b, -1, mass=self._masses[index], physicsClientId=c)

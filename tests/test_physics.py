@@ -272,3 +272,18 @@ def test_agreement_study_counts_add_up() -> None:
     for key in ("000", "100", "001"):
         if key in study["per_pattern_left"]:
             assert study["per_pattern_left"][key]["physics_collapse_rate"] > 0.5
+    deep = agreement_study(games=1, levels=6, seed=0, policy="safe")
+    assert deep["moves"] >= study["moves"] / 2 and deep["policy"] == "safe"
+
+
+def test_fall_plays_the_collapse_out_after_the_verdict() -> None:
+    with PhysicsTower.from_tower(FULL18, seed=0) as pt:
+        pt.extract((3, 1))
+        result = pt.extract((3, 2))
+        assert result.collapsed
+        top_before = pt.poses()[0][:, 2].max()
+        frames = []
+        count = pt.fall(1.0, on_frame=lambda a, b: frames.append(a[:, 2].max()), fps=30.0)
+        assert count == len(frames) == 30
+        assert pt.poses()[0][:, 2].max() < top_before - 0.05  # the top came down
+        assert pt.tower.collapsed

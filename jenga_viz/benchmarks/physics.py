@@ -30,6 +30,8 @@ from ..tower import Tower, pattern_to_digits
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     parser.add_argument("--games", type=int, default=20, help="random games in the agreement study (default 20)")
+    parser.add_argument("--safe-games", type=int, default=10,
+                        help="games in the agreement study that pick only zwick-safe moves (default 10)")
     parser.add_argument("--levels", type=int, default=18, help="tower height (default 18)")
     parser.add_argument("--moves", type=int, default=12, help="timed teleport moves (default 12)")
     parser.add_argument("--push-moves", type=int, default=4, help="timed push moves (default 4)")
@@ -72,11 +74,20 @@ def _frames_rate(levels: int, seed: int, seconds: float = 3.0, fps: float = 30.0
             "sim_per_wall": result.sim_seconds / wall}
 
 
-def agreement_study(games: int, levels: int, seed: int) -> dict:
-    """Play ``games`` random legal games in pybullet; judge every move by the rules too."""
+def agreement_study(games: int, levels: int, seed: int, policy: str = "legal") -> dict:
+    """Play ``games`` random games in pybullet; judge every move by the zwick and com rules too.
+
+    ``policy="legal"`` picks uniformly among the rules' legal moves (toppling ones
+    included), so games are short; ``"safe"`` picks among zwick-safe moves while there are
+    any, so games go deep into the positions an agent that plays well reaches. A game ends
+    when pybullet says the tower fell (the physics is the judge here) or no move is left.
+    """
     from ..physics import PhysicsTower
 
-    rng = np.random.default_rng(seed + 1000)
+    if policy not in ("legal", "safe"):
+        raise ValueError(f"unknown policy {policy!r}: choose 'legal' or 'safe'")
+    rng = np.random.default_rng(seed + (1000 if policy == "legal" else 2000))
+    disagreements: list[dict] = []
     moves = 0
     agree = {"zwick": 0, "com": 0}
     per_pattern: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
@@ -90,11 +101,18 @@ def agreement_study(games: int, levels: int, seed: int) -> dict:
                 legal = pt.tower.legal_moves()
                 if not legal:
                     break
+                if policy == "safe":
+                    legal = Tower(pt.tower.levels).safe_moves() or legal
                 move = legal[int(rng.integers(len(legal)))]
                 level, slot = move
                 left = pt.tower.levels[level] & ~(1 << slot)
                 verdicts = {m: Tower(pt.tower.levels, m).play(move).collapsed for m in agree}
+                before = pt.tower.layout()
                 result = pt.extract(move)
+                if any(v != result.collapsed for v in verdicts.values()) and len(disagreements) < 12:
+                    disagreements.append({"layout": before, "move": list(move), "pybullet_fell": result.collapsed,
+                                          "zwick_fell": verdicts["zwick"], "com_fell": verdicts["com"],
+                                          "reason": result.reason})
                 length += 1
                 moves += 1
                 key = pattern_to_digits(left)
@@ -113,19 +131,20 @@ def agreement_study(games: int, levels: int, seed: int) -> dict:
     table = {k: {"moves": r["moves"], "physics_collapse_rate": r["physics_collapsed"] / r["moves"],
                  "zwick_agreement": r["zwick_agree"] / r["moves"], "com_agreement": r["com_agree"] / r["moves"]}
              for k, r in sorted(per_pattern.items())}
-    return {"games": games, "moves": moves, "wall_seconds": wall,
+    return {"policy": policy, "games": games, "moves": moves, "wall_seconds": wall,
             "mean_game_length": statistics.fmean(game_lengths) if game_lengths else 0.0,
             "zwick_agreement": agree["zwick"] / moves if moves else float("nan"),
             "com_agreement": agree["com"] / moves if moves else float("nan"),
             "confusion": {m: dict(c) for m, c in confusion.items()},
-            "per_pattern_left": table}
+            "per_pattern_left": table, "disagreements": disagreements}
 
 
 def run(args: argparse.Namespace) -> int:
-    for name in ("games", "levels", "moves", "push_moves"):
+    for name in ("games", "safe_games", "levels", "moves", "push_moves"):
         value = getattr(args, name)
-        if value < (1 if name != "games" else 0):
-            raise ValueError(f"--{name.replace('_', '-')} must be at least {1 if name != 'games' else 0}, got {value}")
+        least = 0 if name.endswith("games") else 1
+        if value < least:
+            raise ValueError(f"--{name.replace('_', '-')} must be at least {least}, got {value}")
     if args.levels < 3:
         raise ValueError(f"--levels must be at least 3 to have a legal move, got {args.levels}")
     import pybullet
@@ -134,7 +153,8 @@ def run(args: argparse.Namespace) -> int:
     teleport = _timed_moves(args.levels, args.moves, "teleport", args.seed)
     push = _timed_moves(args.levels, args.push_moves, "push", args.seed)
     frames = _frames_rate(args.levels, args.seed)
-    study = agreement_study(args.games, args.levels, args.seed) if args.games else None
+    studies = [agreement_study(n, args.levels, args.seed, policy)
+               for n, policy in ((args.games, "legal"), (args.safe_games, "safe")) if n]
     out = {
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "pybullet_api": pybullet.getAPIVersion(), "load_avg_before": load_before,
@@ -146,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
         "push_move_s_all": push,
         "sim_per_wall_30fps": frames["sim_per_wall"],
         "frames": frames,
-        "agreement": study,
+        "agreement": studies,
     }
     if args.json:
         print(json.dumps(out, indent=2))
@@ -157,11 +177,15 @@ def run(args: argparse.Namespace) -> int:
           f"over {len(teleport)} moves (goal <= 0.25 s)")
     print(f"push move incl. settle: median {out['push_move_s']:.3f} s over {len(push)} moves")
     print(f"simulated s per wall s at 30 frames/s: {out['sim_per_wall_30fps']:.2f}")
-    if study:
-        print(f"agreement over {study['games']} random games, {study['moves']} moves "
+    for study in studies:
+        print(f"agreement over {study['games']} random {study['policy']}-move games, {study['moves']} moves "
               f"({study['wall_seconds']:.0f} s): zwick {study['zwick_agreement']:.1%}, com {study['com_agreement']:.1%}")
         print(f"{'level left':>10} {'moves':>6} {'pybullet fell':>13} {'zwick agrees':>12} {'com agrees':>10}")
         for key, row in study["per_pattern_left"].items():
             print(f"{key:>10} {row['moves']:>6} {row['physics_collapse_rate']:>13.0%} "
                   f"{row['zwick_agreement']:>12.0%} {row['com_agreement']:>10.0%}")
+        for d in study["disagreements"]:
+            print(f"  disagree: {d['layout']} move {tuple(d['move'])}: pybullet {'fell' if d['pybullet_fell'] else 'stood'}"
+                  f", zwick {'fell' if d['zwick_fell'] else 'stood'}, com {'fell' if d['com_fell'] else 'stood'}"
+                  + (f" ({d['reason']})" if d["reason"] else ""))
     return 0
