@@ -233,7 +233,7 @@ class BatchedTowers:
     Speed: ``step`` costs a fixed number of whole-array operations (no Python loop over
     towers); ``sample_actions`` draws random legal moves without building masks. Under
     ``"com"``, the goal test (any safe move left?) evaluates every legal move at once
-    from running sums (:func:`_com_safe_slots`), some 10x the cost of a zwick step.
+    from running sums (:func:`_com_safe_slots`); a com step costs about 100x a zwick one.
     """
 
     def __init__(self, n: int, levels: int, stability: str = "zwick", h_max: int | None = None) -> None:
