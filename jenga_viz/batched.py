@@ -385,13 +385,11 @@ class BatchedTowers:
         hc = np.where(self.collapsed, 0, self._highest_completed())
         return self._prefix.take(np.maximum(hc, 0), axis=0)
 
-    def _unpack(self, patterns: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """``(n, h_max)`` patterns -> ``(n, h_max, 3)`` 0/1 values, row 0 the highest level."""
-        # A table lookup per level beat np.unpackbits and bit shifts (writes 3 bytes at once).
-        if out is None:
-            return _SLOT_BITS.take(patterns[:, ::-1], axis=0)
-        table = _SLOT_BITS if out.dtype == np.uint8 else _SLOT_BITS.astype(out.dtype)
-        return table.take(patterns[:, ::-1], axis=0, out=out)
+    @staticmethod
+    def _unpack(patterns: np.ndarray) -> np.ndarray:
+        """``(n, h_max)`` patterns -> ``(n, h_max, 3)`` 0/1 bytes, row 0 the highest level."""
+        # One table lookup per level beat np.unpackbits and bit shifts.
+        return _SLOT_BITS.take(patterns[:, ::-1], axis=0)
 
     def boards(self, out: np.ndarray | None = None) -> np.ndarray:
         """The seed's boards, ``(n, h_max, 3)`` uint8; row ``i`` is level ``h_max - 1 - i``.
