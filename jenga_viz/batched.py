@@ -15,8 +15,8 @@ proves the equality against ``Tower.play`` by property tests over random games.
 What :meth:`~BatchedTowers.step` does with actions that ``Tower.play`` would refuse
 (a single place decides, like pgx):
 
-* an action index outside ``0 .. 3*h_max - 1``, or of the wrong shape or type, is a
-  programming error: ``ValueError`` and no tower changes;
+* actions of the wrong shape or type, or an index outside ``0 .. 3*h_max - 1`` for a
+  tower still standing, are a programming error: ``ValueError`` and no tower changes;
 * an in-range action that is not a legal move (a forbidden level, an empty slot) ends
   that tower's game as the Gymnasium environment does: the tower is marked collapsed,
   its blocks stay where they are, and ``StepResult.illegal`` and ``.collapsed`` are
