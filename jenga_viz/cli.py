@@ -25,8 +25,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class UsageError(ValueError):
+    """A command line argparse refused; printed as one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad command line raises instead of printing a usage block."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+
 def _build_parser(chosen: str | None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="jenga-viz", description="A Jenga AI playground.")
+    parser = _Parser(prog="jenga-viz", description="A Jenga AI playground.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name, (module, help_text) in COMMANDS.items():
@@ -49,7 +60,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("jenga-viz: interrupted", file=sys.stderr)
         return 130
     except (ValueError, OSError) as exc:
-        print(f"jenga-viz {chosen or ''}: error: {exc}".replace("  ", " "), file=sys.stderr)
+        prefix = f"jenga-viz {chosen}" if chosen else "jenga-viz"
+        message = " ".join(str(exc).split())  # one line, whatever the exception held
+        print(f"{prefix}: error: {message}", file=sys.stderr)
         return 2
 
 

@@ -130,8 +130,6 @@ def test_play_layout_either_starts_a_game_or_says_why_in_one_line(capsys, text: 
         assert one_line(err) and "Traceback" not in err and err.startswith("jenga-viz play: error: ")
 
 
-@pytest.mark.xfail(strict=True, reason="play.py: `if layout` treats --layout '' as no layout and silently starts "
-                                       "a fresh tower; Tower.from_layout('') refuses it")
 def test_play_empty_layout_is_refused(capsys) -> None:
     rc, out, err = run_cli(capsys, ["play", "--levels", "5", "--layout", ""], stdin="q\n")
     assert rc == 2 and "empty" in err
@@ -258,15 +256,6 @@ def _argv(cmd: str, args: list[str]) -> list[str]:
     return ([cmd] if cmd else []) + args
 
 
-#: Messages that argparse itself prints (the usage line comes first).
-ARGPARSE_CASES = {("", ()), ("", ("bogus",)), ("", ("--nope",)), ("", ("Solve",)), ("solve", ()),
-                  ("solve", ("--bogus",)), ("solve", ("--levels",)), ("solve", ("--levels", "3", "--layout", "111")),
-                  ("play", ("--levels", "x")), ("play", ("--stability", "foo")),
-                  ("play", ("--layout",)), ("play", ("extra",)), ("serve", ("--port", "x")), ("serve", ("--levels", "x")),
-                  ("serve", ("--physics", "x")), ("serve", ("--extract", "x")), ("serve", ("--bogus",)),
-                  ("bench", ()), ("bench", ("bogus",)), ("bench", ("rules", "--bogus"))}
-
-
 @pytest.mark.parametrize("cmd,args", CASES, ids=lambda v: " ".join(v) if isinstance(v, list) else (v or "-"))
 def test_bad_arguments_exit_2_without_traceback(capsys, cmd: str, args: list[str]) -> None:
     rc, out, err = run_cli(capsys, _argv(cmd, args), stdin="q\n")
@@ -277,11 +266,7 @@ def test_bad_arguments_exit_2_without_traceback(capsys, cmd: str, args: list[str
 
 
 @pytest.mark.parametrize("cmd,args", CASES, ids=lambda v: " ".join(v) if isinstance(v, list) else (v or "-"))
-def test_bad_arguments_are_exactly_one_line(request, capsys, cmd: str, args: list[str]) -> None:
-    if (cmd, tuple(args)) in ARGPARSE_CASES:
-        request.applymarker(pytest.mark.xfail(
-            strict=True, reason="cli.py: argparse's own errors print the usage block before the error line "
-                                "(3 lines); the brief asks for one line"))
+def test_bad_arguments_are_exactly_one_line(capsys, cmd: str, args: list[str]) -> None:
     rc, out, err = run_cli(capsys, _argv(cmd, args), stdin="q\n")
     assert rc == 2
     assert one_line(err), err
@@ -299,8 +284,6 @@ def test_solve_levels_any_text_is_solved_or_refused(capsys, value: str) -> None:
         assert err == "" and out.startswith("{")
 
 
-@pytest.mark.xfail(strict=True, reason="play.py/envs.py: no upper bound on --levels; --levels 100000 runs the "
-                                       "solver on a 100000-level tower (minutes, hundreds of MB) instead of refusing")
 def test_play_absurd_levels_is_refused_quickly() -> None:
     t0 = time.perf_counter()
     try:

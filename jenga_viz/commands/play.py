@@ -12,6 +12,7 @@ import argparse
 import sys
 from typing import TextIO
 
+from jenga_viz.commands.args import levels_type
 from jenga_viz.envs import JengaEnv
 from jenga_viz.tower import STABILITY_MODELS, Tower, action_index
 
@@ -25,8 +26,13 @@ Commands:
 The game ends when the tower falls or when no move would keep it standing."""
 
 
+#: A terminal can show this many levels; the solver answers at once up to here.
+MAX_PLAY_LEVELS = 60
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--levels", type=int, default=5, help="starting height (default 5; a standard tower is 18)")
+    parser.add_argument("--levels", type=levels_type(1, MAX_PLAY_LEVELS), default=5,
+                        help=f"starting height, 1 to {MAX_PLAY_LEVELS} (default 5; a standard tower is 18)")
     parser.add_argument("--stability", choices=STABILITY_MODELS, default="zwick",
                         help="stability model: zwick (one side block or an empty level topples) "
                              "or com (centre of mass over the support)")
@@ -57,7 +63,7 @@ def _optimum(tower: Tower) -> int | None:
 def play(levels: int, stability: str, layout: str | None, stdin: TextIO, out: TextIO) -> int:
     """Run one game reading commands from ``stdin``; returns the number of moves made."""
     env = JengaEnv(levels=levels, stability=stability, render_mode="ansi")
-    env.reset(options={"layout": layout} if layout else None)
+    env.reset(options={"layout": layout} if layout is not None else None)
     start = env.tower
     history: list[tuple[int, int]] = []
     positions: list[Tower] = [start]

@@ -1,0 +1,27 @@
+"""Argument types shared by the subcommands, so every command refuses bad values alike."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Callable
+
+
+def bounded_int(name: str, lo: int, hi: int) -> Callable[[str], int]:
+    """An argparse ``type`` accepting whole numbers in ``lo..hi`` with a message naming the range."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a whole number from {lo} to {hi}, got {text!r}") from None
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{name} must be from {lo} to {hi}, got {value}")
+        return value
+
+    parse.__name__ = name  # argparse names the type in its messages
+    return parse
+
+
+def levels_type(lo: int, hi: int) -> Callable[[str], int]:
+    """``--levels`` as a whole number of levels in ``lo..hi``."""
+    return bounded_int("levels", lo, hi)
