@@ -38,12 +38,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed for block variation and move choice")
 
 
-def _timed_moves(levels: int, count: int, mode: str, seed: int) -> list[float]:
-    """Wall seconds of ``count`` rules-safe moves in ``mode``, rebuilding the tower if it falls."""
+def _timed_moves(levels: int, count: int, mode: str, seed: int) -> tuple[list[float], list[float]]:
+    """Wall and CPU seconds of ``count`` rules-safe moves in ``mode``, rebuilding the tower if it falls.
+
+    CPU seconds (this process) are reported beside wall seconds because the machine is
+    shared: wall time grows with other people's load, CPU time much less.
+    """
     from ..physics import PhysicsTower
 
     rng = np.random.default_rng(seed)
     times: list[float] = []
+    cpu: list[float] = []
     pt = PhysicsTower.from_tower(Tower.initial(levels), seed=seed)
     try:
         while len(times) < count:
@@ -54,11 +59,13 @@ def _timed_moves(levels: int, count: int, mode: str, seed: int) -> list[float]:
                 pt = PhysicsTower.from_tower(Tower.initial(levels), seed=seed)
                 continue
             move = safe[int(rng.integers(len(safe)))]
+            start = time.process_time()
             result = pt.extract(move, mode=mode)
+            cpu.append(time.process_time() - start)
             times.append(result.wall_seconds)
     finally:
         pt.close()
-    return times
+    return times, cpu
 
 
 def _frames_rate(levels: int, seed: int, seconds: float = 3.0, fps: float = 30.0) -> dict:
@@ -150,8 +157,8 @@ def run(args: argparse.Namespace) -> int:
     import pybullet
 
     load_before = os.getloadavg()
-    teleport = _timed_moves(args.levels, args.moves, "teleport", args.seed)
-    push = _timed_moves(args.levels, args.push_moves, "push", args.seed)
+    teleport, teleport_cpu = _timed_moves(args.levels, args.moves, "teleport", args.seed)
+    push, push_cpu = _timed_moves(args.levels, args.push_moves, "push", args.seed)
     frames = _frames_rate(args.levels, args.seed)
     studies = [agreement_study(n, args.levels, args.seed, policy)
                for n, policy in ((args.games, "legal"), (args.safe_games, "safe")) if n]
@@ -162,8 +169,10 @@ def run(args: argparse.Namespace) -> int:
         "levels": args.levels,
         "teleport_move_s": statistics.median(teleport),
         "teleport_move_s_all": teleport,
+        "teleport_move_cpu_s": statistics.median(teleport_cpu),
         "push_move_s": statistics.median(push),
         "push_move_s_all": push,
+        "push_move_cpu_s": statistics.median(push_cpu),
         "sim_per_wall_30fps": frames["sim_per_wall"],
         "frames": frames,
         "agreement": studies,
@@ -174,8 +183,9 @@ def run(args: argparse.Namespace) -> int:
     m = out["machine"]
     print(f"machine: {m['cpus']} CPUs, load {m['load_avg_before'][0]:.1f} -> {m['load_avg_after'][0]:.1f}")
     print(f"teleport move incl. settle ({args.levels} levels): median {out['teleport_move_s']:.3f} s "
-          f"over {len(teleport)} moves (goal <= 0.25 s)")
-    print(f"push move incl. settle: median {out['push_move_s']:.3f} s over {len(push)} moves")
+          f"over {len(teleport)} moves (goal <= 0.25 s); CPU {out['teleport_move_cpu_s']:.3f} s")
+    print(f"push move incl. settle: median {out['push_move_s']:.3f} s over {len(push)} moves; "
+          f"CPU {out['push_move_cpu_s']:.3f} s")
     print(f"simulated s per wall s at 30 frames/s: {out['sim_per_wall_30fps']:.2f}")
     for study in studies:
         print(f"agreement over {study['games']} random {study['policy']}-move games, {study['moves']} moves "
