@@ -18,6 +18,7 @@ from jenga_viz.agent.versus import (
     train_versus,
     value_kept_on_random_positions,
     versus_targets,
+    episode_backups,
 )
 from jenga_viz.agent.versus_checkpoint import load_checkpoint, save_checkpoint
 from jenga_viz.agent.versus_net import (
@@ -85,6 +86,32 @@ def test_target_with_an_all_false_mask_stays_finite():
     y = versus_targets(torch.zeros(2), torch.tensor([True, False]), torch.full((2, 3), MASK_VALUE),
                        torch.zeros((2, 3), dtype=torch.bool))
     assert torch.isfinite(y).all()
+
+
+def test_multi_step_backups_follow_greedy_replies_and_cut_at_exploration():
+    # Five moves; the game ends with move 4 leaving the opponent no safe move (+1 for its mover).
+    rewards = [0, 0, 0, 0, 1]
+    dones = [False, False, False, False, True]
+    greedy = [True, True, False, True, True]   # move 2 was exploratory
+    b = episode_backups(rewards, dones, greedy, n_step=16)
+    assert b[4] == (1.0, 0.0, 4)      # terminal
+    assert b[3] == (-1.0, 0.0, 4)     # the greedy reply won: the mover of move 3 lost
+    assert b[2] == (1.0, 0.0, 4)      # two plies back: sign flips again
+    assert b[1] == (0.0, -1.0, 2)     # reply 2 was exploratory: bootstrap at position 2
+    assert b[0] == (0.0, 1.0, 2)      # reply 1 greedy: follow it, the sign flips
+    one = episode_backups(rewards, dones, greedy, n_step=1)
+    assert one == [(0.0, -1.0, 1), (0.0, -1.0, 2), (0.0, -1.0, 3), (0.0, -1.0, 4), (1.0, 0.0, 4)]
+    two = episode_backups(rewards, dones, [True] * 5, n_step=2)
+    assert two[3] == (-1.0, 0.0, 4)    # two plies to the end
+    assert two[2] == (0.0, -1.0, 3)    # three would be too many: one step, bootstrap at 3
+
+
+def test_multi_step_target_uses_the_sign_of_the_bootstrap_position():
+    q = torch.tensor([[0.3, 0.6]])
+    mask = torch.tensor([[True, True]])
+    y_own = versus_targets(torch.zeros(1), torch.zeros(1, dtype=torch.bool), q, mask, signs=torch.tensor([1.0]))
+    y_opp = versus_targets(torch.zeros(1), torch.zeros(1, dtype=torch.bool), q, mask, signs=torch.tensor([-1.0]))
+    assert (y_own.item(), y_opp.item()) == pytest.approx((0.6, -0.6))
 
 
 # --- masking and encoding ------------------------------------------------------------------

@@ -254,12 +254,12 @@ class VersusTrainConfig:
     double: bool = True
     #: Longest chain of greedy replies a backup follows before bootstrapping
     #: (:func:`episode_backups`); 1 is the plain one-step target.
-    n_step: int = 16
+    n_step: int = 128
     #: Epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_steps``
     #: steps (absolute, so a resumed run with more ``steps`` keeps the same schedule).
     eps_start: float = 1.0
     eps_end: float = 0.05
-    eps_decay_steps: int = 5000
+    eps_decay_steps: int = 1500
     #: Opponent seat, drawn per game: the learner itself, the random player, a past snapshot.
     p_self: float = 0.5
     p_random: float = 0.2
@@ -269,8 +269,8 @@ class VersusTrainConfig:
     snapshot_every: int = 1000
     pool_size: int = 6
     #: Steps between validation, metrics rows and checkpoints.
-    eval_every: int = 1000
-    checkpoint_every: int = 2000
+    eval_every: int = 500
+    checkpoint_every: int = 1000
     #: Winning positions per height in the validation set (scored by the solver, never trained on).
     val_per_height: int = 30
     net: VersusNetConfig = field(default_factory=VersusNetConfig)
