@@ -164,6 +164,9 @@ def test_play_a_game_in_the_browser(app, browser):
         from jenga_viz.app.scene import wood_tone
 
         assert any(c != wood_tone(i) for i, c in enumerate(painted)), "legal blocks were not painted by Q"
+    close = page.locator(".mantine-Notification-root button")
+    for _ in range(close.count()):  # a clean picture: dismiss the notifications
+        close.first.click()
     time.sleep(1.5)  # let software WebGL draw the last frame
     (ROOT / "docs").mkdir(exist_ok=True)
     page.screenshot(path=str(ROOT / "docs" / "screenshot.png"))

@@ -90,7 +90,7 @@ class RulesBackend:
         after = before.play(move)
         body = self._slots.index((int(move[0]), int(move[1])))
         frames = 0
-        n_pull = max(2, round(fps * self.seconds * 0.35))
+        n_pull = max(2, round(fps * self.seconds * 0.4))
         level = int(move[0])
         start_p, start_q = self._pos[body].copy(), self._quat[body].copy()
         # Pull straight out along the block's long axis (towards -y or +x, the camera side).
@@ -111,7 +111,7 @@ class RulesBackend:
         lift_z = (before.height + 1.5) * geo.BLOCK_HEIGHT
         path = [out_p, np.array([out_p[0], out_p[1], lift_z]),
                 np.array([dest_p[0], dest_p[1], lift_z]), dest_p]
-        n_leg = max(2, round(fps * self.seconds * 0.65 / 3))
+        n_leg = max(2, round(fps * self.seconds * 0.6 / 3))
         for leg in range(3):
             a, b = path[leg], path[leg + 1]
             for i in range(1, n_leg + 1):

@@ -39,6 +39,7 @@ class Probe:
         self.owner: str | None = None        # this client's scene-scope id
         self._loop = asyncio.new_event_loop()
         self._ws = None
+        self._task: asyncio.Task | None = None
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, daemon=True, name="viser-probe")
@@ -53,6 +54,8 @@ class Probe:
         asyncio.set_event_loop(self._loop)
         try:
             self._loop.run_until_complete(self._main())
+        except asyncio.CancelledError:
+            pass
         except BaseException as exc:  # surfaced to the caller via _error
             self._error = exc
             self._ready.set()
@@ -60,7 +63,9 @@ class Probe:
     async def _main(self) -> None:
         import websockets
 
-        async with websockets.connect(self.url, subprotocols=[self._subprotocol], max_size=None) as ws:
+        self._task = asyncio.current_task()
+        async with websockets.connect(self.url, subprotocols=[self._subprotocol], max_size=None,
+                                      close_timeout=0.2) as ws:
             self._ws = ws
             await self._send({
                 "type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.3, -0.4, 0.3],
@@ -96,11 +101,9 @@ class Probe:
         asyncio.run_coroutine_threadsafe(self._send(message), self._loop).result(10)
 
     def close(self) -> None:
-        if self._ws is not None and self._thread.is_alive():
-            try:
-                asyncio.run_coroutine_threadsafe(self._ws.close(), self._loop).result(5)
-            except Exception:  # already closed by the server
-                pass
+        """Drop the connection (the server sees the tab go away)."""
+        if self._thread.is_alive() and self._task is not None:
+            self._loop.call_soon_threadsafe(self._task.cancel)
         self._thread.join(10)
 
     def __enter__(self) -> "Probe":
@@ -127,13 +130,15 @@ class Probe:
                 self._lock.wait(left)
 
     def wait_until(self, condition: Callable[[], bool], timeout: float = 10.0) -> None:
+        """Wait until ``condition()`` holds; re-checked on every message and every 50 ms
+        (so conditions on server-side state work too)."""
         deadline = time.perf_counter() + timeout
         with self._lock:
             while not condition():
                 left = deadline - time.perf_counter()
                 if left <= 0:
                     raise TimeoutError("condition not met")
-                self._lock.wait(left)
+                self._lock.wait(min(left, 0.05))
 
     def mark(self) -> int:
         with self._lock:

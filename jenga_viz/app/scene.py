@@ -116,10 +116,12 @@ class TowerScene:
     # static parts ---------------------------------------------------------------
     def _add_environment(self) -> None:
         s = self._scene
-        s.configure_environment_map("apartment", environment_intensity=0.35)
+        # Plain lights, no HDR environment map: it costs seconds of start-up in software WebGL.
+        s.configure_environment_map(None)
         s.configure_default_lights(enabled=False)
-        s.add_light_ambient("/lights/ambient", intensity=0.45)
-        s.add_light_directional("/lights/sun", intensity=2.2, cast_shadow=True,
+        s.add_light_hemisphere("/lights/sky", sky_color=(255, 250, 240), ground_color=(120, 90, 60), intensity=1.6)
+        s.add_light_ambient("/lights/ambient", intensity=0.35)
+        s.add_light_directional("/lights/sun", intensity=2.2, cast_shadow=False,
                                 wxyz=geo.quat_mul(geo.quat_from_axis_angle([0, 0, 1], 0.6),
                                                   geo.quat_from_axis_angle([1, 0, 0], 0.5)),
                                 position=(0.4, -0.6, 1.2))

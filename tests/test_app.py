@@ -1,0 +1,366 @@
+"""The web app seen from a tab: viser's own websocket protocol, spoken by ``Probe``.
+
+Each test starts a real server on a free port (the rules view unless the test is
+about physics, so they stay quick) and acts the way a page does: it clicks
+scene nodes, presses buttons, and reads the status panel and notifications it is sent.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+from pathlib import Path
+
+import pytest
+
+from jenga_viz.app.probe import Probe
+from jenga_viz.app.server import AppConfig, JengaApp
+from jenga_viz.cli import main
+from jenga_viz.tower import Tower
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def make_app():
+    apps = []
+
+    def make(**kw) -> JengaApp:
+        kw.setdefault("physics", "rules")
+        kw.setdefault("levels", 6)
+        app = JengaApp(AppConfig(port=free_port(), **kw)).start()
+        apps.append(app)
+        return app
+
+    yield make
+    for a in apps:
+        a.stop()
+
+
+def connect(app: JengaApp, fast: bool = True) -> tuple[Probe, object]:
+    """A tab on ``app``, waited on until its tower is shown; returns (probe, its session)."""
+    before = set(app.sessions)
+    p = Probe("127.0.0.1", app.config.port)
+    p.wait_until(lambda: "Blocks:" in p.status(), 20)
+    new = set(app.sessions) - before
+    assert len(new) == 1
+    session = app.sessions[new.pop()]
+    if fast:
+        p.set_value("GuiSliderMessage", "Speed", 4.0)
+        p.wait_until(lambda: session.speed == 4.0, 5)
+    return p, session
+
+
+def block_name(session, move) -> str:
+    return f"/tower/block_{session.backend.block_slots().index(move)}"
+
+
+def notifications(p: Probe, since: int = 0) -> list[dict]:
+    return [r.message["props"] for r in p.received[since:] if r.message["type"] == "NotificationShowMessage"]
+
+
+def wait_notification(p: Probe, text: str, since: int = 0, timeout: float = 10.0) -> dict:
+    _, r = p.wait_for(lambda r: r.message["type"] == "NotificationShowMessage"
+                      and text in r.message["props"]["title"] + r.message["props"]["body"], timeout, since)
+    return r.message["props"]
+
+
+# --- serve command -------------------------------------------------------------------
+
+def test_default_host_is_localhost_not_everyone():
+    assert AppConfig().host == "127.0.0.1"
+
+
+def test_taken_port_is_one_clear_line_and_exit_2(capsys):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        assert main(["serve", "--port", str(port), "--physics", "rules"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert f"port {port}" in err and "already in use" in err
+
+
+def test_bad_checkpoint_at_start_is_one_clear_line_and_exit_2(tmp_path, capsys):
+    bad = tmp_path / "damaged.safetensors"
+    bad.write_bytes(b"this is not a checkpoint")
+    assert main(["serve", "--port", str(free_port()), "--physics", "rules", "--checkpoint", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "damaged.safetensors" in err
+    assert main(["serve", "--port", str(free_port()), "--checkpoint", str(tmp_path / "missing.pt")]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_levels_out_of_range_is_refused():
+    with pytest.raises(ValueError, match="--levels 40"):
+        JengaApp(AppConfig(levels=40, physics="rules"))
+
+
+# --- playing ---------------------------------------------------------------------
+
+def test_click_a_block_plays_it_and_the_status_says_so(make_app):
+    app = make_app()
+    with connect(app)[0] as p:
+        session = app.live_sessions()[0]
+        assert "Moves: 0" in p.status() and "Blocks: 18" in p.status()
+        p.click_node(block_name(session, (1, 0)))
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        assert session.tower.levels[1] == 0b110
+        assert session.tower.levels[-1] == 0b001  # the pulled block went on top
+        assert "Blocks: 18" in p.status() and "Height: 7" in p.status()
+
+
+def test_forbidden_click_says_why_and_changes_nothing(make_app):
+    app = make_app()
+    p, session = connect(app)
+    with p:
+        before = session.tower
+        mark = p.mark()
+        p.click_node(block_name(session, (5, 1)))  # the top level
+        props = wait_notification(p, "top level", mark)
+        assert "can't take" in props["title"]
+        time.sleep(0.3)
+        assert session.tower == before and "Moves: 0" in p.status()
+
+
+def test_clicks_during_an_animation_are_refused_not_interleaved(make_app):
+    app = make_app()
+    p, session = connect(app, fast=False)
+    with p:
+        mark = p.mark()
+        p.click_node(block_name(session, (1, 0)))
+        p.wait_for(lambda r: r.message["type"] == "SetPositionMessage", 5, mark)
+        p.click_node(block_name(session, (2, 0)))   # while the first still plays out
+        wait_notification(p, "still playing out", mark)
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        time.sleep(0.5)
+        assert len(session.moves) == 1 and session.tower.levels[2] == 0b111
+
+
+def test_blocks_at_rest_are_not_sent_and_a_move_streams_frames(make_app):
+    app = make_app()
+    p, session = connect(app, fast=False)
+    with p:
+        moved = block_name(session, (2, 1))
+        mark = p.mark()
+        p.click_node(moved)
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        poses = [r.message for r in p.received[mark:]
+                 if r.message["type"] in ("SetPositionMessage", "SetOrientationMessage")]
+        assert {m["name"] for m in poses} == {moved}, "blocks at rest were sent"
+        frames = [m for m in poses if m["type"] == "SetPositionMessage"]
+        assert len(frames) >= 30, f"a one-second move streamed only {len(frames)} frames"
+        mark = p.mark()
+        time.sleep(0.5)
+        assert not [r for r in p.received[mark:] if r.message["type"] == "SetPositionMessage"]
+
+
+def test_agent_move_button_plays_a_labelled_move(make_app):
+    app = make_app()
+    p, session = connect(app)
+    with p:
+        p.press("Agent move")
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        who = session.moves[0][1]
+        if app.agents.get().is_fallback:
+            assert "random" in who and "no trained agent" in who
+            assert any("random legal moves (fallback)" in t for t in p.markdown())
+
+
+def test_undo_restores_the_position(make_app):
+    app = make_app()
+    p, session = connect(app)
+    with p:
+        start = session.tower
+        p.click_node(block_name(session, (0, 0)))
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        p.press("Undo")
+        p.wait_until(lambda: "Moves: 0" in p.status(), 10)
+        assert session.tower == start
+        assert session.backend.poses()[0].shape == (18, 3)
+
+
+def test_new_game_and_layout_import_export(make_app):
+    app = make_app()
+    p, session = connect(app)
+    with p:
+        p.set_value("GuiSliderMessage", "Levels", 4)
+        p.wait_until(lambda: session.panels.levels.value == 4, 5)
+        p.press("New game")
+        p.wait_until(lambda: "Blocks: 12" in p.status(), 10)
+        # A bad layout: a notification saying what is wrong, and nothing changes.
+        before = session.tower
+        for bad in ("111 121 111", "../../etc/passwd", "__import__('os')"):
+            mark = p.mark()
+            p.set_value("GuiTextMessage", "Layout", bad)
+            p.wait_until(lambda: session.panels.layout.value == bad, 5)
+            p.press("Import")
+            wait_notification(p, "not imported", mark)
+            assert session.tower == before
+        p.set_value("GuiTextMessage", "Layout", "011 111 111")
+        p.wait_until(lambda: session.panels.layout.value == "011 111 111", 5)
+        p.press("Import")
+        p.wait_until(lambda: "Blocks: 8" in p.status(), 10)
+        assert session.tower == Tower.from_layout("011 111 111")
+        p.press("Export")
+        wait_notification(p, "011 111 111")
+
+
+def test_no_page_input_can_name_a_file():
+    # The panel offers buttons, fixed choices, bounded numbers and layout text only.
+    import inspect
+
+    from jenga_viz.app import panels
+
+    src = inspect.getsource(panels)
+    assert "add_upload_button" not in src and "open(" not in src
+
+
+def test_two_tabs_play_separate_games_and_a_new_tab_gets_a_fresh_one(make_app):
+    app = make_app()
+    a, sa = connect(app)
+    b, sb = connect(app)
+    with a, b:
+        a.click_node(block_name(sa, (1, 0)))
+        a.wait_until(lambda: "Moves: 1" in a.status(), 10)
+        time.sleep(0.3)
+        assert "Moves: 0" in b.status() and sb.tower == Tower.initial(6)
+        # B's click on the same body name acts on B's game only.
+        b.click_node(block_name(sb, (2, 2)))
+        b.wait_until(lambda: "Moves: 1" in b.status(), 10)
+        assert sa.tower.levels[2] == 0b111 and sb.tower.levels[1] == 0b111
+    c, sc = connect(app)   # like a reloaded tab
+    with c:
+        assert "Moves: 0" in c.status()
+        c.press("Agent move")
+        c.wait_until(lambda: "Moves: 1" in c.status(), 10)
+
+
+def test_versus_the_agent_replies_and_a_topple_decides(make_app):
+    app = make_app()
+    p, session = connect(app)
+    with p:
+        p.set_value("GuiDropdownMessage", "Mode", "Versus")
+        p.set_value("GuiDropdownMessage", "Opponent", "perfect")
+        p.wait_until(lambda: session.mode == "Versus" and session.strength == "perfect", 5)
+        p.click_node(block_name(session, (0, 1)))
+        p.wait_until(lambda: "Moves: 2" in p.status(), 15)
+        assert "agent (perfect" in session.moves[1][1]
+        # A pull the rules say topples the tower: you lose.
+        level, slot = next(m for m in session.tower.legal_moves() if session.tower.play(m).collapsed)
+        p.click_node(block_name(session, (level, slot)))
+        p.wait_until(lambda: "the agent wins" in p.status(), 15)
+
+
+def test_watch_mode_plays_on_its_own(make_app):
+    app = make_app()
+    p, session = connect(app)
+    with p:
+        p.set_value("GuiDropdownMessage", "Mode", "Watch")
+        p.wait_until(lambda: "Moves: 2" in p.status(), 20)
+        p.set_value("GuiDropdownMessage", "Mode", "Solo")
+
+
+class _FakeAgent:
+    """A stand-in DQN for painting tests: Q grows with the level, ties broken by slot."""
+
+    metadata = {"levels": 6, "step": 123, "validation_score": 7.5}
+
+    def q_values(self, tower):
+        return {m: m[0] + 0.1 * m[1] for m in tower.legal_moves()}
+
+    def best_move(self, tower):
+        q = self.q_values(tower)
+        return max(q, key=q.get)
+
+
+def test_q_overlay_paints_legal_blocks_greys_forbidden_and_lists_the_top_three(make_app):
+    from jenga_viz.app.panels import q_colour
+    from jenga_viz.app.scene import GREY
+
+    app = make_app()
+    app.agents.swap(_FakeAgent(), "test")
+    p, session = connect(app)
+    with p:
+        p.set_value("GuiCheckboxMessage", "Q-values", True)
+        p.wait_until(lambda: any("Top moves (Q)" in t for t in p.markdown()), 10)
+        top = next(t for t in p.markdown() if "Top moves (Q)" in t)
+        assert "1. level 4, slot 2: 4.200" in top and "3. level 4, slot 0: 4.000" in top
+        slots = session.backend.block_slots()
+        assert session.scene.colour_of(slots.index((4, 2))) == q_colour(1.0)
+        assert session.scene.colour_of(slots.index((0, 0))) == q_colour(0.0)
+        assert session.scene.colour_of(slots.index((5, 0))) == GREY       # the top level: forbidden
+        # After a move the top is unfinished, so the level under it turns grey too.
+        p.click_node(block_name(session, (0, 1)))
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        slots = session.backend.block_slots()
+        assert session.scene.colour_of(slots.index((5, 0))) == GREY       # under the unfinished top
+        assert session.scene.colour_of(slots.index((6, 0))) == GREY       # the new top
+        assert session.scene.colour_of(slots.index((4, 2))) == q_colour(1.0)
+        p.set_value("GuiCheckboxMessage", "Q-values", False)
+        p.wait_until(lambda: session.scene.colour_of(slots.index((4, 2))) != q_colour(1.0), 5)
+
+
+def test_without_a_trained_agent_the_page_says_so_instead_of_showing_q_values(make_app):
+    app = make_app()
+    app.agents = type(app.agents)()  # no agent, whatever is on disk
+    p, session = connect(app)
+    with p:
+        p.set_value("GuiCheckboxMessage", "Q-values", True)
+        p.wait_until(lambda: any("no trained agent is loaded" in t for t in p.markdown()), 10)
+
+
+def test_damaged_checkpoint_from_the_trainer_keeps_the_agent_and_says_why(make_app, tmp_path):
+    app = make_app()
+    app.agents.swap(_FakeAgent(), "test")
+    p, session = connect(app)
+    with p:
+        bad = tmp_path / "step_000100.safetensors"
+        bad.write_bytes(b"\x00garbage")
+        mark = p.mark()
+        app.new_checkpoint(bad, {})
+        props = wait_notification(p, "could not be loaded", mark)
+        assert "step_000100" in props["body"]
+        assert isinstance(app.agents.get().agent, _FakeAgent)
+        p.press("Agent move")   # the page still works with the previous agent
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        assert session.moves[0][1] == "the agent (DQN)"
+
+
+def test_physics_cap_sends_later_tabs_to_the_rules_engine(make_app):
+    app = make_app(physics="pybullet", physics_cap=1, levels=4)
+    a, sa = connect(app)
+    b, sb = connect(app)
+    with a, b:
+        assert sa.backend.name == "pybullet"
+        assert sb.backend.name == "rules"
+        wait_notification(b, "rules engine")
+        assert "rules engine" in b.status()
+        b.click_node(block_name(sb, (0, 0)))
+        b.wait_until(lambda: "Moves: 1" in b.status(), 10)
+    # The first tab's slot is freed when it goes away.
+    deadline = time.time() + 5
+    while app.physics_games and time.time() < deadline:
+        time.sleep(0.1)
+    assert app.physics_games == 0
+
+
+def test_a_physics_move_streams_and_settles(make_app):
+    app = make_app(physics="pybullet", levels=4)
+    p, session = connect(app, fast=False)
+    with p:
+        mark = p.mark()
+        p.click_node(block_name(session, (1, 0)))
+        p.wait_until(lambda: "Moves: 1" in p.status(), 20)
+        assert session.tower.levels[1] == 0b110
+        # Real time at 30 frames/s: a teleport move is a few tenths of a second of simulation.
+        assert len(session.timing.frame_times) >= 4, "the simulation's frames were not streamed"
+        moved = {r.message["name"] for r in p.received[mark:] if r.message["type"] == "SetPositionMessage"}
+        assert block_name(session, (session.tower.top, 0)) in moved  # the pulled block, now on top
