@@ -364,3 +364,34 @@ def test_a_physics_move_streams_and_settles(make_app):
         assert len(session.timing.frame_times) >= 4, "the simulation's frames were not streamed"
         moved = {r.message["name"] for r in p.received[mark:] if r.message["type"] == "SetPositionMessage"}
         assert block_name(session, (session.tower.top, 0)) in moved  # the pulled block, now on top
+
+
+def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
+    app = make_app(levels=4, train=True, train_dir=tmp_path,
+                   train_options=(("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
+    p, session = connect(app)
+    with p:
+        assert app.trainer.wait_for_checkpoints(2, 60), app.trainer.text()
+        p.wait_until(lambda: any("DQN from trainer" in t for t in p.markdown()), 10)
+        info = app.agents.get()
+        assert not info.is_fallback and info.metadata["levels"] == 4
+        p.wait_until(lambda: any("Training" in t and "checkpoints" in t for t in p.markdown()), 10)
+        plot = p.gui[p.find("GuiUplotMessage")]
+        assert plot["props"]["data"], "the validation plot got no data"
+        p.press("Agent move")
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        assert session.moves[0][1] == "the agent (DQN)"
+        p.press("Pause training")
+        p.wait_until(lambda: app.trainer.paused and not app.trainer.running, 20)
+        n = app.trainer.checkpoints
+        time.sleep(1.0)
+        assert app.trainer.checkpoints == n, "training went on while paused"
+        p.press("Resume training")
+        assert app.trainer.wait_for_checkpoints(app.trainer.checkpoints + 1, 60)
+        # A damaged file where the trainer writes: the page keeps the agent it has.
+        p.press("Pause training")
+        p.wait_until(lambda: app.trainer.paused and not app.trainer.running, 20)
+        before = app.agents.get()
+        app.trainer.out.write_bytes(b"damaged")
+        app.new_checkpoint(app.trainer.out, {})
+        assert app.agents.get() is before

@@ -53,17 +53,44 @@ def describe(agent: Any, source: str) -> str:
 
 
 class AgentSlot:
-    """The one agent all tabs share; swapped whole, under a lock, when a checkpoint lands."""
+    """The agents all tabs share; swapped whole, under a lock, when a checkpoint lands.
+
+    The *primary* agent comes from ``--checkpoint``, the background trainer, or the
+    shipped checkpoint for ``--levels``. A game of another height uses the shipped
+    agent for that height when there is one (loaded once, on first use), else the
+    primary one.
+    """
 
     FALLBACK_LABEL = "No trained agent loaded: the agent plays random legal moves (fallback)"
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._info = AgentInfo(None, self.FALLBACK_LABEL)
+        self._shipped: dict[int, AgentInfo | None] = {}
 
     def get(self) -> AgentInfo:
+        """The primary agent."""
         with self._lock:
             return self._info
+
+    def for_levels(self, levels: int) -> AgentInfo:
+        """The agent for a game that started with ``levels`` levels."""
+        primary = self.get()
+        if primary.agent is not None and primary.metadata.get("levels") == levels:
+            return primary
+        with self._lock:
+            if levels not in self._shipped:
+                self._shipped[levels] = None
+                path = default_checkpoint(levels)
+                if path is not None:
+                    try:
+                        agent = load_agent(path)
+                        self._shipped[levels] = AgentInfo(agent, describe(agent, f"shipped {path.name}"),
+                                                          dict(getattr(agent, "metadata", {}) or {}))
+                    except ValueError:
+                        pass  # a damaged shipped file: fall back to the primary agent
+            shipped = self._shipped[levels]
+        return shipped if shipped is not None else primary
 
     def swap(self, agent: Any, source: str) -> AgentInfo:
         with self._lock:

@@ -37,6 +37,10 @@ class AppConfig:
     extract: str = "teleport"
     #: Most tabs running a pybullet game at once (each costs a core while a move plays out).
     physics_cap: int = 4
+    #: Trainer options for tests and benchmarks (e.g. a short ``eval_every``); not on the command line.
+    train_options: tuple[tuple[str, object], ...] = ()
+    #: Where the background trainer writes its checkpoint (default: a folder under the temp dir).
+    train_dir: Path | None = None
 
     def validate(self) -> None:
         if not MIN_LEVELS <= self.levels <= MAX_LEVELS:
@@ -111,7 +115,7 @@ class JengaApp:
             why = f"{Path(path).name} could not be loaded ({exc}); keeping {info.label}."
         for s in self.live_sessions():
             try:
-                s.agent_changed(info, why)
+                s.agent_changed(why)
             except Exception:  # one dead tab must not stop the others hearing of it
                 pass
 
@@ -170,7 +174,7 @@ class JengaApp:
         if self.config.train:
             from jenga_viz.app.training import TrainerService
 
-            self.trainer = TrainerService(self)
+            self.trainer = TrainerService(self, self.config.train_dir, **dict(self.config.train_options))
         server = viser.ViserServer(host=self.config.host, port=self.config.port, label="jenga-viz", verbose=False)
         if server.get_port() != self.config.port:  # viser moved to another port after all
             server.stop()

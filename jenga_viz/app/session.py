@@ -66,6 +66,7 @@ class GameSession:
         self.game_over: str | None = None
         self.note = ""
         self.start_optimum: int | None = None
+        self.start_levels = cfg.levels
         self._watch_stop = threading.Event()
         self._watch_thread: threading.Thread | None = None
         self._agent_version = -1
@@ -76,7 +77,7 @@ class GameSession:
         kind = self._claim_engine(cfg.physics, announce=True)
         self._start(Tower.initial(cfg.levels), kind)
         self.scene.frame_camera(cfg.levels)
-        self.agent_changed(app.agents.get(), "")
+        self.agent_changed("")
         if app.trainer is not None:
             app.trainer.refresh_session(self)
 
@@ -122,6 +123,7 @@ class GameSession:
         if history is None:
             self.history, self.moves = [], []
             self.start_optimum = players.optimum(tower)
+            self.start_levels = tower.initial_levels
         else:
             self.history, self.moves = history, moves or []
         self.game_over = None
@@ -158,7 +160,13 @@ class GameSession:
             self._paint_q()
 
     # agent updates (from the server) -----------------------------------------------
-    def agent_changed(self, info: players.AgentInfo, why: str) -> None:
+    def agent_info(self) -> players.AgentInfo:
+        """The agent for this game's height."""
+        return self.app.agents.for_levels(self.start_levels)
+
+    def agent_changed(self, why: str) -> None:
+        """A checkpoint arrived (or failed to): show which agent plays here, and why not the new one."""
+        info = self.agent_info()
         self._agent_version = info.version
         text = f"**Agent:** {info.label}"
         if info.metadata:
@@ -265,7 +273,7 @@ class GameSession:
             self.busy.release()
 
     def _opponent_turn(self) -> None:
-        move, who = players.opponent_move(self.strength, self.app.agents.get(), self.tower, self.rng)
+        move, who = players.opponent_move(self.strength, self.agent_info(), self.tower, self.rng)
         if move is None:
             self.game_over = "The agent has no legal move: you win"
             self._refresh()
@@ -284,9 +292,9 @@ class GameSession:
                 self.notify("Watch mode", "The agent is already playing on its own.")
                 return
             if self.mode == "Versus":
-                move, who = players.opponent_move(self.strength, self.app.agents.get(), self.tower, self.rng)
+                move, who = players.opponent_move(self.strength, self.agent_info(), self.tower, self.rng)
             else:
-                move, who = players.agent_move(self.app.agents.get(), self.tower, self.rng)
+                move, who = players.agent_move(self.agent_info(), self.tower, self.rng)
             if move is None:
                 self.notify("No move", "There is no legal move left.")
                 return
@@ -308,7 +316,7 @@ class GameSession:
 
     def _paint_q(self) -> None:
         t = self.tower
-        q, why = players.q_values(self.app.agents.get(), t)
+        q, why = players.q_values(self.agent_info(), t)
         slots = self.backend.block_slots()
         if q is None:
             self.scene.set_colours([None] * len(slots))
@@ -346,7 +354,7 @@ class GameSession:
                 best, label = a.longest_moves, "no winning move; longest-lasting moves"
             shown = ", ".join(f"({m[0]}, {m[1]})" for m in list(best)[:6]) or "none (every pull topples)"
             lines.append(f"Solver's {label}: {shown}")
-        move, who = players.agent_move(self.app.agents.get(), t, self.rng)
+        move, who = players.agent_move(self.agent_info(), t, self.rng)
         lines.append(f"Agent's choice ({who}): {'none' if move is None else f'({move[0]}, {move[1]})'}")
         self.panels.show_hint("\n\n".join(lines))
 
@@ -382,7 +390,7 @@ class GameSession:
                 if self.game_over:
                     pass
                 else:
-                    move, who = players.opponent_move(self.strength, self.app.agents.get(), self.tower, self.rng)
+                    move, who = players.opponent_move(self.strength, self.agent_info(), self.tower, self.rng)
                     if move is None:
                         self.game_over = "No legal move is left"
                         self._refresh()
