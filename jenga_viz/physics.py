@@ -222,6 +222,7 @@ class PhysicsTower:
         # Contact ERP applies to contacts made from now on.
         p.setPhysicsEngineParameter(contactERP=CONTACT_ERP, frictionERP=FRICTION_ERP, physicsClientId=c)
         self._bodies = bodies
+        self._index = {b: i for i, b in enumerate(bodies)}  # pybullet id -> body index
         self._dims = np.array(dims, dtype=float)
         self._masses = masses
         self._slots: list[Move] = slots
@@ -324,13 +325,6 @@ class PhysicsTower:
                               "touched the table")
                     break
         return reason, at_rest, drift
-
-    @property
-    def _index(self) -> dict[int, int]:
-        idx = getattr(self, "_index_cache", None)
-        if idx is None:
-            idx = self._index_cache = {b: i for i, b in enumerate(self._bodies)}
-        return idx
 
     def _run(self, max_seconds: float, hand: int | None, on_frame: FrameCallback | None, fps: float,
              per_step: Callable[[int], bool] | None = None, early_stop: bool = True) -> tuple[SettleResult, int]:

@@ -74,11 +74,11 @@ def _frames_rate(levels: int, seed: int, seconds: float = 3.0, fps: float = 30.0
 
     frames: list[tuple[np.ndarray, np.ndarray]] = []
     with PhysicsTower.from_tower(Tower.initial(levels), seed=seed) as pt:
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         result = pt.settle(seconds, early_stop=False, on_frame=lambda a, b: frames.append((a, b)), fps=fps)
-        wall = time.perf_counter() - start
-    return {"sim_seconds": result.sim_seconds, "wall_seconds": wall, "frames": len(frames),
-            "sim_per_wall": result.sim_seconds / wall}
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+    return {"sim_seconds": result.sim_seconds, "wall_seconds": wall, "cpu_seconds": cpu, "frames": len(frames),
+            "sim_per_wall": result.sim_seconds / wall, "sim_per_cpu": result.sim_seconds / cpu}
 
 
 def agreement_study(games: int, levels: int, seed: int, policy: str = "legal") -> dict:
@@ -186,7 +186,8 @@ def run(args: argparse.Namespace) -> int:
           f"over {len(teleport)} moves (goal <= 0.25 s); CPU {out['teleport_move_cpu_s']:.3f} s")
     print(f"push move incl. settle: median {out['push_move_s']:.3f} s over {len(push)} moves; "
           f"CPU {out['push_move_cpu_s']:.3f} s")
-    print(f"simulated s per wall s at 30 frames/s: {out['sim_per_wall_30fps']:.2f}")
+    print(f"simulated s per wall s at 30 frames/s: {out['sim_per_wall_30fps']:.2f} "
+          f"(per CPU s: {frames['sim_per_cpu']:.2f})")
     for study in studies:
         print(f"agreement over {study['games']} random {study['policy']}-move games, {study['moves']} moves "
               f"({study['wall_seconds']:.0f} s): zwick {study['zwick_agreement']:.1%}, com {study['com_agreement']:.1%}")
