@@ -60,6 +60,8 @@ class DQNConfig:
     double: bool = False
     #: Dueling head.
     dueling: bool = False
+    #: Per-level advantage head shared across levels, added to the fully connected head.
+    local_head: bool = False
     #: Steps per return (1 = the seed's one-step target).
     n_step: int = 1
     #: Huber loss instead of the seed's squared error.
@@ -96,6 +98,10 @@ class DQNConfig:
     total_steps: int = 100_000
     #: Greedy validation (and a checkpoint) every this many environment steps.
     eval_every: int = 5_000
+    #: Also stop after this many games (0: no limit).
+    total_episodes: int = 0
+    #: Validate every this many games instead of every ``eval_every`` steps (0: by steps).
+    eval_every_episodes: int = 0
     #: Stop as soon as a greedy validation game reaches the solver's optimum.
     stop_at_optimum: bool = False
     #: Random seed.
@@ -135,11 +141,14 @@ class DQNConfig:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0.0 <= self.eps_end <= self.eps_start <= 1.0:
             raise ValueError("epsilon must satisfy 0 <= eps_end <= eps_start <= 1")
+        if self.total_episodes < 0 or self.eval_every_episodes < 0:
+            raise ValueError("total_episodes and eval_every_episodes must be >= 0")
         if self.learning_starts < 0 or self.eps_decay_steps < 1:
             raise ValueError("learning_starts must be >= 0 and eps_decay_steps >= 1")
 
     def net_config(self) -> NetConfig:
-        cfg = NetConfig.for_levels(self.levels, dir=self.dir, heu=self.heu, dueling=self.dueling)
+        cfg = NetConfig.for_levels(self.levels, dir=self.dir, heu=self.heu, dueling=self.dueling,
+                                   local_head=self.local_head)
         if self.channels or self.hidden:
             cfg = replace(cfg, channels=self.channels or cfg.channels, hidden=self.hidden or cfg.hidden)
         return cfg
@@ -147,7 +156,7 @@ class DQNConfig:
     def options(self) -> dict[str, Any]:
         """The algorithm switches and hyper-parameters recorded in a checkpoint."""
         skip = {"out", "metrics", "threads", "nice", "levels", "dir", "heu", "seed", "total_steps",
-                "stop_at_optimum", "physics"}
+                "stop_at_optimum", "physics", "total_episodes", "eval_every_episodes"}
         d = {k: v for k, v in asdict(self).items() if k not in skip}
         d["physics"] = self.physics
         d["seed"] = self.seed
@@ -165,7 +174,7 @@ class DQNConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "seed": dict(double=False, dueling=False, n_step=1, huber=False, optimizer="rmsprop", lr=1e-4,
                  gamma=0.99, reward_scale=1.0),
-    "tuned": dict(double=True, dueling=True, n_step=3, huber=True, optimizer="adam", lr=1e-3,
+    "tuned": dict(double=True, dueling=True, local_head=True, n_step=3, huber=True, optimizer="adam", lr=1e-3,
                   gamma=0.8, reward_scale=0.02, batch_size=128, num_envs=32, learning_starts=2_000,
                   eps_start=0.5, eps_end=0.02, eps_decay_steps=20_000, target_update=250,
                   eval_every=2_000),
@@ -610,12 +619,15 @@ class Trainer:
                        dynamic_ncols=True, desc=f"train {cfg.levels} levels")
         start = time.perf_counter()
         next_eval = (self.step // cfg.eval_every + 1) * cfg.eval_every
+        by_games = cfg.eval_every_episodes > 0
+        next_eval_games = (self.episode // max(cfg.eval_every_episodes, 1) + 1) * cfg.eval_every_episodes
         min_fill = max(cfg.batch_size, min(cfg.learning_starts, cfg.buffer_size // 2))
         reached = False
         loss = qmean = float("nan")
         self.net.train()
         try:
-            while self.step < cfg.total_steps and not stop_event.is_set():
+            while (self.step < cfg.total_steps and not stop_event.is_set()
+                   and not (cfg.total_episodes and self.episode >= cfg.total_episodes)):
                 obs, masks = env.observe()
                 eps = cfg.epsilon(self.step)
                 actions = env.random_actions()
@@ -643,8 +655,13 @@ class Trainer:
                         log.log(self.step, self.episode, "charts/SPS", self.step / max(time.perf_counter() - start, 1e-9))
                 if bar is not None:
                     bar.update(min(cfg.num_envs, cfg.total_steps - bar.n))
-                if self.step >= next_eval or self.step >= cfg.total_steps or stop_event.is_set():
-                    next_eval += cfg.eval_every
+                out_of_games = bool(cfg.total_episodes) and self.episode >= cfg.total_episodes
+                due = self.episode >= next_eval_games if by_games else self.step >= next_eval
+                if due or out_of_games or self.step >= cfg.total_steps or stop_event.is_set():
+                    while next_eval <= self.step:
+                        next_eval += cfg.eval_every
+                    while by_games and next_eval_games <= self.episode:
+                        next_eval_games += cfg.eval_every_episodes
                     v = self.validate()
                     self.history.append({"step": self.step, "episode": self.episode, **v})
                     log.log(self.step, self.episode, "eval/greedy_moves", v["moves"])

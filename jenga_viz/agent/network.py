@@ -54,14 +54,18 @@ class NetConfig:
     heu_hidden: int = 16
     #: Number of (2, 3) convolution layers.
     conv_layers: int = 1
+    #: Add a per-level advantage term shared by all levels (a convolutional head) to the
+    #: fully connected one: what is learnt about one level's pattern carries to every level.
+    local_head: bool = False
 
     @classmethod
-    def for_levels(cls, levels: int, *, dir: bool = True, heu: bool = True, dueling: bool = True) -> "NetConfig":
+    def for_levels(cls, levels: int, *, dir: bool = True, heu: bool = True, dueling: bool = True,
+                   local_head: bool = False) -> "NetConfig":
         """The seed's "scale the model complexity with the height": wider layers for taller towers."""
         if isinstance(levels, bool) or not isinstance(levels, int) or levels < 2:
             raise ValueError(f"levels must be a whole number >= 2, got {levels!r}")
         return cls(levels=levels, h_max=h_max_for(levels), dir=dir, heu=heu, dueling=dueling,
-                   channels=min(24, 8 + levels // 2), hidden=64 + 4 * levels)
+                   channels=min(24, 8 + levels // 2), hidden=64 + 4 * levels, local_head=local_head)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -161,6 +165,10 @@ class QNetwork(nn.Module):
             joint += cfg.heu_hidden
         self.joint = nn.Sequential(nn.Linear(joint, cfg.hidden), nn.ReLU())
         self.advantage = nn.Linear(cfg.hidden, cfg.n_actions)
+        if cfg.local_head:
+            # Row i sees level i and the one above it (a zero row is padded on top).
+            self.local_conv = RowConv2d(2 if cfg.dir else 1, c)
+            self.local_fc = nn.Sequential(nn.Linear(3 * c, 32), nn.ReLU(), nn.Linear(32, 3))
         if cfg.dueling:
             self.value = nn.Linear(cfg.hidden, 1)
 
@@ -169,12 +177,18 @@ class QNetwork(nn.Module):
         n, ch, h, w = boards.shape
         rows = boards.permute(0, 2, 3, 1).reshape(n, h, w * ch)
         x = self.embed(self.conv(rows))
+        local = None
+        if self.cfg.local_head:
+            padded = torch.cat([rows.new_zeros(n, 1, w * ch), rows], dim=1)
+            local = self.local_fc(torch.relu(self.local_conv(padded))).reshape(n, 3 * h)
         if self.cfg.heu:
             if heu is None:
                 raise ValueError("this network uses heuristic features: pass them")
             x = torch.cat([x, self.heu_fc(heu)], dim=1)
         x = self.joint(x)
         adv = self.advantage(x)
+        if local is not None:
+            adv = adv + local
         if not self.cfg.dueling:
             return adv
         return self.value(x) + adv - adv.mean(dim=1, keepdim=True)

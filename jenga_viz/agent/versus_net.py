@@ -73,7 +73,7 @@ class VersusNetConfig:
     #: Width of the global embedding.
     hidden: int = 96
     #: Width of the per-level head's hidden layer.
-    row_hidden: int = 64
+    row_hidden: int = 32
     #: Counts of full / side-gap takeable levels after each move, as head inputs.
     move_features: bool = True
 
@@ -256,23 +256,32 @@ class VersusQNet(nn.Module):
         self.trunk = nn.Sequential(nn.Linear(hid + 16 + n_counts, hid), nn.ReLU(),
                                    nn.Linear(hid, hid), nn.ReLU())
         r = cfg.row_hidden
-        self.row_embed = nn.Embedding(8 * 4 * 3, r)          # (row code, slot)
+        # Only takeable rows can be moved from, so the head runs for takeable row codes
+        # only (pattern x direction = 16 codes, x 3 slots); other rows are always masked.
+        codes = np.array([c for c in range(32) if c >> 1 & 1])
+        self.register_buffer("code_slot", torch.from_numpy(codes), persistent=False)
+        self.row_embed = nn.Embedding(len(codes) * 3, r)     # (takeable row code, slot)
         self.row_from_global = nn.Linear(hid, r)
         if cfg.move_features:
             self.full_after = nn.Embedding(h + 2, r)
             self.gap_after = nn.Embedding(h + 2, r)
-            d_full, d_gap, topples = removal_table()
-            codes = np.arange(32)
+            d_full, d_gap, _ = removal_table()
             pat = codes // 4
-            self.register_buffer("d_full", torch.from_numpy(d_full[pat]).reshape(1, 32 * 3), persistent=False)
-            self.register_buffer("d_gap", torch.from_numpy(d_gap[pat]).reshape(1, 32 * 3), persistent=False)
+            self.register_buffer("d_full", torch.from_numpy(d_full[pat]).reshape(1, -1), persistent=False)
+            self.register_buffer("d_gap", torch.from_numpy(d_gap[pat]).reshape(1, -1), persistent=False)
+        # row code -> index among the takeable codes (non-takeable codes -> a padding row)
+        lookup = np.full(32, len(codes), np.int64)
+        lookup[codes] = np.arange(len(codes))
+        self.register_buffer("code_index", torch.from_numpy(lookup), persistent=False)
+        self.n_codes = len(codes)
         self.hidden2 = nn.Linear(r, r)
         self.out = nn.Linear(r, 1)
 
     def forward(self, board: torch.Tensor, heu: torch.Tensor, counts: torch.Tensor,
                 row_code: torch.Tensor, n_full: torch.Tensor | None = None,
                 n_gap: torch.Tensor | None = None) -> torch.Tensor:
-        """Q-values ``(B, 3H)`` in the seed's flat action order (unmasked)."""
+        """Q-values ``(B, 3H)`` in the seed's flat action order (unmasked; rows that are not
+        takeable read 0)."""
         b = board.shape[0]
         h = self.cfg.h_max
         x = self.conv(board).reshape(b, -1)
@@ -281,14 +290,16 @@ class VersusQNet(nn.Module):
             parts.append(counts)
         g = self.trunk(torch.cat(parts, dim=1))
         # Every (row code, slot) pair gets the same head output within a position, so the
-        # head runs once per pair (96) rather than once per action (3H); rows look it up.
-        pre = self.row_from_global(g)[:, None, :] + self.row_embed.weight[None]        # (B, 96, r)
+        # head runs once per pair (48) rather than once per action (3H); rows look it up.
+        pre = self.row_from_global(g)[:, None, :] + self.row_embed.weight[None]        # (B, 48, r)
         if self.cfg.move_features:
             f_after = (n_full[:, None] + self.d_full).clamp(0, h + 1)
             g_after = (n_gap[:, None] + self.d_gap).clamp(0, h + 1)
             pre = pre + self.full_after(f_after) + self.gap_after(g_after)
-        q_pairs = self.out(torch.relu(self.hidden2(torch.relu(pre)))).reshape(b, 32, 3)
-        q_levels = q_pairs.gather(1, row_code[:, :, None].expand(-1, -1, 3))           # (B, H, 3)
+        q_pairs = self.out(torch.relu(self.hidden2(torch.relu(pre)))).reshape(b, self.n_codes, 3)
+        q_pairs = torch.cat([q_pairs, q_pairs.new_zeros(b, 1, 3)], dim=1)             # padding row
+        idx = self.code_index[row_code]                                                # (B, H)
+        q_levels = q_pairs.gather(1, idx[:, :, None].expand(-1, -1, 3))                # (B, H, 3)
         return q_levels.flip(1).reshape(b, -1)
 
     def q_encoded(self, enc: Encoded) -> torch.Tensor:
