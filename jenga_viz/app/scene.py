@@ -25,8 +25,12 @@ WOOD_TONES = np.array([
 ], dtype=np.uint8)
 GREY = (128, 128, 128)
 STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
-_POS_EPS = 1e-5   # metres: smaller motions are not worth a message
-_QUAT_EPS = 1e-5
+# A block counts as at rest, and is not sent, until it has moved 0.25 mm or turned
+# ~0.17 degrees from the pose last *sent* (under half a pixel in the default view). The
+# simulated tower shivers by ~0.1 mm a frame while it settles (about 3 mm/s, which the
+# physics itself calls rest); a slow drift is still sent once it adds up.
+_POS_EPS = 2.5e-4
+_QUAT_EPS = 1.5e-3
 
 
 def _convex_face(points: list[np.ndarray]) -> list[list[np.ndarray]]:

@@ -130,7 +130,6 @@ class GameSession:
         self.note = ""
         self.panels.show_hint("")
         self.scene.build(self.backend.block_dimensions(), *self.backend.poses())
-        self.panels.layout.value = tower.layout()
         self._refresh()
 
     def _refresh(self) -> None:
@@ -155,6 +154,7 @@ class GameSession:
             lines.append(f"_{self.note}_")
         lines.append(f"Engine: {engine}")
         self.panels.status.content = "\n\n".join(lines)
+        self.panels.layout.value = t.layout()
         self.panels.undo.disabled = not self.history
         if self.q_overlay:
             self._paint_q()
