@@ -212,7 +212,8 @@ class PhysicsTower:
                 body = p.createMultiBody(float(level_mass[slot]), col,
                                          basePosition=[v * SCALE for v in pos], baseOrientation=orn,
                                          useMaximalCoordinates=True, physicsClientId=c)
-                p.changeDynamics(body, -1, lateralFriction=self._wood, frictionAnchor=int(FRICTION_ANCHOR), physicsClientId=c)
+                p.changeDynamics(body, -1, lateralFriction=self._wood, frictionAnchor=int(FRICTION_ANCHOR),
+                                 physicsClientId=c)
                 bodies.append(body)
                 dims.append(d)
                 masses.append(float(level_mass[slot]))

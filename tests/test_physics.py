@@ -116,7 +116,7 @@ def test_push_needs_more_force_low_in_the_tower() -> None:
     assert forces[1] > 2 * forces[15] > 0
 
 
-def test_teleport_moves_the_same_body_to_the_top(fresh18: PhysicsTower) -> None:
+def test_teleport_moves_the_same_body_to_the_top() -> None:
     with PhysicsTower.from_tower(FULL18, seed=1) as pt:
         index = pt.block_slots().index((2, 0))
         result = pt.extract((2, 0))
