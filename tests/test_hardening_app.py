@@ -1,0 +1,300 @@
+"""Hardening: the web app against malformed websocket traffic and out-of-range GUI values.
+
+A real ``jenga-viz serve`` runs in a subprocess (so its stderr shows every exception it
+printed); tabs are ``Probe`` clients speaking viser's own protocol (msgpack over a
+websocket). One connection sends garbage - bytes that are not msgpack, messages of no
+known type, fields of the wrong type, text frames, a 40 MB frame - and values no
+control offers (a level count of 1000, NaN, a path where a choice belongs). What a
+user would see go wrong: the server dies or stops answering, another tab's game
+changes or stalls, a refused value still changed the game, or the server listens on
+every interface by default.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgspec
+import pytest
+
+pytest.importorskip("viser")
+from jenga_viz.app.probe import Probe  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.timeout(240)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """``jenga-viz serve`` in a subprocess, stderr to a file we can read at any time."""
+
+    def __init__(self, tmp: Path, *args: str) -> None:
+        self.port = free_port()
+        self.err_path = tmp / f"serve-{self.port}.err"
+        self.out_path = tmp / f"serve-{self.port}.out"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "jenga_viz.cli", "serve", "--port", str(self.port), *args],
+            stdout=open(self.out_path, "w"), stderr=open(self.err_path, "w"), cwd=REPO)
+        deadline = time.monotonic() + 90
+        while "open http" not in self.out_path.read_text():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"server did not start: {self.err_path.read_text()[-2000:]}")
+            time.sleep(0.2)
+
+    @property
+    def stderr(self) -> str:
+        return self.err_path.read_text()
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(20)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = Server(tmp_path_factory.mktemp("serve"), "--physics", "rules", "--levels", "5")
+    yield s
+    s.stop()
+
+
+def tab(server: Server) -> Probe:
+    p = Probe("127.0.0.1", server.port)
+    p.wait_until(lambda: "Blocks:" in p.status(), 30)
+    p.set_value("GuiSliderMessage", "Speed", 4.0)  # short animations
+    return p
+
+
+def moves(p: Probe) -> int:
+    m = re.search(r"Moves: (\d+)", p.status())
+    assert m, p.status()
+    return int(m.group(1))
+
+
+def play_one_legal(p: Probe) -> None:
+    """One move through the page: "Agent move" (always a legal move); a finished game is restarted first."""
+    st = p.status()
+    if any(w in st for w in ("fell", "No legal move", "No safe move", "toppled")):
+        p.set_value("GuiSliderMessage", "Levels", 5)
+        p.press("New game")
+        p.wait_until(lambda: "Moves: 0" in p.status(), 20)
+    n = moves(p)
+    p.press("Agent move")
+    p.wait_until(lambda: moves(p) == n + 1, 30)
+
+
+def raw_frames() -> list[bytes | str]:
+    enc = msgspec.msgpack.encode
+    return [
+        b"", b"\x00", b"\xff\xff\xff\xff", os.urandom(64), "a text frame, not bytes",
+        enc(123), enc([1, 2, 3]), enc({}), enc({"no_type": 1}),
+        enc({"type": "NoSuchMessage"}), enc({"type": 42}),
+        enc({"type": "GuiUpdateMessage"}),
+        enc({"type": "GuiUpdateMessage", "uuid": 5, "updates": "x"}),
+        enc({"type": "GuiUpdateMessage", "uuid": "no-such-uuid", "updates": {"value": 1}}),
+        enc({"type": "SceneNodeClickMessage", "name": None}),
+        enc({"type": "SceneNodeClickMessage", "name": "/tower/block_99999", "instance_index": None,
+             "ray_origin": [0, 0, 0], "ray_direction": [0, 0, 1], "screen_pos": [0.5, 0.5], "modifier": None}),
+        enc({"type": "SceneNodeClickMessage", "name": "/tower/block_-1", "instance_index": None,
+             "ray_origin": [0, 0, 0], "ray_direction": [0, 0, 1], "screen_pos": [0.5, 0.5], "modifier": None}),
+        enc({"type": "ViewerCameraMessage", "wxyz": "bad"}),
+        enc({"type": "FileTransferStartUpload", "source_component_uuid": "x", "transfer_uuid": "t",
+             "filename": "../../../../tmp/pwned", "mime_type": "text/plain", "part_count": 1, "size_bytes": 4}),
+        enc({"type": "FileTransferPart", "source_component_uuid": "x", "transfer_uuid": "t",
+             "filename": "../../../../tmp/pwned", "mime_type": "text/plain", "part_index": 0, "content": b"pwn!"}),
+    ]
+
+
+async def _send_raw(port: int, frames: list) -> list[str]:
+    """Each frame on its own fresh connection (viser drops a connection whose message it cannot decode)."""
+    import viser
+    import websockets
+
+    outcomes = []
+    for frame in frames:
+        try:
+            async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
+                                          max_size=None, open_timeout=20) as ws:
+                await ws.send(frame)
+                try:
+                    await asyncio.wait_for(ws.recv(), 2)
+                    outcomes.append("open")
+                except asyncio.TimeoutError:
+                    outcomes.append("open")
+                except websockets.ConnectionClosed:
+                    outcomes.append("closed")
+        except (OSError, websockets.InvalidHandshake) as exc:
+            outcomes.append(f"refused: {exc}")
+    return outcomes
+
+
+def test_malformed_frames_do_not_crash_the_server_or_disturb_another_tab(server: Server) -> None:
+    a = tab(server)
+    try:
+        play_one_legal(a)
+        status = a.status()
+        outcomes = asyncio.run(_send_raw(server.port, raw_frames()))
+        assert not any(o.startswith("refused") for o in outcomes), outcomes  # it kept accepting connections
+        assert server.alive()
+        assert a.status() == status  # tab A's game did not change
+        play_one_legal(a)            # and it still plays
+        assert not Path("/tmp/pwned").exists()
+    finally:
+        a.close()
+    b = tab(server)  # a new tab still gets a fresh game
+    try:
+        assert moves(b) == 0
+    finally:
+        b.close()
+
+
+def test_an_oversized_frame_is_dropped_and_the_server_stays_up(server: Server) -> None:
+    a = tab(server)
+    try:
+        big = msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": "x", "updates": {"value": "1" * (40 << 20)}})
+        asyncio.run(_send_raw(server.port, [big]))
+        assert server.alive()
+        play_one_legal(a)
+    finally:
+        a.close()
+
+
+def _values(p: Probe) -> dict[str, tuple[str, list]]:
+    """Out-of-range values for every input control the tab shows: label -> (message type, values)."""
+    nasty = [None, "", "../../etc/passwd", "/etc/passwd", [], {}, True, -1, 10**18, float("nan"), float("inf"), -1e308]
+    return {
+        "Levels": ("GuiSliderMessage", [1000, -5, 0, 2, 19, 3.5, float("nan"), "abc", "18; rm -rf /"] + nasty),
+        "Speed": ("GuiSliderMessage", [0, -4, 1e9, float("nan"), float("inf"), "fast"] + nasty),
+        "Mode": ("GuiDropdownMessage", ["Evil", "solo", "Watch\x00", "__import__('os')"] + nasty),
+        "Opponent": ("GuiDropdownMessage", ["superhuman", "dqn"] + nasty),
+        "Physics": ("GuiDropdownMessage", ["bullet", "/dev/zero"] + nasty),
+        "Extraction": ("GuiDropdownMessage", ["explode"] + nasty),
+        "Q-values": ("GuiCheckboxMessage", ["yes", 2] + nasty),
+        "Layout": ("GuiTextMessage", ["1" * 100_000, "111 " * 5000, "/etc/passwd", "111\n000\n111", "\x00" * 100,
+                                      "111 111 112"] + nasty),
+    }
+
+
+def test_out_of_range_gui_values_change_nothing_and_the_tab_keeps_working(server: Server) -> None:
+    a, b = tab(server), tab(server)
+    try:
+        play_one_legal(b)
+        b_status = b.status()
+        before = a.status()
+        for label, (kind, values) in _values(a).items():
+            for v in values:
+                try:
+                    a.set_value(kind, label, v)
+                except KeyError:
+                    pytest.fail(f"the page has no {kind} labelled {label!r}")
+            # After each control's barrage, press the buttons that read it.
+            a.press("New game")
+            a.press("Import")
+        time.sleep(1.0)
+        assert server.alive()
+        # Nothing typed above is a valid position or level count the game should have started...
+        status = a.status()
+        assert "Moves: 0" in status and "Blocks: 15" in status, status
+        assert before.split("\n")[0] == status.split("\n")[0], (before, status)
+        # ...and the tab still plays once sane values are back.
+        a.set_value("GuiDropdownMessage", "Mode", "Solo")
+        a.set_value("GuiSliderMessage", "Speed", 4.0)
+        time.sleep(0.5)
+        play_one_legal(a)
+        # The other tab saw none of it.
+        assert b.status() == b_status
+        play_one_legal(b)
+    finally:
+        a.close()
+        b.close()
+
+
+def test_buttons_pressed_with_odd_payloads_and_clicks_on_forbidden_blocks(server: Server) -> None:
+    a = tab(server)
+    try:
+        uuid = a.find("GuiButtonMessage", "Agent move")
+        for updates in ({"value": "x"}, {"value": None}, {"label": "pwned"}, {"no_such_prop": 1}, {}):
+            a.send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": updates})
+        top = a.block_names()[-1]  # the top level's blocks are forbidden
+        n = moves(a)
+        for _ in range(5):
+            a.click_node(top)
+        time.sleep(0.5)
+        assert server.alive()
+        assert moves(a) >= n  # at most the odd "Agent move" presses played; the forbidden clicks did nothing
+        play_one_legal(a)
+    finally:
+        a.close()
+
+
+def test_no_exception_from_jenga_viz_code_reached_the_server_log(server: Server) -> None:
+    """Run last in this module: whatever viser printed about protocol garbage, none of our callbacks raised."""
+    err = server.stderr
+    ours = [block for block in err.split("Traceback (most recent call last):")[1:] if "jenga_viz/" in block]
+    assert not ours, ours[0][-3000:]
+
+
+# --- exposure -----------------------------------------------------------------------
+
+def _listening_addresses(pid: int, port: int) -> set[str]:
+    """Local addresses of TCP sockets in LISTEN state on ``port`` (from /proc, IPv4 and IPv6)."""
+    found = set()
+    for table in ("tcp", "tcp6"):
+        path = Path(f"/proc/{pid}/net/{table}")
+        if not path.exists():
+            continue
+        for line in path.read_text().splitlines()[1:]:
+            fields = line.split()
+            local, state = fields[1], fields[3]
+            addr, p = local.split(":")
+            if state == "0A" and int(p, 16) == port:
+                if table == "tcp":
+                    found.add(socket.inet_ntop(socket.AF_INET, bytes.fromhex(addr)[::-1]))
+                else:
+                    raw = bytes.fromhex(addr)
+                    found.add(socket.inet_ntop(socket.AF_INET6, b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4))))
+    return found
+
+
+def test_the_server_listens_on_loopback_only_by_default(server: Server) -> None:
+    addrs = _listening_addresses(server.proc.pid, server.port)
+    assert addrs, "found no listening socket"
+    assert addrs <= {"127.0.0.1", "::1"}, addrs
+
+
+def test_no_control_on_the_page_takes_a_file(server: Server) -> None:
+    """The page's controls: no upload button, and the one text box is layout notation, not a path."""
+    a = tab(server)
+    try:
+        kinds = {g["type"] for g in a.gui.values()}
+        assert not kinds & {"GuiUploadButtonMessage"}, kinds
+        texts = [g["props"].get("label") for g in a.gui.values() if g["type"] in ("GuiTextMessage",
+                                                                                   "GuiMultiSliderMessage")]
+        assert texts == ["Layout"], texts
+        a.set_value("GuiTextMessage", "Layout", str(REPO / "pyproject.toml"))
+        mark = a.mark()
+        a.press("Import")
+        _, r = a.wait_for(lambda r: r.message["type"] == "NotificationShowMessage", 10, mark)
+        assert "not imported" in r.message["props"]["title"].lower()
+        assert "[project]" not in str(r.message)  # the file's contents were not read back
+    finally:
+        a.close()
