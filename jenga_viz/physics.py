@@ -44,7 +44,7 @@ from typing import Callable, Literal
 import numpy as np
 import pybullet as p
 
-from .tower import FULL, Move, Tower, _lowest_free_slot
+from .tower import Move, Tower, place_on_top
 
 # --- block statistics (real units) ----------------------------------------------
 BLOCK_MEAN = (0.07477, 0.02505, 0.01464)  #: length, width, height in metres
@@ -125,17 +125,6 @@ class SettleResult:
     sim_seconds: float = 0.0
     at_rest: bool = False
     reason: str | None = None
-
-
-def _placed_levels(levels: list[int]) -> tuple[list[int], Move]:
-    """Where the pulled block goes (the rule of ``Tower.play``): the lowest free top slot."""
-    levels = list(levels)
-    if levels[-1] == FULL:
-        levels.append(0b001)
-        return levels, (len(levels) - 1, 0)
-    slot = _lowest_free_slot(levels[-1])
-    levels[-1] |= 1 << slot
-    return levels, (len(levels) - 1, slot)
 
 
 def _tilt_deg(quat_xyzw: tuple[float, float, float, float]) -> float:
@@ -466,7 +455,7 @@ class PhysicsTower:
                 self.tower = Tower(tuple(removed), self.tower.stability, True, f"pybullet: {hold.reason}")
                 return self._result(True, index, before, peak, steps_sim, start, rules_collapsed,
                                     hold.reason, None, drift)
-            placed_levels, placed = _placed_levels(removed)
+            placed_levels, placed = place_on_top(removed)
             self._place(index, placed, placed_levels)
             after = self._settle(PLACE_SECONDS, None, on_frame, fps)
             steps_sim += after.sim_seconds
@@ -493,7 +482,7 @@ class PhysicsTower:
                              rules_collapsed, reason, placed, drift)
 
     # moving blocks ----------------------------------------------------------------
-    def _place(self, index: int, target: Move, placed_levels: list[int]) -> None:
+    def _place(self, index: int, target: Move, placed_levels: tuple[int, ...]) -> None:
         """Drop body ``index`` into ``target`` on top of the tower, where the tower actually is.
 
         The tower creeps and leans a little (a millimetre or two after many moves), so the

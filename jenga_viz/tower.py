@@ -276,12 +276,7 @@ class Tower:
             why = stability_failure(tuple(levels), self.stability)
             if why is not None:
                 return Tower(tuple(levels), self.stability, True, why)
-        top = levels[-1]
-        if top == FULL:
-            levels.append(0b001)
-        else:
-            levels[-1] = top | (1 << _lowest_free_slot(top))
-        placed = tuple(levels)
+        placed, _ = place_on_top(levels)
         if self.stability != "zwick":
             why = stability_failure(placed, self.stability)
             if why is not None:
@@ -364,6 +359,18 @@ def _lowest_free_slot(pattern: int) -> int:
         if not pattern >> s & 1:
             return s
     raise ValueError("level is full")
+
+
+def place_on_top(levels: list[int] | tuple[int, ...]) -> tuple[tuple[int, ...], Move]:
+    """Where a pulled block goes: the lowest free slot of the top level, or slot 0 of a new
+    level when the top is full. Returns the new level patterns and the ``(level, slot)`` filled."""
+    levels = list(levels)
+    if levels[-1] == FULL:
+        levels.append(0b001)
+        return tuple(levels), (len(levels) - 1, 0)
+    slot = _lowest_free_slot(levels[-1])
+    levels[-1] |= 1 << slot
+    return tuple(levels), (len(levels) - 1, slot)
 
 
 def levels_to_board(levels: tuple[int, ...], h_max: int) -> np.ndarray:
