@@ -101,6 +101,9 @@ def test_multi_step_backups_follow_greedy_replies_and_cut_at_exploration():
     assert b[0] == (0.0, 1.0, 2)      # reply 1 greedy: follow it, the sign flips
     one = episode_backups(rewards, dones, greedy, n_step=1)
     assert one == [(0.0, -1.0, 1), (0.0, -1.0, 2), (0.0, -1.0, 3), (0.0, -1.0, 4), (1.0, 0.0, 4)]
+    disc = episode_backups(rewards, dones, greedy, n_step=16, gamma=0.9)
+    assert disc[3] == pytest.approx((-0.9, 0.0, 4)) and disc[2] == pytest.approx((0.81, 0.0, 4))
+    assert disc[1] == pytest.approx((0.0, -0.9, 2)) and disc[0] == pytest.approx((0.0, 0.81, 2))
     two = episode_backups(rewards, dones, [True] * 5, n_step=2)
     assert two[3] == (-1.0, 0.0, 4)    # two plies to the end
     assert two[2] == (0.0, -1.0, 3)    # three would be too many: one step, bootstrap at 3
@@ -278,3 +281,28 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
                     {"network": net.cfg.to_json()})
     with pytest.raises(VersusCheckpointError, match="does not fit"):
         VersusAgent.load(tmp_path / "mismatch.safetensors")
+
+
+# --- the shipped checkpoint -----------------------------------------------------------------
+
+def test_shipped_versus_checkpoint_loads_small_and_plays_legal_moves():
+    from jenga_viz.agent.versus import default_versus_checkpoint
+
+    path = default_versus_checkpoint()
+    assert path.stat().st_size < 5 * 1024 * 1024
+    agent = VersusAgent.load()
+    assert agent.metadata["mode"] == "versus" and agent.metadata["levels"] == list(range(6, 19))
+    assert agent.metadata["step"] > 0
+    for t in _random_towers(30, seed=5):
+        assert t.is_legal(agent.best_move(t))
+
+
+@pytest.mark.slow
+def test_shipped_versus_checkpoint_meets_the_issue_figures():
+    agent = VersusAgent.load()
+    kept = value_kept_on_random_positions(range(6, 19), positions=60, agent=agent, seed=11)
+    assert kept["value_kept_rate"] >= 0.99, kept
+    vs_random = evaluate_versus(list(range(6, 19)), "random", games=130, agent=agent, seed=11)
+    assert vs_random["wins"] >= 0.95 * vs_random["games"], vs_random
+    vs_solver = evaluate_versus(list(range(6, 19)), "solver", games=130, agent=agent, seed=11)
+    assert vs_solver["wins"] >= 0.95 * vs_solver["games"], vs_solver

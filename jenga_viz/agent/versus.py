@@ -107,7 +107,7 @@ def _check_levels(levels: Iterable[int]) -> list[int]:
 
 def versus_targets(rewards: torch.Tensor, dones: torch.Tensor, next_q_target: torch.Tensor,
                    next_mask: torch.Tensor, next_q_online: torch.Tensor | None = None,
-                   signs: torch.Tensor | None = None) -> torch.Tensor:
+                   signs: torch.Tensor | None = None, gamma: float = 1.0) -> torch.Tensor:
     """Zero-sum targets from the mover's view.
 
     One step (``signs`` None): ``rewards`` is ``-1`` where the move toppled, ``+1`` where
@@ -118,20 +118,22 @@ def versus_targets(rewards: torch.Tensor, dones: torch.Tensor, next_q_target: to
     all-false mask stays finite.
 
     Multi-step (:func:`episode_backups`): ``rewards`` is the signed outcome of a chain of
-    greedy replies and ``signs`` is ``-1`` or ``+1``, the sign of the bootstrap position's
-    best value from the mover's view (``-1`` when it is the opponent's move).
+    greedy replies and ``signs`` the factor on the bootstrap position's best value from the
+    mover's view (``-gamma`` when it is the opponent's move next, ``+gamma**2`` two plies on).
+    ``gamma`` (one-step only) discounts the opponent's value: with ``gamma < 1`` a win
+    sooner beats a win later, and a loss later beats a loss now.
     """
     chooser = next_q_target if next_q_online is None else next_q_online
     best = masked(chooser, next_mask).argmax(dim=1, keepdim=True)
     boot_value = next_q_target.gather(1, best).squeeze(1)
     boot_value = torch.where(next_mask.any(dim=1), boot_value, torch.zeros_like(boot_value))
     cont = (~dones.bool()).float()
-    sign = -torch.ones_like(rewards) if signs is None else signs
+    sign = torch.full_like(rewards, -gamma) if signs is None else signs
     return (rewards + cont * sign * boot_value).clamp(-1.0, 1.0)
 
 
 def episode_backups(rewards: Sequence[float], dones: Sequence[bool], greedy: Sequence[bool],
-                    n_step: int) -> list[tuple[float, float, int]]:
+                    n_step: int, gamma: float = 1.0) -> list[tuple[float, float, int]]:
     """Multi-step zero-sum backups for one finished game (Watkins-style cut at non-greedy replies).
 
     Move ``j`` was played from position ``j``; ``rewards[j]``/``dones[j]`` as in
@@ -141,7 +143,7 @@ def episode_backups(rewards: Sequence[float], dones: Sequence[bool], greedy: Seq
     follows the reply while it was greedy -- then ``-(value of the reply)`` is a sample of
     ``-max Q`` -- for at most ``n_step`` plies; a non-greedy reply (exploration, the random
     player, a past snapshot) cuts it, bootstrapping at the position that reply was made in.
-    ``n_step=1`` is the one-step target.
+    ``n_step=1`` is the one-step target. Each ply back multiplies by ``-gamma``.
     """
     n = len(rewards)
     out: list[tuple[float, float, int]] = [(0.0, 0.0, 0)] * n
@@ -151,9 +153,9 @@ def episode_backups(rewards: Sequence[float], dones: Sequence[bool], greedy: Seq
             out[j], length[j] = (float(rewards[j]), 0.0, j), 1
         elif j + 1 < n and greedy[j + 1] and length[j + 1] < n_step:
             c, sign, k = out[j + 1]
-            out[j], length[j] = (-c, -sign, k), length[j + 1] + 1
+            out[j], length[j] = (-gamma * c, -gamma * sign, k), length[j + 1] + 1
         else:
-            out[j], length[j] = (0.0, -1.0, j + 1), 1
+            out[j], length[j] = (0.0, -gamma, j + 1), 1
     return out
 
 
@@ -255,6 +257,9 @@ class VersusTrainConfig:
     #: Longest chain of greedy replies a backup follows before bootstrapping
     #: (:func:`episode_backups`); 1 is the plain one-step target.
     n_step: int = 128
+    #: Discount per ply: below 1, a quicker win and a slower loss score better, so in a
+    #: lost position the agent keeps the game going (the random player may still err).
+    gamma: float = 0.99
     #: Epsilon decays linearly from ``eps_start`` to ``eps_end`` over ``eps_decay_steps``
     #: steps (absolute, so a resumed run with more ``steps`` keeps the same schedule).
     eps_start: float = 1.0
@@ -568,7 +573,8 @@ def train_versus(levels: Iterable[int] = DEFAULT_LEVELS, steps: int = 20000, see
                 games_done += 1
                 ep = episodes[i]
                 final = envs.patterns[i].copy(), int(envs.heights[i])
-                backups = episode_backups([e[3] for e in ep], [e[4] for e in ep], [e[5] for e in ep], cfg.n_step)
+                backups = episode_backups([e[3] for e in ep], [e[4] for e in ep], [e[5] for e in ep], cfg.n_step,
+                                          cfg.gamma)
                 boot = [(ep[k][0], ep[k][1]) if k < len(ep) else final for _, _, k in backups]
                 replay.add(np.stack([e[0] for e in ep]), np.array([e[1] for e in ep]),
                            np.array([e[2] for e in ep]), np.array([b[0] for b in backups], np.float32),

@@ -23,7 +23,11 @@ Inputs, all computed from the level patterns (nothing from the solver):
   and side-gap takeable levels the removal leaves, and whether it topples. What a
   removal does to a level's pattern is asked of ``Tower.play`` once per (pattern, slot)
   (:func:`removal_table`), never re-decided here; the effect of the placed block on the
-  top is left for the network to learn from the top features.
+  top is left for the network to learn from the top features. With ``mod3_features``
+  the head also sees those counts modulo 3: the game is nim-like, its verdicts repeat
+  with period 3 in both counts (beyond the smallest counts), and this lets what is
+  learned at one count carry over to others. A hint from the rules' structure, like the
+  seed's heuristic features; which residues win is still learned from self-play.
 
 Output head: the Q-value of taking slot ``s`` from level ``k`` is
 ``out(relu(W2 relu(A g + E[code(k), s] + M_full[n_full'] + M_gap[n_gap'])))``, where ``g``
@@ -76,6 +80,9 @@ class VersusNetConfig:
     row_hidden: int = 32
     #: Counts of full / side-gap takeable levels after each move, as head inputs.
     move_features: bool = True
+    #: Those counts modulo 3 as well (the game is nim-like: residues repeat), so what is
+    #: learned at one count carries over to counts three apart (needs ``move_features``).
+    mod3_features: bool = True
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -265,6 +272,8 @@ class VersusQNet(nn.Module):
         if cfg.move_features:
             self.full_after = nn.Embedding(h + 2, r)
             self.gap_after = nn.Embedding(h + 2, r)
+            if cfg.mod3_features:
+                self.mod3_after = nn.Embedding(9, r)   # (full mod 3, gap mod 3)
             d_full, d_gap, _ = removal_table()
             pat = codes // 4
             self.register_buffer("d_full", torch.from_numpy(d_full[pat]).reshape(1, -1), persistent=False)
@@ -296,6 +305,8 @@ class VersusQNet(nn.Module):
             f_after = (n_full[:, None] + self.d_full).clamp(0, h + 1)
             g_after = (n_gap[:, None] + self.d_gap).clamp(0, h + 1)
             pre = pre + self.full_after(f_after) + self.gap_after(g_after)
+            if self.cfg.mod3_features:
+                pre = pre + self.mod3_after((f_after % 3) * 3 + g_after % 3)
         q_pairs = self.out(torch.relu(self.hidden2(torch.relu(pre)))).reshape(b, self.n_codes, 3)
         q_pairs = torch.cat([q_pairs, q_pairs.new_zeros(b, 1, 3)], dim=1)             # padding row
         idx = self.code_index[row_code]                                                # (B, H)
