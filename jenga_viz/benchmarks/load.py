@@ -1,0 +1,423 @@
+"""``jenga-viz bench load``: many concurrent tabs against one ``jenga-viz serve``.
+
+Starts ``jenga-viz serve`` as its own process on 127.0.0.1 (so its CPU time and memory
+are its own), then opens ``--clients`` tabs with :class:`jenga_viz.app.probe.Probe`,
+each a real websocket client speaking viser's protocol. For ``--seconds`` every tab,
+in its own thread, repeatedly does one of:
+
+* click a **legal** block (the lowest block on screen: level 0 is always takeable);
+* click a **forbidden** block (the highest: the top level never is);
+* press **"Agent move"**;
+
+waits for the move to finish (the status panel's ``Moves: N``), thinks for a random
+0.2-1.0 s and goes again; a finished game is restarted with "New game". Figures:
+
+* ``latency_ms``: from sending the click/press to the first message that answers it
+  (a pose update of the tower, a status update, or the refusal notification), p50/p99
+  overall and per action;
+* ``server``: CPU (percent of one core, from /proc) and resident memory at start (all
+  tabs connected) and end, memory growth in percent, thread count, and whether the
+  server printed any traceback (``server_exceptions``);
+* ``errors``: actions with no answer within 15 s, disconnects.
+
+Goals (issue 7): p99 <= 250 ms, memory growth <= 10 %, zero server exceptions.
+Loopback only; every loop is bounded by the deadline and stops by itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import random
+import re
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+#: Messages that show a tab the tower moved or its panel changed.
+_ANSWERS = ("SetPositionMessage", "SetOrientationMessage", "SceneNodeUpdateMessage", "GuiUpdateMessage",
+            "NotificationShowMessage")
+_GAME_OVER = ("fell", "toppled", "No legal move", "No safe move", "no legal move")
+_MOVES = re.compile(r"Moves: (\d+)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--clients", type=int, default=20, help="concurrent tabs (default 20)")
+    parser.add_argument("--seconds", type=float, default=60.0, help="how long the tabs play (default 60)")
+    parser.add_argument("--levels", type=int, default=18, help="tower levels each tab plays (default 18)")
+    parser.add_argument("--physics", choices=("pybullet", "rules"), default="pybullet",
+                        help="what the server offers (default pybullet; tabs past the cap get the rules engine)")
+    parser.add_argument("--physics-cap", type=int, default=4, help="the server's cap on physics games (default 4)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+
+
+# --- the server process ------------------------------------------------------------
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def proc_cpu_seconds(pid: int) -> float:
+    with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+        fields = fh.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def proc_status(pid: int) -> dict[str, int]:
+    """RSS (kB) and thread count from /proc/PID/status."""
+    out = {}
+    with open(f"/proc/{pid}/status", encoding="ascii") as fh:
+        for line in fh:
+            key, _, value = line.partition(":")
+            if key in ("VmRSS", "Threads"):
+                out[key] = int(value.split()[0])
+    return out
+
+
+def machine() -> dict[str, Any]:
+    model = ""
+    try:
+        for line in open("/proc/cpuinfo", encoding="utf-8"):
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": model or platform.processor(), "cores": os.cpu_count(), "python": platform.python_version(),
+            "load_average_at_start": os.getloadavg()[0]}
+
+
+class ServerProcess:
+    """``jenga-viz serve`` on 127.0.0.1 in a subprocess; its stderr kept in a file."""
+
+    def __init__(self, args: list[str], start_timeout: float = 120.0) -> None:
+        self.port = free_port()
+        self._dir = tempfile.TemporaryDirectory(prefix="jenga-bench-")
+        self.err_path = Path(self._dir.name) / "serve.err"
+        self.out_path = Path(self._dir.name) / "serve.out"
+        self._out = open(self.out_path, "w")
+        self._err = open(self.err_path, "w")
+        self.proc = subprocess.Popen([sys.executable, "-m", "jenga_viz.cli", "serve", "--host", "127.0.0.1",
+                                      "--port", str(self.port), *args], stdout=self._out, stderr=self._err,
+                                     stdin=subprocess.DEVNULL)
+        deadline = time.monotonic() + start_timeout
+        while "open http" not in self.out_path.read_text():
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.stop()
+                raise ValueError(f"jenga-viz serve did not start: {self.stderr()[-500:]}")
+            time.sleep(0.2)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stderr(self) -> str:
+        return self.err_path.read_text(errors="replace")
+
+    def tracebacks(self) -> list[str]:
+        """Tracebacks the server printed, each as its last line (the exception)."""
+        found = []
+        for block in self.stderr().split("Traceback (most recent call last):")[1:]:
+            lines = [ln for ln in block.strip().splitlines() if ln and not ln.startswith(" ")]
+            found.append(lines[0] if lines else "?")
+        return found
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        self._out.close()
+        self._err.close()
+
+
+class Sampler(threading.Thread):
+    """Samples a process's CPU and memory once a second until stopped."""
+
+    def __init__(self, pid: int, period: float = 1.0) -> None:
+        super().__init__(daemon=True, name="sampler")
+        self.pid, self.period = pid, period
+        self.samples: list[dict[str, float]] = []
+        self._halt = threading.Event()
+        self.t0 = time.perf_counter()
+
+    def run(self) -> None:
+        last_cpu, last_t = proc_cpu_seconds(self.pid), time.perf_counter()
+        while not self._halt.wait(self.period):
+            try:
+                cpu, st = proc_cpu_seconds(self.pid), proc_status(self.pid)
+            except (OSError, ValueError):
+                return
+            now = time.perf_counter()
+            self.samples.append({"t": round(now - self.t0, 2), "cpu_pct": 100 * (cpu - last_cpu) / (now - last_t),
+                                 "rss_mb": st.get("VmRSS", 0) / 1024, "threads": st.get("Threads", 0)})
+            last_cpu, last_t = cpu, now
+
+    def stop(self) -> None:
+        self._halt.set()
+        self.join(5)
+
+
+# --- one tab -----------------------------------------------------------------------
+
+def _make_probe_class():
+    from jenga_viz.app.probe import Probe
+
+    class LoadProbe(Probe):
+        """A Probe that also tracks where each block is (to find the lowest and highest)."""
+
+        def __init__(self, *a: Any, **kw: Any) -> None:
+            self.z: dict[str, float] = {}
+            super().__init__(*a, **kw)
+
+        def _absorb(self, m: dict) -> None:
+            super()._absorb(m)
+            name = str(m.get("name", ""))
+            if name.startswith("/tower/block_"):
+                t = m.get("type")
+                if t == "SetPositionMessage":
+                    self.z[name] = float(m["position"][2])
+                elif t == "RemoveSceneNodeMessage":
+                    self.z.pop(name, None)
+                elif t == "MeshMessage" and "position" in (m.get("props") or {}):
+                    self.z[name] = float(m["props"]["position"][2])
+
+        def lowest_and_highest(self) -> tuple[str, str] | None:
+            with self._lock:
+                if len(self.z) < 2:
+                    return None
+                ranked = sorted(self.z, key=self.z.get)
+                return ranked[0], ranked[-1]
+
+        def moves(self) -> int | None:
+            m = _MOVES.search(self.status())
+            return int(m.group(1)) if m else None
+
+        def forget(self) -> None:
+            """Drop received messages already looked at (the bench runs long; keep memory flat)."""
+            with self._lock:
+                self.received.clear()
+
+    return LoadProbe
+
+
+@dataclass
+class TabStats:
+    latency_ms: dict[str, list[float]] = field(default_factory=lambda: {"legal": [], "forbidden": [], "agent": []})
+    actions: int = 0
+    moves_made: int = 0
+    refusals: int = 0           #: forbidden clicks answered with a notification
+    busy: int = 0               #: "a move is still playing out"
+    new_games: int = 0
+    timeouts: int = 0
+    errors: list[str] = field(default_factory=list)
+
+
+def _answer(since: int):
+    def pred(r) -> bool:
+        t = r.message.get("type")
+        if t not in _ANSWERS:
+            return False
+        if t in ("SetPositionMessage", "SetOrientationMessage", "SceneNodeUpdateMessage"):
+            return str(r.message.get("name", "")).startswith("/tower/")
+        return True
+    return pred
+
+
+def _tab(probe_cls, port: int, deadline: dict[str, float], seed: int, stats: TabStats, ready: threading.Barrier) -> None:
+    rng = random.Random(seed)
+    p = None
+    try:
+        p = probe_cls("127.0.0.1", port, timeout=60)
+        p.wait_until(lambda: "Blocks:" in p.status() and p.lowest_and_highest() is not None, 60)
+        p.set_value("GuiSliderMessage", "Speed", 4.0)  # short animations: more actions per minute
+        try:
+            ready.wait(120)
+        except threading.BrokenBarrierError:
+            pass
+        while time.perf_counter() < deadline["t"]:
+            status = p.status()
+            if any(w in status for w in _GAME_OVER):
+                mark = p.mark()
+                p.press("New game")
+                p.wait_until(lambda: p.moves() == 0 and not any(w in p.status() for w in _GAME_OVER), 30)
+                stats.new_games += 1
+                time.sleep(0.3)
+                continue
+            ends = p.lowest_and_highest()
+            if ends is None:
+                time.sleep(0.1)
+                continue
+            kind = rng.choices(("legal", "forbidden", "agent"), weights=(2, 1, 1))[0]
+            before = p.moves() or 0
+            p.forget()
+            mark = p.mark()
+            t0 = time.perf_counter()
+            if kind == "agent":
+                p.press("Agent move")
+            else:
+                p.click_node(ends[0] if kind == "legal" else ends[1])
+            try:
+                _, r = p.wait_for(_answer(mark), 15, mark)
+            except TimeoutError:
+                stats.timeouts += 1
+                continue
+            stats.actions += 1
+            stats.latency_ms[kind].append((r.at - t0) * 1000)
+            if kind == "forbidden":
+                stats.refusals += r.message.get("type") == "NotificationShowMessage"
+            else:
+                try:  # the move plays out; wait until the status counts it (or says the tab was busy)
+                    p.wait_until(lambda: (p.moves() or 0) > before or any(w in p.status() for w in _GAME_OVER), 30)
+                    stats.moves_made += 1
+                except TimeoutError:
+                    stats.busy += 1
+            time.sleep(rng.uniform(0.2, 1.0))
+    except Exception as exc:  # a disconnect or a dead server is a result, not a crash of the bench
+        stats.errors.append(f"{type(exc).__name__}: {exc}")
+    finally:
+        if p is not None:
+            p.close()
+
+
+# --- the benchmark -----------------------------------------------------------------
+
+def _pct(xs: list[float], q: float) -> float | None:
+    if not xs:
+        return None
+    xs = sorted(xs)
+    k = min(len(xs) - 1, max(0, int(round(q / 100 * (len(xs) - 1)))))
+    return round(xs[k], 1)
+
+
+def _lat(xs: list[float]) -> dict[str, Any]:
+    return {"n": len(xs), "p50": _pct(xs, 50), "p99": _pct(xs, 99), "max": round(max(xs), 1) if xs else None,
+            "mean": round(statistics.fmean(xs), 1) if xs else None}
+
+
+def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0) -> dict[str, Any]:
+    """Run the load; returns the figures (see the module docstring)."""
+    if clients < 1 or clients > 200:
+        raise ValueError(f"--clients {clients}: choose 1 to 200")
+    if not 1 <= seconds <= 3600:
+        raise ValueError(f"--seconds {seconds}: choose 1 to 3600")
+    probe_cls = _make_probe_class()
+    info = machine()
+    server = ServerProcess(server_args)
+    try:
+        idle = proc_status(server.pid)
+        sampler = Sampler(server.pid)
+        stats = [TabStats() for _ in range(clients)]
+        ready = threading.Barrier(clients + 1)
+        far = time.perf_counter() + 10**6
+        deadline_box = {"t": far}
+        threads = []
+        for i in range(clients):
+            th = threading.Thread(target=_tab, args=(probe_cls, server.port, deadline_box, seed * 1000 + i, stats[i],
+                                                     ready), daemon=True, name=f"tab-{i}")
+            threads.append(th)
+        # Deadline fixed once every tab is connected (connecting 20 tabs takes a while).
+        t_connect = time.perf_counter()
+        for th in threads:
+            th.start()
+        try:
+            ready.wait(180)
+        except threading.BrokenBarrierError:
+            pass
+        connect_s = time.perf_counter() - t_connect
+        start = proc_status(server.pid)
+        cpu0, t0 = proc_cpu_seconds(server.pid), time.perf_counter()
+        sampler.t0 = time.perf_counter()
+        sampler.start()
+        deadline = time.perf_counter() + seconds
+        deadline_box["t"] = deadline  # the tabs read it on every turn of their loop
+        for th in threads:
+            th.join(max(1.0, deadline - time.perf_counter()) + 60)
+        sampler.stop()
+        elapsed = time.perf_counter() - t0
+        alive = server.alive()
+        end = proc_status(server.pid) if alive else {}
+        cpu = (proc_cpu_seconds(server.pid) - cpu0) if alive else None
+        # Memory once every tab has gone: what the server keeps (a leak) vs what it was holding for them.
+        time.sleep(5.0)
+        after = proc_status(server.pid) if server.alive() else {}
+        tracebacks = server.tracebacks()
+    finally:
+        server.stop()
+    all_lat = [x for s in stats for v in s.latency_ms.values() for x in v]
+    samples = sampler.samples
+    start_rss, end_rss = start.get("VmRSS", 0) / 1024, end.get("VmRSS", 0) / 1024
+    head = samples[: max(1, len(samples) // 10)]
+    tail = samples[-max(1, len(samples) // 10):]
+    errors = [e for s in stats for e in s.errors]
+    result = {
+        "clients": clients, "seconds": seconds, "server_args": server_args, "connect_s": round(connect_s, 1),
+        "actions": sum(s.actions for s in stats), "moves_made": sum(s.moves_made for s in stats),
+        "refusals": sum(s.refusals for s in stats), "new_games": sum(s.new_games for s in stats),
+        "latency_ms": {"all": _lat(all_lat), **{k: _lat([x for s in stats for x in s.latency_ms[k]])
+                                              for k in ("legal", "forbidden", "agent")}},
+        "server": {
+            "alive_at_end": alive,
+            "rss_mb_idle": round(idle.get("VmRSS", 0) / 1024, 1),
+            "rss_mb_start": round(start_rss, 1), "rss_mb_end": round(end_rss, 1),
+            "rss_growth_pct": round(100 * (end_rss - start_rss) / start_rss, 1) if start_rss and end_rss else None,
+            "rss_mb_after_tabs_closed": round(after.get("VmRSS", 0) / 1024, 1),
+            "threads_start": start.get("Threads"), "threads_end": end.get("Threads"),
+            "cpu_pct_mean": round(100 * cpu / elapsed, 1) if cpu is not None else None,
+            "cpu_pct_first_10pct": round(statistics.fmean(s["cpu_pct"] for s in head), 1) if samples else None,
+            "cpu_pct_last_10pct": round(statistics.fmean(s["cpu_pct"] for s in tail), 1) if samples else None,
+            "server_exceptions": len(tracebacks), "exception_lines": sorted(set(tracebacks))[:10],
+        },
+        "errors": {"timeouts": sum(s.timeouts for s in stats), "busy_refusals": sum(s.busy for s in stats),
+                   "tab_errors": len(errors), "tab_error_lines": sorted(set(errors))[:10]},
+        "memory_over_time": [{"t": s["t"], "rss_mb": round(s["rss_mb"], 1), "cpu_pct": round(s["cpu_pct"], 1)}
+                             for s in samples[:: max(1, len(samples) // 12)]],
+        "machine": info,
+    }
+    lat99 = result["latency_ms"]["all"]["p99"]
+    result["goals"] = {
+        "p99_le_250ms": lat99 is not None and lat99 <= 250,
+        "memory_growth_le_10pct": result["server"]["rss_growth_pct"] is not None
+        and result["server"]["rss_growth_pct"] <= 10,
+        "zero_server_exceptions": alive and not tracebacks,
+    }
+    return result
+
+
+def run(args: argparse.Namespace) -> int:
+    server_args = ["--levels", str(args.levels), "--physics", args.physics, "--physics-cap", str(args.physics_cap)]
+    r = measure(args.clients, args.seconds, server_args, args.seed)
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    lat, srv, err = r["latency_ms"], r["server"], r["errors"]
+    print(f"jenga-viz bench load: {r['clients']} tabs for {r['seconds']:.0f} s on {r['machine']['cores']} cores "
+          f"({r['machine']['cpu']}), server {' '.join(r['server_args'])}")
+    print(f"  actions {r['actions']} (moves {r['moves_made']}, refusals {r['refusals']}, new games {r['new_games']})")
+    for k in ("all", "legal", "forbidden", "agent"):
+        v = lat[k]
+        print(f"  click -> update {k:>9}: p50 {v['p50']} ms  p99 {v['p99']} ms  max {v['max']} ms  (n={v['n']})")
+    print(f"  server CPU {srv['cpu_pct_mean']}% of a core (first 10% {srv['cpu_pct_first_10pct']}%, "
+          f"last 10% {srv['cpu_pct_last_10pct']}%); RSS {srv['rss_mb_start']} -> {srv['rss_mb_end']} MB "
+          f"({srv['rss_growth_pct']}%); threads {srv['threads_start']} -> {srv['threads_end']}")
+    print(f"  server exceptions {srv['server_exceptions']}; timeouts {err['timeouts']}; tab errors {err['tab_errors']}")
+    print(f"  goals: {r['goals']}")
+    return 0
