@@ -47,9 +47,8 @@ def connect(app: JengaApp, fast: bool = True) -> tuple[Probe, object]:
     """A tab on ``app``, waited on until its tower is shown; returns (probe, its session)."""
     before = set(app.sessions)
     p = Probe("127.0.0.1", app.config.port)
-    p.wait_until(lambda: "Blocks:" in p.status(), 20)
+    p.wait_until(lambda: "Blocks:" in p.status() and len(set(app.sessions) - before) == 1, 20)
     new = set(app.sessions) - before
-    assert len(new) == 1
     session = app.sessions[new.pop()]
     if fast:
         p.set_value("GuiSliderMessage", "Speed", 4.0)
@@ -155,8 +154,10 @@ def test_blocks_at_rest_are_not_sent_and_a_move_streams_frames(make_app):
         poses = [r.message for r in p.received[mark:]
                  if r.message["type"] in ("SetPositionMessage", "SetOrientationMessage")]
         assert {m["name"] for m in poses} == {moved}, "blocks at rest were sent"
+        # A one-second move at 30 frames/s; the first sub-0.25 mm nudges of a pull are not sent.
+        assert len(session.timing.frame_times) >= 30
         frames = [m for m in poses if m["type"] == "SetPositionMessage"]
-        assert len(frames) >= 30, f"a one-second move streamed only {len(frames)} frames"
+        assert len(frames) >= 25, f"a one-second move streamed only {len(frames)} frames"
         mark = p.mark()
         time.sleep(0.5)
         assert not [r for r in p.received[mark:] if r.message["type"] == "SetPositionMessage"]
@@ -310,7 +311,7 @@ def test_q_overlay_paints_legal_blocks_greys_forbidden_and_lists_the_top_three(m
 
 def test_without_a_trained_agent_the_page_says_so_instead_of_showing_q_values(make_app):
     app = make_app()
-    app.agents = type(app.agents)()  # no agent, whatever is on disk
+    app.agents = type(app.agents)(use_shipped=False)  # no agent, whatever is on disk
     p, session = connect(app)
     with p:
         p.set_value("GuiCheckboxMessage", "Q-values", True)
@@ -395,3 +396,18 @@ def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
         app.trainer.out.write_bytes(b"damaged")
         app.new_checkpoint(app.trainer.out, {})
         assert app.agents.get() is before
+
+
+def test_switching_engine_mid_game_keeps_the_position(make_app):
+    app = make_app(levels=4)
+    p, session = connect(app)
+    with p:
+        p.click_node(block_name(session, (0, 1)))
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        position = session.tower
+        p.set_value("GuiDropdownMessage", "Physics", "pybullet")
+        p.wait_until(lambda: session.backend.name == "pybullet" and "Engine: pybullet" in p.status(), 20)
+        assert session.tower == position and "Moves: 1" in p.status()
+        p.press("Undo")   # undo rebuilds the physics from the rules state
+        p.wait_until(lambda: "Moves: 0" in p.status(), 20)
+        assert session.tower == Tower.initial(4) and session.backend.name == "pybullet"

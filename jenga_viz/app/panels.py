@@ -69,9 +69,10 @@ class Panels:
         with gui.add_folder("New game"):
             self.levels = gui.add_slider("Levels", min=MIN_LEVELS, max=MAX_LEVELS, step=1, initial_value=levels)
             self.physics = gui.add_dropdown("Physics", (PHYSICS, RULES), initial_value=physics,
-                                            hint="pybullet simulates the tower; rules shows the rules engine's view")
+                                            hint="pybullet simulates the tower; rules shows the rules engine's view. "
+                                                 "Switching keeps the position (the tower is rebuilt)")
             self.extract = gui.add_dropdown("Extraction", EXTRACT_MODES, initial_value=extract,
-                                            hint="teleport: the block leaves at once; push: a finger pushes it out")
+                                            hint="teleport: the block leaves at once; push: a pusher slides it out")
             self.new_game = gui.add_button("New game")
         with gui.add_folder("Position", expand_by_default=False):
             self.layout = gui.add_text("Layout", "", hint="Layout notation: groups of three 0/1 digits, top level first")
@@ -99,6 +100,9 @@ class Panels:
         self.speed.on_update(lambda _e: s.set_speed(float(self.speed.value)))
         self.new_game.on_click(lambda _e: s.new_game(int(self.levels.value), str(self.physics.value),
                                                      str(self.extract.value)))
+        # Only the person's changes count: a value the session sets itself fires on_update too.
+        self.physics.on_update(lambda e: e.client is not None and s.set_engine(str(self.physics.value)))
+        self.extract.on_update(lambda e: e.client is not None and s.set_extract(str(self.extract.value)))
         self.export.on_click(lambda _e: s.export_layout())
         self.import_.on_click(lambda _e: s.import_layout(str(self.layout.value)))
         if self.pause is not None:

@@ -63,10 +63,11 @@ class AgentSlot:
 
     FALLBACK_LABEL = "No trained agent loaded: the agent plays random legal moves (fallback)"
 
-    def __init__(self) -> None:
+    def __init__(self, use_shipped: bool = True) -> None:
         self._lock = threading.Lock()
         self._info = AgentInfo(None, self.FALLBACK_LABEL)
         self._shipped: dict[int, AgentInfo | None] = {}
+        self._use_shipped = use_shipped
 
     def get(self) -> AgentInfo:
         """The primary agent."""
@@ -81,7 +82,7 @@ class AgentSlot:
         with self._lock:
             if levels not in self._shipped:
                 self._shipped[levels] = None
-                path = default_checkpoint(levels)
+                path = default_checkpoint(levels) if self._use_shipped else None
                 if path is not None:
                     try:
                         agent = load_agent(path)

@@ -436,6 +436,33 @@ class GameSession:
         finally:
             self.busy.release()
 
+    def set_engine(self, kind: str) -> None:
+        """Switch pybullet <-> rules keeping the position and history (the tower is rebuilt)."""
+        if kind not in (PHYSICS, RULES) or kind == self.backend.name:
+            return
+        if self._refuse_if_busy():
+            self.panels.physics.value = self.backend.name
+            return
+        try:
+            if self.game_over:
+                self.notify("Engine not switched", "The tower has fallen: press New game or Undo first.")
+                self.panels.physics.value = self.backend.name
+                return
+            got = self._claim_engine(kind, announce=True)
+            if got != self.backend.name:
+                self._start(self.tower, got, self.history, self.moves)
+        finally:
+            self.busy.release()
+
+    def set_extract(self, mode: str) -> None:
+        if mode not in ("teleport", "push"):
+            return
+        self.extract = mode
+        with self.busy:  # the backend is not touched mid-move
+            if hasattr(self.backend, "extract_mode"):
+                self.backend.extract_mode = mode
+        self._refresh()
+
     def export_layout(self) -> None:
         self.panels.layout.value = self.tower.layout()
         self.notify("Position exported", f"Layout: {self.tower.layout()}", seconds=8)
