@@ -181,6 +181,24 @@ def test_zwick_and_com_agree_on_every_reachable_five_level_position_with_full_le
             assert Tower.from_layout(text, "com").layout() == text
 
 
+def test_com_and_zwick_give_the_same_verdict_on_every_reachable_move() -> None:
+    # Claimed in the README: from a full tower, the level under an unfinished top is always
+    # full, so loads stay near the centre and the two models never disagree in play.
+    rng = random.Random(7)
+    moves = 0
+    for _ in range(400):
+        t = Tower.initial(rng.choice([3, 5, 10, 18]))
+        while t.legal_moves():
+            m = rng.choice(t.safe_moves() or t.legal_moves()) if rng.random() < 0.9 else rng.choice(t.legal_moves())
+            by_zwick, by_com = t.play(m), Tower(t.levels, "com").play(m)
+            assert by_zwick.collapsed == by_com.collapsed, (t.layout(), m)
+            moves += 1
+            if by_zwick.collapsed:
+                break
+            t = by_zwick
+    assert moves > 5000
+
+
 # --- encodings --------------------------------------------------------------------
 
 def test_layout_round_trip() -> None:
