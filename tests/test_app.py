@@ -411,3 +411,19 @@ def test_switching_engine_mid_game_keeps_the_position(make_app):
         p.press("Undo")   # undo rebuilds the physics from the rules state
         p.wait_until(lambda: "Moves: 0" in p.status(), 20)
         assert session.tower == Tower.initial(4) and session.backend.name == "pybullet"
+
+
+def test_hint_shows_the_solvers_moves_beside_the_agents_choice(make_app):
+    from jenga_viz.solver import analyse
+
+    app = make_app()
+    app.agents = type(app.agents)(use_shipped=False)
+    p, session = connect(app)
+    with p:
+        p.press("Hint")
+        p.wait_until(lambda: any(t.startswith("**Hint**") for t in p.markdown()), 10)
+        text = next(t for t in p.markdown() if t.startswith("**Hint**"))
+        a = analyse(session.tower)
+        assert f"({a.max_moves} more)" in text
+        assert ", ".join(f"({m[0]}, {m[1]})" for m in a.longest_moves[:3]) in text
+        assert "Agent's choice (random (no trained agent))" in text

@@ -355,7 +355,18 @@ class GameSession:
             shown = ", ".join(f"({m[0]}, {m[1]})" for m in list(best)[:6]) or "none (every pull topples)"
             lines.append(f"Solver's {label}: {shown}")
         move, who = players.agent_move(self.agent_info(), t, self.rng)
-        lines.append(f"Agent's choice ({who}): {'none' if move is None else f'({move[0]}, {move[1]})'}")
+        verdict = ""
+        if move is not None and a is not None:
+            if self.mode == "Versus":
+                verdict = " (a winning move)" if move in a.winning_moves else \
+                    (" (no move wins here)" if not a.winning_moves else " (not a winning move)")
+            elif move in a.longest_moves:
+                verdict = " (one of the solver's best)"
+            else:
+                after = t.play(move)
+                left = 0 if after.collapsed else (players.optimum(after) or 0) + 1
+                verdict = f" (costs {a.max_moves - left} of the {a.max_moves} moves still possible)"
+        lines.append(f"Agent's choice ({who}): {'none' if move is None else f'({move[0]}, {move[1]})'}{verdict}")
         self.panels.show_hint("\n\n".join(lines))
 
     # settings ---------------------------------------------------------------------
