@@ -1,0 +1,144 @@
+"""Hardening: faults inside the running web app - an exploding simulation, a trainer that raises.
+
+The app runs in this process (so the test can break its pybullet world or its trainer
+on purpose); the tab is a ``Probe`` speaking viser's websocket protocol. What a user
+would see go wrong: NaN poses streamed to the page (blocks vanish or the scene
+breaks), a tab stuck after the simulation failed, a trainer error that is silent or
+takes play down, training that cannot be started again from the page.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import socket
+
+import pytest
+
+pytest.importorskip("viser")
+from jenga_viz.app.probe import Probe  # noqa: E402
+from jenga_viz.app.server import AppConfig, JengaApp  # noqa: E402
+
+pytestmark = pytest.mark.timeout(180)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def moves(p: Probe) -> int:
+    return int(re.search(r"Moves: (\d+)", p.status()).group(1))
+
+
+@pytest.fixture
+def app_factory():
+    apps = []
+
+    def make(**kw) -> JengaApp:
+        app = JengaApp(AppConfig(port=free_port(), **kw)).start()
+        apps.append(app)
+        return app
+
+    yield make
+    for a in apps:
+        a.stop()
+
+
+def connect(app: JengaApp) -> tuple[Probe, object]:
+    before = set(app.sessions)
+    p = Probe("127.0.0.1", app.config.port)
+    p.wait_until(lambda: "Blocks:" in p.status(), 60)
+    (cid,) = set(app.sessions) - before
+    p.set_value("GuiSliderMessage", "Speed", 4.0)
+    return p, app.sessions[cid]
+
+
+def _finite_poses(p: Probe, since: int) -> list[str]:
+    bad = []
+    for r in p.received[since:]:
+        m = r.message
+        for key in ("position", "wxyz"):
+            v = m.get(key)
+            if v is not None and not all(math.isfinite(float(x)) for x in v):
+                bad.append(f"{m['type']} {m.get('name')} {key}={v}")
+    return bad
+
+
+def test_an_exploding_simulation_is_caught_rebuilt_and_never_streamed(app_factory) -> None:
+    pytest.importorskip("pybullet")
+    import pybullet as pb
+
+    app = app_factory(physics="pybullet", levels=4)
+    p, session = connect(app)
+    try:
+        assert session.backend.name == "pybullet"
+        sim = session.backend._sim
+        # Blow up one block that the move does not touch: its pose becomes NaN.
+        pb.resetBasePositionAndOrientation(sim._bodies[-1], [math.nan] * 3, [0, 0, 0, 1],
+                                           physicsClientId=sim._client)
+        mark = p.mark()
+        p.press("Agent move")
+        _, r = p.wait_for(lambda r: r.message["type"] == "NotificationShowMessage", 30, mark)
+        note = r.message["props"]
+        assert "simulation failed" in note["title"].lower(), note
+        assert "rebuilt" in note["body"].lower(), note
+        assert _finite_poses(p, mark) == []          # nothing non-finite reached the page
+        p.wait_until(lambda: session.backend._sim is not sim, 20)  # a fresh world...
+        p.wait_until(lambda: "Blocks: 12" in p.status(), 20)
+        assert moves(p) == 0                         # ...rebuilt from the rules state before the move
+        mark = p.mark()
+        p.press("Agent move")                        # and the game goes on
+        p.wait_until(lambda: moves(p) == 1, 30)
+        assert _finite_poses(p, mark) == []
+    finally:
+        p.close()
+
+
+def _training_text(p: Probe) -> str:
+    return next((t for t in p.markdown() if "Training" in t), "")
+
+
+@pytest.fixture
+def failing_trainer(monkeypatch):
+    api = pytest.importorskip("jenga_viz.agent.api")
+    calls = {"n": 0}
+    real_run = api.Trainer.run
+
+    def run(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("boom: injected trainer failure")
+        return real_run(self, *a, **kw)
+
+    monkeypatch.setattr(api.Trainer, "run", run)
+    return calls
+
+
+def test_a_trainer_that_raises_is_shown_and_play_continues(app_factory, failing_trainer, tmp_path) -> None:
+    app = app_factory(physics="rules", levels=4, train=True)
+    p, session = connect(app)
+    try:
+        p.wait_until(lambda: "boom: injected trainer failure" in _training_text(p), 60)
+        assert "stopped" in _training_text(p)
+        n = moves(p)
+        p.press("Agent move")
+        p.wait_until(lambda: moves(p) == n + 1, 30)
+    finally:
+        p.close()
+
+
+@pytest.mark.xfail(strict=True, reason="app/training.py: after Trainer.run raises, TrainerService._loop returns "
+                                       "(_fail) and the thread ends; the page's Pause/Resume buttons only flip a "
+                                       "flag, so training cannot be restarted from the page")
+def test_training_can_be_restarted_from_the_page_after_an_error(app_factory, failing_trainer) -> None:
+    app = app_factory(physics="rules", levels=4, train=True)
+    p, session = connect(app)
+    try:
+        p.wait_until(lambda: "boom: injected trainer failure" in _training_text(p), 60)
+        p.press("Pause training")
+        p.press("Resume training")
+        p.wait_until(lambda: failing_trainer["n"] >= 2 and "training" in _training_text(p).split(":", 1)[1], 60)
+    finally:
+        p.close()
