@@ -427,3 +427,15 @@ def test_hint_shows_the_solvers_moves_beside_the_agents_choice(make_app):
         assert f"({a.max_moves} more)" in text
         assert ", ".join(f"({m[0]}, {m[1]})" for m in a.longest_moves[:3]) in text
         assert "Agent's choice (random (no trained agent))" in text
+
+
+def test_checkpoint_for_another_height_is_refused_at_start(capsys):
+    from jenga_viz.agent.api import default_checkpoint
+
+    path = default_checkpoint(4)
+    if not path.exists():
+        pytest.skip(f"no shipped checkpoint at {path}")
+    assert main(["serve", "--levels", "6", "--physics", "rules", "--port", str(free_port()),
+                 "--checkpoint", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "4 levels, not 6" in err

@@ -33,13 +33,14 @@ class AgentInfo:
         return self.agent is None
 
 
-def load_agent(path: str | Path) -> Any:
-    """Load a checkpoint; ``ValueError`` (the agent module's ``CheckpointError``) saying what is wrong."""
+def load_agent(path: str | Path, levels: int | None = None) -> Any:
+    """Load a checkpoint (for ``levels`` levels, if given); ``ValueError`` (the agent
+    module's ``CheckpointError``) saying what is wrong. Loading runs no code (safetensors)."""
     try:
         from jenga_viz.agent.api import Agent
     except ImportError as exc:
         raise ValueError(f"cannot load {path}: the agent module is not available ({exc})") from None
-    return Agent.load(Path(path))
+    return Agent.load(Path(path), levels=levels)
 
 
 def describe(agent: Any, source: str) -> str:
@@ -85,7 +86,7 @@ class AgentSlot:
                 path = default_checkpoint(levels) if self._use_shipped else None
                 if path is not None:
                     try:
-                        agent = load_agent(path)
+                        agent = load_agent(path, levels)
                         self._shipped[levels] = AgentInfo(agent, describe(agent, f"shipped {path.name}"),
                                                           dict(getattr(agent, "metadata", {}) or {}))
                     except ValueError:
@@ -99,9 +100,9 @@ class AgentSlot:
                                    self._info.version + 1)
             return self._info
 
-    def load(self, path: str | Path, source: str | None = None) -> AgentInfo:
+    def load(self, path: str | Path, source: str | None = None, levels: int | None = None) -> AgentInfo:
         """Load and swap in ``path``; on failure keep the current agent and raise ``ValueError``."""
-        agent = load_agent(path)
+        agent = load_agent(path, levels)
         return self.swap(agent, source or Path(path).name)
 
 

@@ -95,12 +95,13 @@ class JengaApp:
             path = Path(self.config.checkpoint)
             if not path.is_file():
                 raise ValueError(f"--checkpoint {path}: no such file")
-            self.agents.load(path, source=path.name)
+            # A checkpoint for another height is refused here, at start-up (one line, exit 2).
+            self.agents.load(path, source=path.name, levels=self.config.levels)
             return
         default = players.default_checkpoint(self.config.levels)
         if default is not None:
             try:
-                self.agents.load(default, source=f"shipped {default.name}")
+                self.agents.load(default, source=f"shipped {default.name}", levels=self.config.levels)
             except ValueError as exc:
                 print(f"jenga-viz serve: warning: shipped checkpoint not loaded ({exc}); "
                       "the agent plays random legal moves")
@@ -108,7 +109,7 @@ class JengaApp:
     def new_checkpoint(self, path: Path, metadata: dict | None = None) -> None:
         """A checkpoint appeared (from the trainer): swap it in, or keep the old agent and say why."""
         try:
-            info = self.agents.load(path, source=f"trainer ({Path(path).name})")
+            info = self.agents.load(path, source=f"trainer ({Path(path).name})", levels=self.config.levels)
             why = ""
         except Exception as exc:  # a damaged file must never take the app down
             info = self.agents.get()
