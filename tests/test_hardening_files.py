@@ -113,6 +113,16 @@ def test_the_valid_checkpoint_loads_through_every_loader(tmp_path: Path) -> None
         assert load(good) is not None, name
 
 
+def test_the_payloads_are_live(tmp_path: Path) -> None:
+    """Guards the test below: an unsafe loader really would run the payload (the marker appears)."""
+    files = pickle_files(tmp_path)
+    pickle.loads(files["raw pickle"].read_bytes())
+    assert (tmp_path / "MARKER").read_text() == "pwned"
+    (tmp_path / "MARKER").unlink()
+    torch.load(files["torch.save zip, named .safetensors"], weights_only=False)
+    assert (tmp_path / "MARKER").exists()
+
+
 @pytest.mark.parametrize("loader", sorted(LOADERS))
 def test_pickle_payloads_run_nothing_and_are_refused(tmp_path: Path, loader: str) -> None:
     for what, path in pickle_files(tmp_path).items():

@@ -87,7 +87,8 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
     before = {"pybullet_clients": pybullet_clients(), "threads": threading.active_count(),
               "os_threads": proc_status_self().get("Threads")}
     tee = _Tee(sys.stderr)
-    with contextlib.redirect_stderr(tee):
+    # viser prints its banner on stdout: keep stdout for the report (--json).
+    with contextlib.redirect_stderr(tee), contextlib.redirect_stdout(sys.stderr):
         app = JengaApp(AppConfig(levels=levels, port=free_port(), train=True, physics=physics,
                                  physics_cap=max(tabs, 1)))
         app.start()
