@@ -119,7 +119,7 @@ def test_the_payloads_are_live(tmp_path: Path) -> None:
     pickle.loads(files["raw pickle"].read_bytes())
     assert (tmp_path / "MARKER").read_text() == "pwned"
     (tmp_path / "MARKER").unlink()
-    torch.load(files["torch.save zip, named .safetensors"], weights_only=False)
+    torch.load(files["torch.save legacy"], weights_only=False)
     assert (tmp_path / "MARKER").exists()
 
 
