@@ -73,11 +73,14 @@ def table_markdown(result: dict[str, Any]) -> str:
         cells = [label]
         for n in heights:
             rs = [r for r in result["runs"] if r["levels"] == n and r["setting"] == label]
+            paper = PAPER_TABLE1.get(n, {}).get(label)
+            paper_cell = str(paper) if paper is not None else "–"
+            if not rs:
+                cells += ["–", "–", paper_cell]
+                continue
             mx = np.array([r["max_moves"] for r in rs], dtype=float)
             fin = np.array([r["final_moves"] for r in rs], dtype=float)
-            paper = PAPER_TABLE1.get(n, {}).get(label)
-            cells += [f"{mx.mean():.1f} ± {mx.std():.1f}", f"{fin.mean():.1f} ± {fin.std():.1f}",
-                      str(paper) if paper is not None else "–"]
+            cells += [f"{mx.mean():.1f} ± {mx.std():.1f}", f"{fin.mean():.1f} ± {fin.std():.1f}", paper_cell]
         lines.append("| " + " | ".join(cells) + " |")
     optima = {r["levels"]: r["optimum"] for r in result["runs"]}
     lines.append("")

@@ -102,8 +102,11 @@ class DQNConfig:
     total_episodes: int = 0
     #: Validate every this many games instead of every ``eval_every`` steps (0: by steps).
     eval_every_episodes: int = 0
-    #: Stop as soon as a greedy validation game reaches the solver's optimum.
+    #: Stop as soon as a greedy validation game reaches the solver's optimum ...
     stop_at_optimum: bool = False
+    #: ... but not before this many gradient updates (an untrained network can play a
+    #: perfect game by luck: that is not a learnt agent).
+    min_updates: int = 1_000
     #: Random seed.
     seed: int = 0
     #: Checkpoint path (None: no checkpoints).
@@ -156,7 +159,7 @@ class DQNConfig:
     def options(self) -> dict[str, Any]:
         """The algorithm switches and hyper-parameters recorded in a checkpoint."""
         skip = {"out", "metrics", "threads", "nice", "levels", "dir", "heu", "seed", "total_steps",
-                "stop_at_optimum", "physics", "total_episodes", "eval_every_episodes"}
+                "stop_at_optimum", "physics", "total_episodes", "eval_every_episodes", "min_updates"}
         d = {k: v for k, v in asdict(self).items() if k not in skip}
         d["physics"] = self.physics
         d["seed"] = self.seed
@@ -675,7 +678,8 @@ class Trainer:
                         path = save_checkpoint(cfg.out, self.net, self.metadata())
                         if on_checkpoint is not None:
                             on_checkpoint(path, self.metadata())
-                    if cfg.stop_at_optimum and self.optimum is not None and v["moves"] >= self.optimum:
+                    if (cfg.stop_at_optimum and self.optimum is not None and v["moves"] >= self.optimum
+                            and self.updates >= cfg.min_updates):
                         reached = True
                         break
         finally:

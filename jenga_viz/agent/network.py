@@ -57,6 +57,10 @@ class NetConfig:
     #: Add a per-level advantage term shared by all levels (a convolutional head) to the
     #: fully connected one: what is learnt about one level's pattern carries to every level.
     local_head: bool = False
+    #: Start the fully connected advantage layer at zero (with ``local_head``): an action's
+    #: own weights only move when that action is trained, so a rarely tried action falls
+    #: back on what the shared per-level head learnt instead of on random weights.
+    zero_init_fc_head: bool = False
 
     @classmethod
     def for_levels(cls, levels: int, *, dir: bool = True, heu: bool = True, dueling: bool = True,
@@ -65,7 +69,8 @@ class NetConfig:
         if isinstance(levels, bool) or not isinstance(levels, int) or levels < 2:
             raise ValueError(f"levels must be a whole number >= 2, got {levels!r}")
         return cls(levels=levels, h_max=h_max_for(levels), dir=dir, heu=heu, dueling=dueling,
-                   channels=min(24, 8 + levels // 2), hidden=64 + 4 * levels, local_head=local_head)
+                   channels=min(24, 8 + levels // 2), hidden=64 + 4 * levels, local_head=local_head,
+                   zero_init_fc_head=local_head)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -165,6 +170,9 @@ class QNetwork(nn.Module):
             joint += cfg.heu_hidden
         self.joint = nn.Sequential(nn.Linear(joint, cfg.hidden), nn.ReLU())
         self.advantage = nn.Linear(cfg.hidden, cfg.n_actions)
+        if cfg.zero_init_fc_head:
+            nn.init.zeros_(self.advantage.weight)
+            nn.init.zeros_(self.advantage.bias)
         if cfg.local_head:
             # Row i sees level i and the one above it (a zero row is padded on top).
             self.local_conv = RowConv2d(2 if cfg.dir else 1, c)

@@ -3,7 +3,7 @@ numbers, Figures 6/7 as PNG plots, and (``--sarsa``) the tabular SARSA baseline'
 
 Outputs go to ``--out`` (default ``docs/``): ``ablation-<preset>.md`` (the table),
 ``ablation-<preset>.json`` (every run), ``ablation-<preset>-<N>-levels.png`` and, with
-``--sarsa``, ``sarsa.md``.
+``--sarsa``, ``sarsa-<games>.md``.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     if args.sarsa:
         md, rows = _sarsa(args)
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "sarsa.md").write_text(md + "\n")
+        (args.out / f"sarsa-{args.sarsa_episodes}.md").write_text(md + "\n")
         print(md)
         summary["sarsa"] = rows
     if args.json:
