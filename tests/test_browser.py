@@ -164,9 +164,14 @@ def test_play_a_game_in_the_browser(app, browser):
         from jenga_viz.app.scene import wood_tone
 
         assert any(c != wood_tone(i) for i, c in enumerate(painted)), "legal blocks were not painted by Q"
-    close = page.locator(".mantine-Notification-root button")
-    for _ in range(close.count()):  # a clean picture: dismiss the notifications
-        close.first.click()
+    notes = page.locator(".mantine-Notification-root")
+    deadline = time.time() + 15
+    while notes.count() and time.time() < deadline:  # a clean picture: dismiss the notifications
+        try:
+            notes.first.locator("button").first.click(timeout=2000)
+        except sync_api.Error:
+            pass
+        time.sleep(0.3)
     time.sleep(1.5)  # let software WebGL draw the last frame
     (ROOT / "docs").mkdir(exist_ok=True)
     page.screenshot(path=str(ROOT / "docs" / "screenshot.png"))
