@@ -24,8 +24,8 @@ def wood(width: int = 1024, height: int = 512, seed: int = 3) -> Image.Image:
     streaks = rng.standard_normal((height, 1)) * 0.07 + rng.standard_normal((height, width)) * 0.03
     planks = rng.uniform(-0.06, 0.06, 4)[plank]
     t = np.clip(0.35 * grain + 0.35 + streaks + planks, 0, 1)[..., None]
-    dark = np.array([175, 122, 76], dtype=float)
-    light = np.array([232, 184, 128], dtype=float)
+    dark = np.array([105, 66, 38], dtype=float)
+    light = np.array([160, 108, 64], dtype=float)
     img = dark + (light - dark) * t
     # Board seams.
     seams = (np.abs((y % (height / 4))) < 1.5)[..., None]

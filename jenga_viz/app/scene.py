@@ -135,7 +135,10 @@ class TowerScene:
             from PIL import Image
 
             uv = np.c_[(table.vertices[:, 0] + 0.45) / 0.9, (table.vertices[:, 1] + 0.3) / 0.6]
-            table.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.open(texture))
+            # Matte, non-metallic wood (trimesh's default material reads as metal, dark without an HDR map).
+            material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.open(texture),
+                                                           metallicFactor=0.0, roughnessFactor=0.85)
+            table.visual = trimesh.visual.TextureVisuals(uv=uv, material=material)
             s.add_mesh_trimesh("/table", table, position=(0.0, 0.0, -0.015), cast_shadow=False)
         else:
             s.add_mesh_simple("/table", table.vertices, table.faces, color=(120, 78, 45),
