@@ -140,8 +140,11 @@ class JengaApp:
             return None
 
     def release_physics(self, session: "GameSession") -> None:
+        self.release_physics_id(session.client.client_id)
+
+    def release_physics_id(self, client_id: int) -> None:
         with self._lock:
-            self._physics_holders.discard(session.client.client_id)
+            self._physics_holders.discard(client_id)
 
     @property
     def physics_games(self) -> int:
@@ -151,7 +154,13 @@ class JengaApp:
     def _on_connect(self, client) -> None:
         from jenga_viz.app.session import GameSession
 
-        session = GameSession(client, self)
+        try:
+            session = GameSession(client, self)
+        except Exception as exc:  # one tab failing to start must not take the server down
+            self.release_physics_id(client.client_id)
+            client.add_notification("This tab could not start a game", f"{type(exc).__name__}: {exc}. "
+                                    "Reload the page to try again.", color="red")
+            raise
         with self._lock:
             self.sessions[client.client_id] = session
 
