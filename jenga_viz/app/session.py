@@ -134,6 +134,8 @@ class GameSession:
 
     def _refresh(self) -> None:
         """Status text, overlay and buttons after anything changed."""
+        if self.closed:
+            return
         t = self.tower
         engine = "pybullet" + f" ({self.extract})" if self.backend.name == PHYSICS else \
             "rules engine (scripted animation, not a simulation)"
@@ -308,6 +310,8 @@ class GameSession:
     # overlays ---------------------------------------------------------------------
     def set_q_overlay(self, on: bool) -> None:
         self.q_overlay = on
+        if self.closed:
+            return
         if on:
             self._paint_q()
         else:
