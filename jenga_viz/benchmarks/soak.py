@@ -9,7 +9,8 @@ resident memory and thread count and each tab's move counter. Figures:
 
 * ``games``: games finished (a tab's ``Moves: N`` dropping back to 0 is a new game),
   ``moves`` played, trainer checkpoints written and loaded;
-* ``memory_mb`` over time, growth from the first sample (after warm-up) to the last;
+* ``memory_mb`` over time, growth from the end of warm-up (the first minute, or the
+  first fifth of a shorter run) to the last sample;
 * ``pybullet_clients`` and ``threads`` before the app starts, while it runs, and after
   it stops (a leak shows as a count that does not come back);
 * ``errors``: tracebacks printed by callbacks (viser's thread pool prints them to
@@ -146,7 +147,9 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
     err_text = tee.text()
     tracebacks = [b.strip().splitlines()[-1] for b in err_text.split("Traceback (most recent call last):")[1:]
                   if b.strip()]
-    warm = samples[min(len(samples) - 1, 1)] if samples else {}
+    # Warm-up: the trainer's replay buffer and the first physics worlds fill in the first minute.
+    warm_t = min(60.0, 0.2 * minutes * 60)
+    warm = next((x for x in samples if x["t"] >= warm_t), samples[-1]) if samples else {}
     last = samples[-1] if samples else {}
     growth = (100 * (last["rss_mb"] - warm["rss_mb"]) / warm["rss_mb"]) if warm and warm.get("rss_mb") else None
     games_total = sum(games)
@@ -156,6 +159,7 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
         "mean_moves_per_game": round(sum(moves_total) / games_total, 1) if games_total else None,
         "trainer": trainer_state,
         "memory_mb": {"first": samples[0]["rss_mb"] if samples else None, "after_warmup": warm.get("rss_mb"),
+                      "warmup_s": warm.get("t"),
                       "end": last.get("rss_mb"), "growth_pct": round(growth, 1) if growth is not None else None,
                       "max": max((s["rss_mb"] for s in samples), default=None),
                       "median": statistics.median(s["rss_mb"] for s in samples) if samples else None},
