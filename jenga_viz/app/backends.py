@@ -28,6 +28,10 @@ RULES = "rules"
 EXTRACT_MODES = ("teleport", "push")
 #: How long a fall keeps playing after the simulation calls the collapse (real seconds).
 FALL_SECONDS = 1.6
+#: How long the page shows the hand pulling a teleported block out (real seconds).
+HAND_SECONDS = 0.3
+#: Roughly where the default camera looks from (x, y): blocks are pulled out towards it.
+CAMERA_SIDE = np.array([0.55, -0.78, 0.0])
 
 
 @dataclass(frozen=True)
@@ -200,6 +204,8 @@ class PhysicsBackend:
             frames += 1
             on_frame(np.asarray(pos, dtype=float), np.asarray(quat, dtype=float))
 
+        if self.extract_mode == "teleport":
+            self._show_hand(move, sink, fps)
         result = self._sim.extract(move, mode=self.extract_mode, on_frame=sink, fps=fps)
         after = self._sim.tower
         rules_fell = bool(getattr(result, "rules_collapsed", False))
@@ -212,6 +218,28 @@ class PhysicsBackend:
             frames += self._fall(on_frame, fps)
         # The physics decides whether the tower stood.
         return MoveOutcome(after, bool(result.collapsed), frames, note)
+
+    def _show_hand(self, move: Move, sink: FrameSink, fps: float, seconds: float = HAND_SECONDS) -> None:
+        """Teleport takes the block out of the simulation at once (the seed's method: nothing
+        in the tower feels the pull), so the page would only see it jump to the top. Before
+        the simulation runs, show the hand sliding it straight out along its long axis, the
+        rest of the tower untouched, which is what a teleport means."""
+        slots = self.block_slots()
+        body = slots.index((int(move[0]), int(move[1])))
+        pos, quat = self.poses()
+        dims = self.block_dimensions()[body]
+        local = np.zeros(3)
+        local[int(np.argmax(dims))] = 1.0
+        axis = geo.quat_rotate(quat[body], local)
+        axis[2] = 0.0
+        axis /= np.linalg.norm(axis)
+        if np.dot(axis, CAMERA_SIDE) < 0:  # out towards the viewer
+            axis = -axis
+        start = pos[body].copy()
+        n = max(2, round(fps * seconds))
+        for i in range(1, n + 1):
+            pos[body] = start + axis * float(dims.max()) * 1.1 * geo.smoothstep(i / n)
+            sink(pos.copy(), quat.copy())
 
     def _fall(self, on_frame: FrameSink, fps: float, seconds: float = FALL_SECONDS) -> int:
         """Keep simulating after a collapse so the page shows the whole fall.
