@@ -139,6 +139,6 @@ def test_training_can_be_restarted_from_the_page_after_an_error(app_factory, fai
         p.wait_until(lambda: "boom: injected trainer failure" in _training_text(p), 60)
         p.press("Pause training")
         p.press("Resume training")
-        p.wait_until(lambda: failing_trainer["n"] >= 2 and "training" in _training_text(p).split(":", 1)[1], 60)
+        p.wait_until(lambda: failing_trainer["n"] >= 2 and "training" in _training_text(p).split(":", 1)[1], 30)
     finally:
         p.close()
