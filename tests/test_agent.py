@@ -264,3 +264,28 @@ def test_q_values_and_best_move_are_fast_enough():
         agent.best_move(t)
     per = (time.perf_counter() - start) / 50
     assert per < 0.05  # the goal is 5 ms (bench); this only catches a gross slowdown on a loaded machine
+
+
+def test_trainer_runs_in_a_thread_and_stops_on_request(tmp_path):
+    from jenga_viz.agent.api import Trainer
+
+    cfg = make_config("tuned", levels=3, total_steps=10 ** 7, eval_every=256, learning_starts=256,
+                      out=str(tmp_path / "t.safetensors"))
+    trainer = Trainer(cfg)
+    stop = threading.Event()
+    seen: list[tuple] = []
+
+    def on_checkpoint(path, meta):
+        seen.append((path, meta))
+        agent = Agent.load(path)  # what the app does: load the new checkpoint and swap it in
+        assert agent.metadata["step"] == meta["step"]
+        if len(seen) >= 2:
+            stop.set()
+
+    result: dict = {}
+    th = threading.Thread(target=lambda: result.update(trainer.run(stop, on_checkpoint=on_checkpoint)))
+    th.start()
+    th.join(timeout=60)
+    assert not th.is_alive(), "the trainer did not stop when asked"
+    assert len(seen) >= 2 and seen[1][1]["step"] > seen[0][1]["step"]
+    assert result["steps"] < 10 ** 7

@@ -22,7 +22,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="runs (seeds 0..N-1); the median is reported")
     parser.add_argument("--max-steps", type=int, default=400_000, help="give up after this many environment steps")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--latency", action="store_true",
+                        help="instead: time agent.q_values + agent.best_move per position (shipped agents)")
     parser.add_argument("--json", action="store_true")
+
+
+def _latency(args: argparse.Namespace) -> int:
+    """Median and p95 milliseconds for ``q_values`` + ``best_move`` over the positions of a greedy game."""
+    import torch
+
+    from jenga_viz.agent.api import Agent, default_checkpoint
+    from jenga_viz.tower import Tower
+
+    torch.set_num_threads(args.threads)
+    levels = [args.levels] if args.levels != 10 else [3, 10, 18]
+    out = []
+    for n in levels:
+        agent = Agent.load(default_checkpoint(n), levels=n)
+        tower, times = Tower.initial(n), []
+        while tower.has_safe_move():
+            t0 = time.perf_counter()
+            agent.q_values(tower)
+            move = agent.best_move(tower)
+            times.append((time.perf_counter() - t0) * 1e3)
+            tower = tower.play(move)
+            if tower.collapsed:
+                break
+        times.sort()
+        out.append({"levels": n, "positions": len(times), "median_ms": statistics.median(times),
+                    "p95_ms": times[int(0.95 * (len(times) - 1))], "max_ms": times[-1]})
+        if not args.json:
+            print(f"{n:2d} levels: q_values + best_move median {out[-1]['median_ms']:.2f} ms, "
+                  f"p95 {out[-1]['p95_ms']:.2f} ms over {len(times)} positions")
+    if args.json:
+        print(json.dumps({"target": "train --latency", "results": out, "load_avg": os.getloadavg()}))
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -30,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
 
     from jenga_viz.agent.dqn import Trainer, make_config
 
+    if args.latency:
+        return _latency(args)
     if args.repeats < 1:
         raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
     runs = []
