@@ -360,7 +360,8 @@ def _restore_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tens
     opt.load_state_dict({"state": state, "param_groups": info["param_groups"]})
 
 
-def _validation_set(levels: Sequence[int], per_height: int, seed: int) -> tuple[list[Tower], list[set[Move]]]:
+def _validation_set(levels: Sequence[int], per_height: int, seed: int,
+                    safe_only: bool = False) -> tuple[list[Tower], list[set[Move]]]:
     """Winning positions from random games at every height, with their winning moves (solver)."""
     from jenga_viz import solver
 
@@ -368,7 +369,7 @@ def _validation_set(levels: Sequence[int], per_height: int, seed: int) -> tuple[
     towers, winning = [], []
     for n in levels:
         got = 0
-        for tower in _random_game_positions(n, rng, max(4 * per_height, 40)):
+        for tower in _random_game_positions(n, rng, max(4 * per_height, 40), safe_only):
             a = solver.analyse(tower)
             if a.mover_wins:
                 towers.append(tower)
@@ -379,15 +380,17 @@ def _validation_set(levels: Sequence[int], per_height: int, seed: int) -> tuple[
     return towers, winning
 
 
-def _random_game_positions(levels: int, rng: np.random.Generator, count: int) -> list[Tower]:
-    """Positions (standing, a legal move left) met in games of uniformly random legal moves."""
+def _random_game_positions(levels: int, rng: np.random.Generator, count: int,
+                           safe_only: bool = False) -> list[Tower]:
+    """Positions (standing, a safe move left) met in games of uniformly random legal moves
+    (``safe_only``: random safe moves, so games run to the end and late positions are met too)."""
     out: list[Tower] = []
     while len(out) < count:
         t = Tower.initial(levels)
         game: list[Tower] = []
         while not t.collapsed and t.has_safe_move():
             game.append(t)
-            moves = t.legal_moves()
+            moves = t.safe_moves() if safe_only else t.legal_moves()
             t = t.play(moves[rng.integers(len(moves))])
         # Spread over the game rather than only its early plies.
         take = rng.permutation(len(game))[: max(1, len(game) // 4)]
@@ -802,9 +805,10 @@ def evaluate_versus(levels: int | Iterable[int], opponent: str = "random", games
 
 def value_kept_on_random_positions(levels: int | Iterable[int] = DEFAULT_LEVELS, positions: int = 200,
                                    checkpoint: str | os.PathLike | None = None, seed: int = 0,
-                                   agent: VersusAgent | None = None) -> dict:
+                                   agent: VersusAgent | None = None, safe_only: bool = False) -> dict:
     """Over positions met in games of uniformly random legal moves, at each height: among those
     the solver calls winning for the mover, the share where the agent's move keeps it winning.
+    ``safe_only``: games of random *safe* moves instead, which run to the end (late positions).
 
     Returns ``{"value_kept_rate", "positions", "per_height": {n: {"positions", "kept", "rate"}}}``.
     """
@@ -816,7 +820,7 @@ def value_kept_on_random_positions(levels: int | Iterable[int] = DEFAULT_LEVELS,
     per: dict[str, dict] = {}
     total_kept = total = 0
     for n in heights:
-        towers, winning = _validation_set([n], positions, seed=seed + n)
+        towers, winning = _validation_set([n], positions, seed=seed + n, safe_only=safe_only)
         moves = agent.best_moves(towers)
         k = sum(m in w for m, w in zip(moves, winning))
         per[str(n)] = {"positions": len(towers), "kept": k, "rate": k / len(towers) if towers else None}

@@ -5,7 +5,7 @@ prints, for every height 6..18, from :mod:`jenga_viz.agent.versus`'s evaluator:
 
 * value kept on random positions: among positions met in games of random legal moves
   that the solver calls winning for the mover, the share where the agent's move keeps
-  the win;
+  the win; the same over games of random *safe* moves, which run to the end;
 * games won against the random player (fresh tower, first player alternating), and the
   value kept over the positions it faced winning in those games;
 * games won against the solver (perfect play) from random positions the solver calls
@@ -37,6 +37,7 @@ def versus_table(checkpoint: str | None = None, games: int = 40, positions: int 
     t0 = time.perf_counter()
     for n in levels:
         kept = value_kept_on_random_positions(n, positions, agent=agent, seed=seed)
+        late = value_kept_on_random_positions(n, positions, agent=agent, seed=seed, safe_only=True)
         rand = evaluate_versus(n, "random", games, agent=agent, seed=seed)
         solv = evaluate_versus(n, "solver", games, agent=agent, seed=seed)
         fresh = evaluate_versus(n, "solver", games, agent=agent, seed=seed, start="initial")
@@ -44,6 +45,8 @@ def versus_table(checkpoint: str | None = None, games: int = 40, positions: int 
             "levels": n,
             "random_positions": kept["positions"],
             "random_positions_kept": kept["per_height"][str(n)]["kept"],
+            "safe_game_positions": late["positions"],
+            "safe_game_positions_kept": late["per_height"][str(n)]["kept"],
             "vs_random_wins": rand["wins"], "vs_random_games": rand["games"],
             "vs_random_value_kept": rand["value_kept_rate"], "vs_random_value_positions": rand["value_positions"],
             "vs_solver_wins": solv["wins"], "vs_solver_games": solv["games"],
@@ -57,6 +60,7 @@ def versus_table(checkpoint: str | None = None, games: int = 40, positions: int 
         "step": agent.metadata.get("step"),
         "rows": rows,
         "value_kept_rate_random_positions": total("random_positions_kept") / max(1, total("random_positions")),
+        "value_kept_rate_safe_games": total("safe_game_positions_kept") / max(1, total("safe_game_positions")),
         "vs_random_win_rate": total("vs_random_wins") / max(1, total("vs_random_games")),
         "vs_solver_win_rate_from_winning": total("vs_solver_wins") / max(1, total("vs_solver_games")),
         "wall_seconds": round(time.perf_counter() - t0, 1),
@@ -66,20 +70,22 @@ def versus_table(checkpoint: str | None = None, games: int = 40, positions: int 
 def to_markdown(table: dict) -> str:
     """The table as markdown."""
     lines = [
-        "| levels | value kept, random positions | vs random: won | value kept vs random | "
-        "vs solver from winning positions: won | fresh tower vs solver: won |",
-        "|---:|---:|---:|---:|---:|---:|",
+        "| levels | value kept, random positions | value kept, random safe games | vs random: won | "
+        "value kept vs random | vs solver from winning positions: won | fresh tower vs solver: won |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in table["rows"]:
         vk = r["vs_random_value_kept"]
         lines.append(
             f"| {r['levels']} | {r['random_positions_kept']}/{r['random_positions']} | "
+            f"{r['safe_game_positions_kept']}/{r['safe_game_positions']} | "
             f"{r['vs_random_wins']}/{r['vs_random_games']} | "
             f"{'n/a' if vk is None else f'{vk:.1%}'} ({r['vs_random_value_positions']}) | "
             f"{r['vs_solver_wins']}/{r['vs_solver_games']} | "
             f"{r['fresh_vs_solver_wins']}/{r['fresh_vs_solver_games']} |")
     lines.append(
         f"| **all** | **{table['value_kept_rate_random_positions']:.2%}** | "
+        f"**{table['value_kept_rate_safe_games']:.2%}** | "
         f"**{table['vs_random_win_rate']:.2%}** | | **{table['vs_solver_win_rate_from_winning']:.2%}** | |")
     return "\n".join(lines)
 
