@@ -136,6 +136,20 @@ def test_count_features_count_full_and_side_gap_takeable_levels():
     assert counts[H + 1: 2 * H + 2].argmax() == 2   # two side-gap levels (110, 011)
 
 
+def test_removal_table_says_what_each_removal_does():
+    from jenga_viz.agent.versus_net import removal_table
+
+    d_full, d_gap, topples = removal_table()
+    full, gap_01, sides, centre = 0b111, 0b011, 0b101, 0b010
+    # 111: a side removal leaves a side gap, the centre removal leaves the dead 101.
+    assert (d_full[full, 0], d_gap[full, 0], topples[full, 0]) == (-1, 1, False)
+    assert (d_full[full, 1], d_gap[full, 1], topples[full, 1]) == (-1, 0, False)
+    # layout "110" (slots 0 and 1): taking slot 0 leaves 010 (stands, dead); slot 1 topples.
+    assert (d_gap[gap_01, 0], topples[gap_01, 0]) == (-1, False)
+    assert topples[gap_01, 1]
+    assert topples[sides, 0] and topples[sides, 2] and topples[centre, 1]
+
+
 def test_untrained_agent_never_picks_an_illegal_move():
     torch.manual_seed(0)
     agent = VersusAgent(VersusQNet(VersusNetConfig()))
