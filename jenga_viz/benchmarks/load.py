@@ -380,6 +380,10 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
             "rss_mb_start": round(start_rss, 1), "rss_mb_end": round(end_rss, 1),
             "rss_growth_pct": round(100 * (end_rss - start_rss) / start_rss, 1) if start_rss and end_rss else None,
             "rss_mb_after_tabs_closed": round(after.get("VmRSS", 0) / 1024, 1),
+            "rss_mb_peak": round(max((x["rss_mb"] for x in samples), default=0.0), 1),
+            # RSS swings by +-100 MB while tabs stream moves: the last quarter's median is steadier than one sample.
+            "rss_mb_median_last_quarter": round(statistics.median(x["rss_mb"] for x in samples[-max(1, len(samples) // 4):]), 1)
+            if samples else None,
             "threads_start": start.get("Threads"), "threads_end": end.get("Threads"),
             "cpu_pct_mean": round(100 * cpu / elapsed, 1) if cpu is not None else None,
             "cpu_pct_first_10pct": round(statistics.fmean(s["cpu_pct"] for s in head), 1) if samples else None,
