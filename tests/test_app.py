@@ -7,6 +7,7 @@ scene nodes, presses buttons, and reads the status panel and notifications it is
 
 from __future__ import annotations
 
+import random
 import socket
 import time
 from pathlib import Path
@@ -258,6 +259,41 @@ def test_versus_the_agent_replies_and_a_topple_decides(make_app):
         level, slot = next(m for m in session.tower.legal_moves() if session.tower.play(m).collapsed)
         p.click_node(block_name(session, (level, slot)))
         p.wait_until(lambda: "the agent wins" in p.status(), 15)
+
+
+def test_versus_dqn_is_the_self_play_agent_and_the_status_says_if_it_kept_the_win(make_app):
+    app = make_app(levels=7)
+    p, session = connect(app)
+    with p:
+        p.set_value("GuiDropdownMessage", "Mode", "Versus")
+        p.set_value("GuiDropdownMessage", "Opponent", "DQN")
+        p.wait_until(lambda: session.mode == "Versus" and session.strength == "DQN", 5)
+        p.click_node(block_name(session, (0, 0)))
+        p.wait_until(lambda: "Moves: 2" in p.status(), 20)
+        assert "versus DQN" in session.moves[1][1]
+        assert "By the solver, the agent" in p.status()
+
+
+def test_value_kept_note_follows_the_solver():
+    from jenga_viz.app.players import value_kept_note
+    from jenga_viz.solver import analyse
+
+    lost = Tower.initial(6)  # n = 0 (mod 3): the player to move loses under perfect play
+    assert "losing position" in value_kept_note(lost, lost.play(lost.safe_moves()[0]))
+    # A position with both winning and losing safe moves, found by walking a seeded game.
+    rng = random.Random(0)
+    won = Tower.initial(7)
+    while True:
+        a = analyse(won)
+        if a.mover_wins and set(a.safe_moves) - set(a.winning_moves):
+            break
+        won = won.play(rng.choice(a.safe_moves))
+    good = a.winning_moves[0]
+    bad = next(m for m in a.safe_moves if m not in a.winning_moves)
+    assert "kept its winning position" in value_kept_note(won, won.play(good))
+    assert "gave away a winning position" in value_kept_note(won, won.play(bad))
+    risky = Tower.initial(4).play((1, 1))  # level 1 is [1,0,1]: pulling a side topples
+    assert "toppled" in value_kept_note(risky, risky.play((1, 0)))
 
 
 def test_watch_mode_plays_on_its_own(make_app):

@@ -106,6 +106,28 @@ class AgentSlot:
         return self.swap(agent, source or Path(path).name)
 
 
+class VersusSlot:
+    """The two-player agent (self-play DQN, ``checkpoints/versus.safetensors``) all tabs
+    share, loaded once on first use; if it cannot be loaded, why not."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._agent: Any | None = None
+        self._why = ""
+        self._tried = False
+
+    def get(self) -> tuple[Any | None, str]:
+        with self._lock:
+            if not self._tried:
+                self._tried = True
+                try:
+                    from jenga_viz.agent.versus import VersusAgent
+                    self._agent = VersusAgent.load()
+                except (ImportError, ValueError, OSError) as exc:
+                    self._why = f"no versus agent could be loaded ({exc})"
+            return self._agent, self._why
+
+
 def default_checkpoint(levels: int) -> Path | None:
     """The shipped checkpoint for ``levels``, if the agent module has one on disk."""
     try:
@@ -175,12 +197,47 @@ def perfect_move(tower: Tower, rng: random.Random) -> tuple[Move | None, str]:
     return random_move(tower, rng), "perfect (solver: only toppling moves are left)"
 
 
-def opponent_move(strength: str, info: AgentInfo, tower: Tower, rng: random.Random) -> tuple[Move | None, str]:
-    """A Versus opponent's move at ``strength`` (``random``, ``DQN`` or ``perfect``)."""
+def versus_dqn_move(versus: VersusSlot, info: AgentInfo, tower: Tower,
+                    rng: random.Random) -> tuple[Move | None, str]:
+    """The self-play versus agent's greedy move; the single-player agent where it cannot play."""
+    agent, why = versus.get()
+    if agent is not None:
+        try:
+            move = agent.best_move(tower)
+            return (int(move[0]), int(move[1])), "versus DQN"
+        except ValueError as exc:
+            why = str(exc)
+    move, who = agent_move(info, tower, rng)
+    return move, f"{who}; {why}"
+
+
+def opponent_move(strength: str, info: AgentInfo, tower: Tower, rng: random.Random,
+                  versus: VersusSlot | None = None) -> tuple[Move | None, str]:
+    """A Versus opponent's move at ``strength`` (``random``, ``DQN`` or ``perfect``).
+
+    ``DQN`` is the self-play versus agent when ``versus`` is given, else the single-player one."""
     if strength == "random":
         return random_move(tower, rng), "random"
     if strength == "perfect":
         return perfect_move(tower, rng)
     if strength == "DQN":
+        if versus is not None:
+            return versus_dqn_move(versus, info, tower, rng)
         return agent_move(info, tower, rng)
     raise ValueError(f"unknown strength {strength!r}: choose one of {', '.join(STRENGTHS)}")
+
+
+def value_kept_note(before: Tower, after: Tower) -> str:
+    """By the solver (rules view): did the move from ``before`` keep a winning position?"""
+    if after.collapsed:
+        return "By the rules, this move toppled the tower."
+    try:
+        from jenga_viz.solver import mover_wins
+        was_winning = mover_wins(before)
+        kept = not mover_wins(after)
+    except ValueError:
+        return ""
+    if was_winning:
+        return ("By the solver, the agent kept its winning position." if kept
+                else "By the solver, the agent gave away a winning position.")
+    return "By the solver, the agent was in a losing position: perfect play beats it from here."

@@ -80,6 +80,7 @@ class JengaApp:
         config.validate()
         self.config = config
         self.agents = players.AgentSlot()
+        self.versus = players.VersusSlot()  # the two-player agent, loaded on first Versus move
         self.trainer: TrainerService | None = None
         self.server = None
         self.sessions: dict[int, GameSession] = {}

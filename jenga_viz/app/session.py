@@ -233,6 +233,10 @@ class GameSession:
             else:
                 best = "" if self.start_optimum is None else f" (optimum {self.start_optimum})"
                 self.game_over = f"The tower fell after {len(self.moves)} moves{best}{why}"
+        elif self.mode == "Versus" and not self.tower.has_safe_move():
+            # Whoever is left with only toppling moves loses (the two-player rule).
+            self.game_over = ("The agent is left with only toppling moves: you win" if who == "you"
+                              else "You are left with only toppling moves: the agent wins")
         elif not self.tower.legal_moves():
             self.game_over = "No legal move is left"
         self._refresh()
@@ -275,12 +279,16 @@ class GameSession:
             self.busy.release()
 
     def _opponent_turn(self) -> None:
-        move, who = players.opponent_move(self.strength, self.agent_info(), self.tower, self.rng)
+        """The agent's turn in Versus; the status then says whether it kept a winning position."""
+        before = self.tower
+        move, who = players.opponent_move(self.strength, self.agent_info(), before, self.rng, self.app.versus)
         if move is None:
             self.game_over = "The agent has no legal move: you win"
             self._refresh()
             return
-        self._play(move, f"the agent ({who})")
+        if self._play(move, f"the agent ({who})") is not None:
+            self.note = " ".join(filter(None, [self.note, players.value_kept_note(before, self.tower)]))
+            self._refresh()
 
     def agent_move(self) -> None:
         """The "Agent move" button: the agent's greedy move (random legal for the fallback)."""
@@ -294,7 +302,8 @@ class GameSession:
                 self.notify("Watch mode", "The agent is already playing on its own.")
                 return
             if self.mode == "Versus":
-                move, who = players.opponent_move(self.strength, self.agent_info(), self.tower, self.rng)
+                move, who = players.opponent_move(self.strength, self.agent_info(), self.tower, self.rng,
+                                                  self.app.versus)
             else:
                 move, who = players.agent_move(self.agent_info(), self.tower, self.rng)
             if move is None:
