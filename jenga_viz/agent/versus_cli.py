@@ -23,10 +23,18 @@ def versus_heights_for_train(levels: int) -> list[int]:
 
 def run_train(args: argparse.Namespace) -> int:
     """Train the versus agent from the ``train`` subcommand's arguments."""
-    from jenga_viz.agent.versus import train_versus
+    from dataclasses import replace
+
+    from jenga_viz.agent.versus import VersusTrainConfig, train_versus
 
     if getattr(args, "physics", "rules") != "rules":
         raise ValueError("--mode versus trains on the rules engine only: drop --physics pybullet")
+    for name in ("init", "metrics"):
+        if getattr(args, name, None) is not None:
+            raise ValueError(f"--{name} is for single-player training; with --mode versus the metrics CSV "
+                             f"goes beside --out and --resume continues a run")
+    cfg = VersusTrainConfig()
+    cfg = replace(cfg, net=replace(cfg.net, dir=getattr(args, "dir", True), heu=getattr(args, "heu", True)))
     heights = versus_heights_for_train(int(args.levels))
     out = Path(args.out) if getattr(args, "out", None) else Path("runs") / "versus.safetensors"
     if args.resume and not out.exists():
@@ -34,7 +42,7 @@ def run_train(args: argparse.Namespace) -> int:
     if out.exists() and not args.resume and out.resolve().parent.name == "checkpoints":
         raise ValueError(f"{out} is a shipped checkpoint: pass another --out, or --resume to continue it")
     steps = args.steps if getattr(args, "steps", None) is not None else 14000
-    meta = train_versus(heights, steps=steps, seed=args.seed, out=out, resume=args.resume,
+    meta = train_versus(heights, steps=steps, seed=args.seed, out=out, resume=args.resume, config=cfg,
                         progress=not getattr(args, "no_progress", False))
     summary = {"mode": "versus", "levels": heights, "steps": meta["step"], "games": meta["games"],
                "validation_value_kept": meta["validation_score"], "checkpoint": str(out),
