@@ -3,15 +3,32 @@
 from __future__ import annotations
 
 import argparse
+import ctypes
+import sys
 import threading
 from pathlib import Path
+
+from jenga_viz.commands.args import bounded_int
+
+#: glibc's mallopt(M_ARENA_MAX, 2): viser's and pybullet's many threads otherwise each keep a
+#: malloc arena, and a server under load grew 36-72 % in memory over a minute (bench load);
+#: with two arenas the growth stayed under 10 %.
+_M_ARENA_MAX = -8
+
+
+def _limit_malloc_arenas() -> None:
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL("libc.so.6").mallopt(_M_ARENA_MAX, 2)
+        except (OSError, AttributeError):
+            pass  # not glibc: nothing to tune
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--levels", type=int, default=18, help="starting levels of a new game, 3-18 (default 18)")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0 for everyone)")
-    parser.add_argument("--port", type=int, default=8080, help="port to listen on (default 8080)")
+    parser.add_argument("--port", type=bounded_int("port", 1, 65535), default=8080, help="port to listen on (default 8080)")
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="agent checkpoint to load (default: the shipped one for --levels, if any)")
     parser.add_argument("--train", action=argparse.BooleanOptionalAction, default=False,
@@ -20,13 +37,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pybullet simulates the tower; rules shows the rules engine's view (default pybullet)")
     parser.add_argument("--extract", choices=("teleport", "push"), default="teleport",
                         help="how a pulled block leaves the tower in the simulation (default teleport)")
-    parser.add_argument("--physics-cap", type=int, default=4,
+    parser.add_argument("--physics-cap", type=bounded_int("physics-cap", 0, 64), default=4,
                         help="most tabs with a pybullet game at once; later tabs get the rules engine (default 4)")
 
 
 def run(args: argparse.Namespace) -> int:
     from jenga_viz.app.server import AppConfig, JengaApp
 
+    _limit_malloc_arenas()
     app = JengaApp(AppConfig(levels=args.levels, host=args.host, port=args.port, checkpoint=args.checkpoint,
                              train=args.train, physics=args.physics, extract=args.extract,
                              physics_cap=args.physics_cap))
