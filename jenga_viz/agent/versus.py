@@ -11,9 +11,16 @@ to move, so the one-step target is zero-sum (:func:`versus_targets`):
 
 * the move toppled the tower: ``-1`` (the mover lost);
 * the tower stands and the opponent has no safe move: ``+1`` (the opponent lost);
-* otherwise: ``-max_a' Q_target(s', a')`` over the opponent's legal moves ``a'`` (the
-  value of the next position is minus the opponent's best), with illegal actions
-  masked by a large negative finite value; Double DQN picks ``a'`` with the online net.
+* otherwise: ``-gamma * max_a' Q_target(s', a')`` over the opponent's legal moves ``a'``
+  (the value of the next position is minus the opponent's best; ``gamma = 0.99`` per ply
+  so a lost position is played out rather than thrown), with illegal actions masked by
+  a large negative finite value; Double DQN picks ``a'`` with the online net.
+
+Backups are multi-step (:func:`episode_backups`): once a game ends, each move's target
+follows the chain of replies while they were the current network's greedy choice (a
+sample of that max, sign flipping each ply) and bootstraps at the first reply that was
+not (exploration, the random player, a past snapshot). Half the games start from a
+position reached by random safe moves (exploring starts).
 
 Games are played on :class:`~jenga_viz.batched.BatchedTowers`. In each game one seat is
 the learner (epsilon-greedy on the current network); the other seat is, drawn per game,
