@@ -26,6 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=None, help="total environment steps (moves) to train for")
     parser.add_argument("--eval-every", type=int, default=None, help="validate and checkpoint every this many steps")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--lr", type=float, default=None, help="learning rate (default: the preset's)")
     parser.add_argument("--out", type=Path, default=None,
                         help="checkpoint path (default runs/dqn-levels-NN.safetensors)")
     parser.add_argument("--metrics", type=Path, default=None, help="metrics CSV (default: beside the checkpoint)")
@@ -54,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{out} is a shipped checkpoint: pass another --out, or --resume to continue it")
     overrides = dict(levels=args.levels, physics=args.physics, dir=args.dir, heu=args.heu, seed=args.seed,
                      out=str(out), metrics=str(metrics), stop_at_optimum=args.stop_at_optimum,
-                     threads=args.threads, eval_every=args.eval_every)
+                     threads=args.threads, eval_every=args.eval_every, lr=args.lr)
     if args.steps is not None:
         overrides["total_steps"] = args.steps
     if args.physics == "pybullet":  # each move is a simulation: few towers, frequent checkpoints
