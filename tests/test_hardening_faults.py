@@ -49,8 +49,11 @@ def _check(rep) -> None:
 
 @pytest.fixture(scope="module")
 def killed_three_times(tmp_path_factory):
-    """Three SIGKILL rounds and a final resumed run, shared by the tests that read the outcome."""
-    return _script().run(kills=3, levels=4, every=64, mode="fork", seed=1, folder=tmp_path_factory.mktemp("kill"))
+    """Five SIGKILL rounds and a final resumed run, shared by the tests that read the outcome.
+
+    Five, not three: about one kill in four lands just after the rename (the 50-kill run cut
+    39 writes), and a loaded CI machine once saw three kills cut none."""
+    return _script().run(kills=5, levels=4, every=64, mode="fork", seed=1, folder=tmp_path_factory.mktemp("kill"))
 
 
 def test_sigkill_during_checkpoint_writes_never_loses_a_checkpoint(killed_three_times) -> None:
