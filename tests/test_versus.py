@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import math
 
 import numpy as np
 import pytest
@@ -28,7 +27,7 @@ from jenga_viz.agent.versus_net import (
     encode,
     towers_to_arrays,
 )
-from jenga_viz.tower import Tower, action_index
+from jenga_viz.tower import Tower
 
 H = 52
 

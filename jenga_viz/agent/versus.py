@@ -39,7 +39,6 @@ verdict, the share of its moves that kept the position winning (the move is amon
 from __future__ import annotations
 
 import csv
-import math
 import os
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -63,7 +62,7 @@ from jenga_viz.agent.versus_net import (
     masked,
     towers_to_arrays,
 )
-from jenga_viz.tower import Move, Tower, action_index, move_from_action
+from jenga_viz.tower import Move, Tower, move_from_action
 
 __all__ = [
     "VersusAgent",
