@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -254,16 +253,19 @@ def test_agent_holder_swaps_while_another_thread_uses_the_old_agent(tmp_path):
     assert holder.get().metadata["step"] == 1  # a failed load keeps the current agent
 
 
-def test_q_values_and_best_move_are_fast_enough():
-    agent = Agent(_net(18), {"levels": 18})
-    t = Tower.initial(18)
-    agent.analyse(t)
-    start = time.perf_counter()
-    for _ in range(50):
-        agent.q_values(t)
-        agent.best_move(t)
-    per = (time.perf_counter() - start) / 50
-    assert per < 0.05  # the goal is 5 ms (bench); this only catches a gross slowdown on a loaded machine
+def test_best_move_is_the_highest_q_value_and_analyse_agrees():
+    # (speed is measured by `jenga-viz bench train --latency`, not by a timed test)
+    agent = Agent(_net(6), {"levels": 6})
+    t = Tower.initial(6)
+    while t.has_safe_move():
+        q = agent.q_values(t)
+        best = agent.best_move(t)
+        assert q[best] == max(q.values())
+        values, best2 = agent.analyse(t)
+        assert best2 == best and values == q
+        grid = agent.q_grid(t)
+        assert grid[best] == pytest.approx(q[best])
+        t = t.play(t.safe_moves()[0])
 
 
 def test_trainer_runs_in_a_thread_and_stops_on_request(tmp_path):
