@@ -319,3 +319,13 @@ def test_shipped_versus_checkpoint_meets_the_issue_figures():
     assert vs_random["wins"] >= 0.95 * vs_random["games"], vs_random
     vs_solver = evaluate_versus(list(range(6, 19)), "solver", games=130, agent=agent, seed=11)
     assert vs_solver["wins"] >= 0.95 * vs_solver["games"], vs_solver
+
+
+def test_physics_game_is_lost_by_the_player_whose_move_pybullet_topples():
+    pytest.importorskip("pybullet")
+    from jenga_viz.agent.versus_physics import play_physics_game
+
+    t = Tower.from_layout(KNOWN)   # (0, 1) leaves one side block on level 0: it falls
+    rng = np.random.default_rng(0)
+    out = play_physics_game(_Scripted(lambda _: (0, 1)), t, "random", agent_first=True, rng=rng)
+    assert out == {"agent_won": False, "moves": 1, "physics_vs_rules": 0}
