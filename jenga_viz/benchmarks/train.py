@@ -1,5 +1,7 @@
 """``jenga-viz bench train``: wall seconds from scratch to the first checkpoint whose greedy
-game reaches the solver's optimum (e.g. 50 of 50 moves on 10 levels), tuned preset.
+game reaches the solver's optimum (e.g. 50 of 50 moves on 10 levels), tuned preset, counting
+only checkpoints after at least ``min_updates`` (1,000) gradient updates -- the trainer's
+own stopping rule, since an untrained network can play one perfect game by luck.
 
 The clock starts before the network is built and stops when that checkpoint is on disk.
 Several repeats (different seeds) give a median.
@@ -78,8 +80,11 @@ def run(args: argparse.Namespace) -> int:
                               stop_at_optimum=True, out=str(out), threads=args.threads)
             trainer = Trainer(cfg)
 
-            def on_checkpoint(path: Path, meta: dict, trainer=trainer, start=start) -> None:
-                if not reached_at and meta["validation_score"] == trainer.optimum:
+            def on_checkpoint(path: Path, meta: dict, trainer=trainer, start=start, cfg=cfg) -> None:
+                # A checkpoint counts once it is learnt (>= min_updates), as the trainer's stop rule:
+                # an untrained network can play one perfect game by luck.
+                if (not reached_at and meta["validation_score"] == trainer.optimum
+                        and meta["updates"] >= cfg.min_updates):
                     reached_at.append(time.perf_counter() - start)
 
             summary = trainer.run(on_checkpoint=on_checkpoint)
