@@ -63,9 +63,19 @@ def evaluate_versus_physics(levels, opponent: str = "random", games: int = 4, se
     for n in levels:
         row = {"games": 0, "wins": 0, "moves": 0, "physics_vs_rules": 0}
         for g in range(games):
-            start = _start_position(n, start_kind, rng)
-            out = play_physics_game(agent, start, opponent, agent_first=start_kind == "winning" or g % 2 == 0,
-                                    rng=rng, seed=seed + g)
+            for _ in range(20):
+                start = _start_position(n, start_kind, rng)
+                try:
+                    out = play_physics_game(agent, start, opponent,
+                                            agent_first=start_kind == "winning" or g % 2 == 0,
+                                            rng=rng, seed=seed + g)
+                    break
+                except ValueError as exc:  # a random start position that cannot stand in pybullet
+                    if "does not stand" not in str(exc):
+                        raise
+                    row["unstable_starts_redrawn"] = row.get("unstable_starts_redrawn", 0) + 1
+            else:
+                raise RuntimeError(f"no start position at {n} levels stood in pybullet")
             row["games"] += 1
             row["wins"] += out["agent_won"]
             row["moves"] += out["moves"]
