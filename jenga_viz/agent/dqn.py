@@ -18,7 +18,6 @@ the checkpoint: Double DQN, a dueling head, n-step returns, Huber loss.
 from __future__ import annotations
 
 import csv
-import math
 import os
 import threading
 import time
