@@ -328,4 +328,4 @@ def test_physics_game_is_lost_by_the_player_whose_move_pybullet_topples():
     t = Tower.from_layout(KNOWN)   # (0, 1) leaves one side block on level 0: it falls
     rng = np.random.default_rng(0)
     out = play_physics_game(_Scripted(lambda _: (0, 1)), t, "random", agent_first=True, rng=rng)
-    assert out == {"agent_won": False, "moves": 1, "physics_vs_rules": 0}
+    assert out == {"agent_won": False, "moves": 1, "physics_vs_rules": 0, "physics_fell_rules_stood": 0}

@@ -25,18 +25,20 @@ from jenga_viz.tower import Tower
 
 def play_physics_game(agent: VersusAgent, start: Tower, opponent: str, agent_first: bool,
                       rng: np.random.Generator, seed: int = 0) -> dict:
-    """One game on pybullet; returns ``{"agent_won", "moves", "physics_vs_rules"}`` where the
-    last counts moves on which pybullet and the rules disagreed about toppling."""
+    """One game on pybullet; returns ``{"agent_won", "moves", "physics_vs_rules",
+    "physics_fell_rules_stood"}``: moves on which pybullet and the rules disagreed about
+    toppling, and of those the ones where pybullet fell and the rules would have stood."""
     from jenga_viz.physics import PhysicsTower
 
     phys = PhysicsTower.from_tower(start, seed=seed, variation=True)
     try:
         agent_to_move = agent_first
-        moves = disagreements = 0
+        moves = disagreements = fell_only_in_physics = 0
         while True:
             tower = phys.tower
             if not tower.legal_moves():
-                return {"agent_won": not agent_to_move, "moves": moves, "physics_vs_rules": disagreements}
+                return {"agent_won": not agent_to_move, "moves": moves, "physics_vs_rules": disagreements,
+                        "physics_fell_rules_stood": fell_only_in_physics}
             if agent_to_move:
                 move = agent.best_move(tower)
             else:
@@ -44,8 +46,10 @@ def play_physics_game(agent: VersusAgent, start: Tower, opponent: str, agent_fir
             res = phys.extract(move, mode="teleport")
             moves += 1
             disagreements += res.collapsed != res.rules_collapsed
+            fell_only_in_physics += res.collapsed and not res.rules_collapsed
             if res.collapsed:
-                return {"agent_won": not agent_to_move, "moves": moves, "physics_vs_rules": disagreements}
+                return {"agent_won": not agent_to_move, "moves": moves, "physics_vs_rules": disagreements,
+                        "physics_fell_rules_stood": fell_only_in_physics}
             agent_to_move = not agent_to_move
     finally:
         phys.close()
@@ -61,7 +65,7 @@ def evaluate_versus_physics(levels, opponent: str = "random", games: int = 4, se
     per: dict[str, dict] = {}
     t0 = time.perf_counter()
     for n in levels:
-        row = {"games": 0, "wins": 0, "moves": 0, "physics_vs_rules": 0}
+        row = {"games": 0, "wins": 0, "moves": 0, "physics_vs_rules": 0, "physics_fell_rules_stood": 0}
         for g in range(games):
             for _ in range(20):
                 start = _start_position(n, start_kind, rng)
@@ -80,6 +84,7 @@ def evaluate_versus_physics(levels, opponent: str = "random", games: int = 4, se
             row["wins"] += out["agent_won"]
             row["moves"] += out["moves"]
             row["physics_vs_rules"] += out["physics_vs_rules"]
+            row["physics_fell_rules_stood"] += out["physics_fell_rules_stood"]
         per[str(n)] = row
     return {"opponent": opponent, "start": start_kind, "per_height": per,
             "games": sum(r["games"] for r in per.values()), "wins": sum(r["wins"] for r in per.values()),
