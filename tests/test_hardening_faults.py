@@ -66,9 +66,6 @@ def test_sigkill_ten_times_with_the_real_command(tmp_path: Path) -> None:
     _check(rep)
 
 
-@pytest.mark.xfail(strict=True, reason="agent/checkpoint.py save_checkpoint: a killed write leaves its "
-                                       ".agent.safetensors.*.tmp behind and nothing removes it later; after N kills "
-                                       "N stale temporary files (each a full checkpoint) sit in the folder")
 def test_killed_writes_leave_no_temporary_files_behind(killed_three_times) -> None:
     rep = killed_three_times
     assert rep.kills_mid_write >= 1
@@ -135,10 +132,6 @@ def test_a_full_or_readonly_folder_leaves_the_last_checkpoint_intact(kind: str) 
     assert "Traceback" not in log, log
 
 
-@pytest.mark.xfail(strict=True, reason="agent/dqn.py Trainer.run: save_checkpoint's OSError (ENOSPC / EROFS) "
-                                       "propagates, so training stops: `jenga-viz train` exits 2 with "
-                                       "'[Errno 28] No space left on device' / '[Errno 30] Read-only file system' "
-                                       "instead of warning and training on")
 @pytest.mark.parametrize("kind", ["full", "readonly"])
 def test_a_full_or_readonly_folder_warns_and_training_goes_on(kind: str) -> None:
     code, log, before, after, leftovers = _fault_run(kind)

@@ -184,9 +184,6 @@ def _run_isolated(code: str, timeout: float = 60) -> subprocess.CompletedProcess
                           timeout=timeout, cwd=REPO)
 
 
-@pytest.mark.xfail(strict=True, reason="agent/checkpoint.py: load_checkpoint builds QNetwork(cfg) from the file's "
-                                       "metadata before checking tensor shapes, so a 2 KB file describing hidden=16000 "
-                                       "makes it allocate and initialise ~1 GB (a memory bomb) before refusing")
 def test_a_tiny_file_describing_a_huge_network_is_refused_without_allocating_it(tmp_path: Path) -> None:
     """The attacker knows the digest function (it is open source), so the checksum does not stop this."""
     code = f"""
@@ -219,9 +216,6 @@ def test_a_tiny_file_describing_a_huge_network_is_refused_without_allocating_it(
     assert grown < 200, f"loading a 2 KB file grew the process by {grown:.0f} MB"
 
 
-@pytest.mark.xfail(strict=True, reason="agent/checkpoint.py _read: path.read_bytes() on any path; /dev/zero reads "
-                                       "until memory runs out (MemoryError at a 3 GB limit), a FIFO blocks forever; "
-                                       "fix: refuse non-regular files (stat) and files over a size cap")
 @pytest.mark.parametrize("special", ["/dev/zero", "fifo"])
 def test_special_files_are_refused_not_read_forever(tmp_path: Path, special: str) -> None:
     """``read_bytes()`` on /dev/zero never ends and eats memory; a FIFO with no writer blocks forever."""

@@ -284,7 +284,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
     (tmp_path / "bad.safetensors").write_bytes(bytes(tampered))
     with pytest.raises(VersusCheckpointError, match="digest"):
         VersusAgent.load(tmp_path / "bad.safetensors")
-    with pytest.raises(VersusCheckpointError, match="no checkpoint"):
+    with pytest.raises(VersusCheckpointError, match="does not exist"):
         VersusAgent.load(tmp_path / "missing.safetensors")
     save_checkpoint(tmp_path / "single.safetensors", {"w": torch.zeros(1)}, {"kind": "single"})
     with pytest.raises(VersusCheckpointError, match="not a versus"):

@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import stat
 import struct
 import tempfile
 from pathlib import Path
@@ -28,12 +29,15 @@ from safetensors.torch import save as st_save
 
 from jenga_viz.agent.network import NetConfig, QNetwork
 
-__all__ = ["CheckpointError", "FORMAT_VERSION", "save_checkpoint", "load_checkpoint", "read_metadata"]
+__all__ = ["CheckpointError", "FORMAT_VERSION", "save_checkpoint", "load_checkpoint", "read_metadata",
+           "write_atomically", "read_file_bytes"]
 
 FORMAT_VERSION = 1
 _META_KEY = "jenga_viz"
 #: Refuse headers larger than this (a safetensors header of a few tensors is a few KB).
 _MAX_HEADER = 1 << 20
+#: Refuse files larger than this before reading them (shipped checkpoints are under 5 MB).
+MAX_CHECKPOINT_BYTES = 64 << 20
 _REQUIRED = ("format_version", "levels", "h_max", "encodings", "options", "network", "step", "episode",
              "epsilon", "validation_score", "sha256")
 
@@ -66,13 +70,31 @@ def save_checkpoint(path: str | os.PathLike, net: QNetwork, metadata: dict[str, 
     for key in _REQUIRED:
         meta.setdefault(key, None)
     data = st_save(tensors, metadata={_META_KEY: json.dumps(meta, sort_keys=True)})
+    return write_atomically(path, data)
+
+
+def _temp_prefix(path: Path) -> str:
+    return f".{path.name}."
+
+
+def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` so a reader sees the old file or the new one, never half.
+
+    The bytes go to a temporary file beside ``path``, are fsynced, and ``os.replace``
+    puts them in place (the folder is fsynced too). Temporary files that an earlier
+    writer left when it was killed mid-write are removed first. On any error the
+    temporary file is removed, the old file is untouched and the ``OSError`` is raised.
+    """
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    _remove_stale_temporaries(path)
+    fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is meant to be shared
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -91,13 +113,47 @@ def save_checkpoint(path: str | os.PathLike, net: QNetwork, metadata: dict[str, 
     return path
 
 
-def _read(path: Path) -> bytes:
+def _remove_stale_temporaries(path: Path) -> None:
+    """Delete ``.NAME.*.tmp`` files beside ``path``: what a writer killed mid-write left."""
+    prefix = _temp_prefix(path)
     try:
-        return path.read_bytes()
+        entries = list(os.scandir(path.parent))
+    except OSError:
+        return
+    for entry in entries:
+        if entry.name.startswith(prefix) and entry.name.endswith(".tmp"):
+            try:
+                os.unlink(entry.path)
+            except OSError:
+                pass  # read-only folder or gone already: the write below will say so
+
+
+def read_file_bytes(path: str | os.PathLike, error: type[ValueError] = ValueError) -> bytes:
+    """The bytes of a checkpoint file; ``error`` (a ``ValueError``) for anything but a regular
+    file of at most :data:`MAX_CHECKPOINT_BYTES` (so ``/dev/zero`` or a FIFO is refused, not read)."""
+    path = Path(path)
+    try:
+        st = os.stat(path)
     except FileNotFoundError:
-        raise CheckpointError(f"checkpoint {path} does not exist") from None
-    except IsADirectoryError:
-        raise CheckpointError(f"checkpoint {path} is a folder, not a file") from None
+        raise error(f"checkpoint {path} does not exist") from None
+    except OSError as exc:
+        raise error(f"checkpoint {path} cannot be read ({exc.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise error(f"checkpoint {path} is a folder, not a file") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"checkpoint {path} is not a regular file (a device or pipe): give a checkpoint file")
+    if st.st_size > MAX_CHECKPOINT_BYTES:
+        raise error(f"checkpoint {path} is {st.st_size / 1e6:.0f} MB, over the {MAX_CHECKPOINT_BYTES >> 20} MB "
+                    f"a jenga-viz checkpoint can be: not a jenga-viz checkpoint")
+    try:
+        with open(path, "rb") as f:
+            return f.read(MAX_CHECKPOINT_BYTES + 1)
+    except OSError as exc:
+        raise error(f"checkpoint {path} cannot be read ({exc.strerror})") from None
+
+
+def _read(path: Path) -> bytes:
+    return read_file_bytes(path, CheckpointError)
 
 
 def _header(path: Path, data: bytes) -> dict[str, Any]:
@@ -175,18 +231,18 @@ def load_checkpoint(path: str | os.PathLike, *, levels: int | None = None) -> tu
     if levels is not None and cfg.levels != levels:
         raise CheckpointError(f"checkpoint {path} was trained for {cfg.levels} levels, not {levels}: "
                               f"use a checkpoint for {levels} levels")
+    # The shapes the metadata's network needs, from a network on the "meta" device (no memory
+    # allocated), checked against the header before anything is built: a tiny file describing
+    # a huge network is refused without allocating it.
     try:
-        tensors = st_load(data)
-    except (SafetensorError, Exception) as exc:  # safetensors raises several types on damage
-        raise CheckpointError(f"checkpoint {path} is damaged: {exc}") from None
-    if _digest(tensors) != meta["sha256"]:
-        raise CheckpointError(f"checkpoint {path} has been altered: its weights do not match the recorded checksum")
-    try:
-        net = QNetwork(cfg)
-    except (ValueError, RuntimeError) as exc:
+        with torch.device("meta"):
+            expected = {k: tuple(v.shape) for k, v in QNetwork(cfg).state_dict().items()}
+    except (ValueError, RuntimeError, TypeError) as exc:
         raise CheckpointError(f"checkpoint {path} describes an impossible network: {exc}") from None
-    expected = {k: tuple(v.shape) for k, v in net.state_dict().items()}
-    found = {k: tuple(v.shape) for k, v in tensors.items()}
+    try:
+        found = {k: tuple(int(d) for d in v["shape"]) for k, v in header.items() if k != "__metadata__"}
+    except (TypeError, KeyError, ValueError):
+        raise CheckpointError(f"checkpoint {path} has a damaged header (tensor shapes)") from None
     if expected != found:
         extra = sorted(set(found) - set(expected))
         lacking = sorted(set(expected) - set(found))
@@ -199,6 +255,13 @@ def load_checkpoint(path: str | os.PathLike, *, levels: int | None = None) -> tu
         if wrong:
             parts.append(", ".join(f"{k} is {found[k]} not {expected[k]}" for k in wrong[:3]))
         raise CheckpointError(f"checkpoint {path} does not fit the network its metadata describes: {'; '.join(parts)}")
+    try:
+        tensors = st_load(data)
+    except (SafetensorError, Exception) as exc:  # safetensors raises several types on damage
+        raise CheckpointError(f"checkpoint {path} is damaged: {exc}") from None
+    if _digest(tensors) != meta["sha256"]:
+        raise CheckpointError(f"checkpoint {path} has been altered: its weights do not match the recorded checksum")
+    net = QNetwork(cfg)
     if any(not torch.isfinite(t).all() for t in tensors.values() if t.is_floating_point()):
         raise CheckpointError(f"checkpoint {path} holds non-finite weights")
     net.load_state_dict(tensors)

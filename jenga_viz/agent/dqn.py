@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import os
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -466,19 +467,29 @@ def play_greedy(net: QNetwork, levels: int, stability: str = "zwick", reward_pre
 # --- the loop ---------------------------------------------------------------------------
 
 class MetricsLog:
-    """Long-format CSV (``step,episode,wall_s,name,value``) with cleanrl-style names; TensorBoard too when installed."""
+    """Long-format CSV (``step,episode,wall_s,name,value``) with cleanrl-style names; TensorBoard too when installed.
 
-    def __init__(self, path: str | None, append: bool) -> None:
+    A metrics file that cannot be opened or written (read-only folder, full disk) is
+    reported once through ``warn`` and dropped: losing metrics never stops training.
+    """
+
+    def __init__(self, path: str | None, append: bool, warn: Callable[[str], None] = lambda _msg: None) -> None:
         self._f = None
         self._tb = None
+        self._warn = warn
+        self._path = path
         self.start = time.perf_counter()
         if path:
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-            new = not (append and Path(path).exists())
-            self._f = open(path, "a" if not new else "w", newline="")
-            self._w = csv.writer(self._f)
-            if new:
-                self._w.writerow(["step", "episode", "wall_s", "name", "value"])
+            try:
+                Path(path).parent.mkdir(parents=True, exist_ok=True)
+                new = not (append and Path(path).exists())
+                self._f = open(path, "a" if not new else "w", newline="")
+                self._w = csv.writer(self._f)
+                if new:
+                    self._w.writerow(["step", "episode", "wall_s", "name", "value"])
+            except OSError as exc:
+                self._drop(exc)
+                return
             try:  # optional
                 from torch.utils.tensorboard import SummaryWriter
 
@@ -486,15 +497,30 @@ class MetricsLog:
             except Exception:
                 self._tb = None
 
+    def _drop(self, exc: OSError) -> None:
+        self._warn(f"metrics file {self._path} cannot be written ({exc.strerror or exc}); training goes on without it")
+        if self._f is not None:
+            try:
+                self._f.close()
+            except OSError:
+                pass
+        self._f = None
+
     def log(self, step: int, episode: int, name: str, value: float) -> None:
         if self._f is not None:
-            self._w.writerow([step, episode, f"{time.perf_counter() - self.start:.3f}", name, f"{value:.6g}"])
+            try:
+                self._w.writerow([step, episode, f"{time.perf_counter() - self.start:.3f}", name, f"{value:.6g}"])
+            except OSError as exc:
+                self._drop(exc)
         if self._tb is not None:
             self._tb.add_scalar(name, value, step)
 
     def close(self) -> None:
         if self._f is not None:
-            self._f.close()
+            try:
+                self._f.close()
+            except OSError as exc:
+                self._drop(exc)
         if self._tb is not None:
             self._tb.close()
 
@@ -600,9 +626,28 @@ class Trainer:
 
     # -- the loop -------------------------------------------------------------------
     def run(self, stop_event: threading.Event | None = None,
-            on_checkpoint: Callable[[Path, dict[str, Any]], None] | None = None) -> dict[str, Any]:
-        """Train; returns a summary (steps, episodes, last validation, best score, wall seconds)."""
+            on_checkpoint: Callable[[Path, dict[str, Any]], None] | None = None,
+            on_warning: Callable[[str], None] | None = None) -> dict[str, Any]:
+        """Train; returns a summary (steps, episodes, last validation, best score, wall seconds, warnings).
+
+        A checkpoint or metrics write that fails (full disk, read-only folder) is a warning
+        (``on_warning``, else stderr): the previous checkpoint stays intact and training goes on.
+        """
         cfg = self.cfg
+        warnings: list[str] = []
+        bar = None
+
+        def warn(message: str) -> None:
+            if message in warnings:
+                return  # once is enough: a full disk stays full
+            warnings.append(message)
+            if on_warning is not None:
+                on_warning(message)
+            elif bar is not None:
+                bar.write(f"warning: {message}", file=sys.stderr)
+            else:
+                print(f"warning: {message}", file=sys.stderr, flush=True)
+
         stop_event = stop_event or threading.Event()
         old_threads = torch.get_num_threads()
         torch.set_num_threads(cfg.threads)
@@ -612,8 +657,7 @@ class Trainer:
         env = env_cls(cfg.num_envs, cfg.levels, cfg.stability, cfg.reward_preset, seed=cfg.seed)
         buf = ReplayBuffer(cfg.buffer_size, env.h_max, seed=cfg.seed + 2)
         acc = NStepAccumulator(cfg.num_envs, cfg.n_step, cfg.gamma, env.h_max)
-        log = MetricsLog(cfg.metrics, append=self.step > 0)
-        bar = None
+        log = MetricsLog(cfg.metrics, append=self.step > 0, warn=warn)
         if self.progress:
             from tqdm import tqdm
 
@@ -674,9 +718,14 @@ class Trainer:
                     if self.best_score is None or v["moves"] >= self.best_score:
                         self.best_score = v["moves"]
                     if cfg.out:
-                        path = save_checkpoint(cfg.out, self.net, self.metadata())
-                        if on_checkpoint is not None:
-                            on_checkpoint(path, self.metadata())
+                        try:
+                            path = save_checkpoint(cfg.out, self.net, self.metadata())
+                        except OSError as exc:
+                            warn(f"checkpoint {cfg.out} could not be written ({exc.strerror or exc}); "
+                                 f"the previous one is intact and training goes on")
+                        else:
+                            if on_checkpoint is not None:
+                                on_checkpoint(path, self.metadata())
                     if (cfg.stop_at_optimum and self.optimum is not None and v["moves"] >= self.optimum
                             and self.updates >= cfg.min_updates):
                         reached = True
@@ -690,4 +739,4 @@ class Trainer:
             torch.set_num_threads(old_threads)
         return {"steps": self.step, "episodes": self.episode, "updates": self.updates,
                 "validation": self.last_validation, "best_score": self.best_score, "optimum": self.optimum,
-                "reached_optimum": reached, "wall_s": time.perf_counter() - start}
+                "reached_optimum": reached, "wall_s": time.perf_counter() - start, "warnings": warnings}

@@ -6,8 +6,8 @@ nothing in the file is executed. Anything wrong (missing, truncated, tampered,
 another kind of checkpoint) raises :class:`VersusCheckpointError`, a ``ValueError``
 whose message says what is wrong.
 
-Kept generic (tensors + metadata dict) so it can be merged with the single-player
-agent's checkpoint code.
+The atomic write and the guarded read are the single-player checkpoint module's
+(``write_atomically``, ``read_file_bytes``); this module adds the versus format.
 """
 
 from __future__ import annotations
@@ -15,13 +15,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load as st_load_bytes
 from safetensors.torch import save as st_save_bytes
+
+from jenga_viz.agent.checkpoint import read_file_bytes, write_atomically
 
 #: Bumped whenever the tensors or metadata change meaning.
 FORMAT_VERSION = 1
@@ -45,36 +46,13 @@ def _digest(tensors: dict[str, torch.Tensor]) -> str:
 def save_checkpoint(path: str | os.PathLike, tensors: dict[str, torch.Tensor], metadata: dict) -> Path:
     """Write ``tensors`` and ``metadata`` (JSON-able) to ``path`` atomically."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     meta = dict(metadata)
     meta.setdefault("format_version", FORMAT_VERSION)
     meta.setdefault("kind", KIND)
     meta["digest"] = _digest(tensors)
     blob = st_save_bytes({k: v.detach().contiguous().cpu() for k, v in tensors.items()},
                          metadata={"jenga_viz": json.dumps(meta, sort_keys=True)})
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(blob)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:  # make the rename itself durable
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
-    return path
+    return write_atomically(path, blob)
 
 
 def _read_header_metadata(data: bytes, path: Path) -> dict:
@@ -96,12 +74,7 @@ def _read_header_metadata(data: bytes, path: Path) -> dict:
 def load_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict]:
     """``(tensors, metadata)`` of a versus checkpoint; :class:`VersusCheckpointError` if unusable."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise VersusCheckpointError(f"no checkpoint at {path}: train one with train_versus or give another path") from None
-    except IsADirectoryError:
-        raise VersusCheckpointError(f"{path} is a directory, not a checkpoint file") from None
+    data = read_file_bytes(path, VersusCheckpointError)
     meta = _read_header_metadata(data, path)
     if meta.get("kind") != KIND:
         raise VersusCheckpointError(f"{path} is a {meta.get('kind', 'single-player')!s} checkpoint, "
