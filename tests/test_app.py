@@ -434,6 +434,21 @@ def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
         assert app.agents.get() is before
 
 
+def test_a_checkpoint_write_that_fails_is_a_warning_and_training_goes_on(make_app, tmp_path):
+    # A folder where the checkpoint file should go: every write fails (as root, chmod would not).
+    (tmp_path / "serve-levels-04.safetensors").mkdir()
+    app = make_app(levels=4, train=True, train_dir=tmp_path,
+                   train_options=(("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
+    p, session = connect(app)
+    with p:
+        # The training panel says so (a tab open when the write fails also gets a notification).
+        p.wait_until(lambda: any("warning: checkpoint" in t and "could not be written" in t
+                                 for t in p.markdown()), 60)
+        assert app.trainer.running and app.trainer.error is None
+        p.press("Agent move")
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+
+
 def test_switching_engine_mid_game_keeps_the_position(make_app):
     app = make_app(levels=4)
     p, session = connect(app)

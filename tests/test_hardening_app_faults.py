@@ -129,9 +129,6 @@ def test_a_trainer_that_raises_is_shown_and_play_continues(app_factory, failing_
         p.close()
 
 
-@pytest.mark.xfail(strict=True, reason="app/training.py: after Trainer.run raises, TrainerService._loop returns "
-                                       "(_fail) and the thread ends; the page's Pause/Resume buttons only flip a "
-                                       "flag, so training cannot be restarted from the page")
 def test_training_can_be_restarted_from_the_page_after_an_error(app_factory, failing_trainer) -> None:
     app = app_factory(physics="rules", levels=4, train=True)
     p, session = connect(app)

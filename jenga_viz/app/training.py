@@ -5,7 +5,8 @@ its own thread, one torch thread) and writes a checkpoint atomically after every
 validation game. The app reloads that file through ``Agent.load`` - the file on disk
 is the only thing trainer and app share - so a damaged or mismatched checkpoint is
 refused there and the previous agent stays. Pause stops the run at its next step
-(it saves a checkpoint); resume starts a new run from that checkpoint.
+(it saves a checkpoint); resume starts a new run from that checkpoint. A run that
+raises is shown on the page and leaves the service paused: Resume tries again.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ class TrainerService:
         self.scores: list[float] = []
         self.status = "starting"
         self.error: str | None = None
+        self.warning: str | None = None  #: the last failed write, shown until training ends
         self.checkpoints = 0
         #: True while a training run is in progress (False when paused and the run has returned).
         self.running = False
@@ -98,15 +100,15 @@ class TrainerService:
                     self.status = f"could not resume ({exc}); training from scratch"
                     continue
                 self._fail(str(exc))
-                return
+                continue
             self.status = "training" + (f" (resumed at step {trainer.step})" if trainer.step else " from scratch")
             self._broadcast()
             self.running = True
             try:
-                summary = trainer.run(self._stop_run, on_checkpoint=self._on_checkpoint)
+                summary = trainer.run(self._stop_run, on_checkpoint=self._on_checkpoint, on_warning=self._on_warning)
             except Exception as exc:  # the page must outlive a failed run
                 self._fail(f"{type(exc).__name__}: {exc}")
-                return
+                continue
             finally:
                 self.running = False
             if self.out.exists():
@@ -117,8 +119,20 @@ class TrainerService:
                 return
 
     def _fail(self, why: str) -> None:
+        """A run failed: show why and wait, paused, for the page's Resume to try again."""
         self.error = why
-        self.status = f"stopped: {why}"
+        self._paused.set()
+        self.status = f"stopped: {why} (press Resume training to try again)"
+        self._broadcast()
+
+    def _on_warning(self, message: str) -> None:
+        """A write failed (full disk, read-only folder): training goes on; every tab is told."""
+        self.warning = message
+        for session in self.app.live_sessions():
+            try:
+                session.notify("Training: a write failed", f"{message[0].upper()}{message[1:]}.", "yellow", 10)
+            except Exception:  # a closing tab must not stop the trainer
+                pass
         self._broadcast()
 
     def _on_checkpoint(self, path: Path, metadata: dict) -> None:
@@ -135,7 +149,9 @@ class TrainerService:
         with self._lock:
             last = f"; last validation {self.scores[-1]:.0f} moves at episode {self.episodes[-1]:.0f}" \
                 if self.scores else ""
-            return f"**Training** ({self.levels} levels): {self.status}; {self.checkpoints} checkpoints{last}"
+            warning = f"; warning: {self.warning}" if self.warning else ""
+            return (f"**Training** ({self.levels} levels): {self.status}; {self.checkpoints} checkpoints"
+                    f"{last}{warning}")
 
     def refresh_session(self, session: "GameSession") -> None:
         with self._lock:
