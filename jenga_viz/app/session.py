@@ -254,16 +254,25 @@ class GameSession:
             return True
         return False
 
-    def _on_block_click(self, body: int) -> None:
+    def _begin_move(self, in_watch: str) -> bool:
+        """Take ``busy`` for a move, or refuse (busy, game over, Watch mode) and return False.
+
+        On True the caller plays its move and releases ``busy`` in a ``finally``."""
         self.timing.started = time.perf_counter()
         if self._refuse_if_busy():
+            return False
+        refused = self._refuse_if_over()
+        if not refused and self.mode == "Watch":
+            self.notify("Watch mode", in_watch)
+            refused = True
+        if refused:
+            self.busy.release()
+        return not refused
+
+    def _on_block_click(self, body: int) -> None:
+        if not self._begin_move("The agent is playing; switch Mode to Solo or Versus to play yourself."):
             return
         try:
-            if self._refuse_if_over():
-                return
-            if self.mode == "Watch":
-                self.notify("Watch mode", "The agent is playing; switch Mode to Solo or Versus to play yourself.")
-                return
             slots = self.backend.block_slots()
             if not 0 <= body < len(slots):
                 return
@@ -292,15 +301,9 @@ class GameSession:
 
     def agent_move(self) -> None:
         """The "Agent move" button: the agent's greedy move (random legal for the fallback)."""
-        self.timing.started = time.perf_counter()
-        if self._refuse_if_busy():
+        if not self._begin_move("The agent is already playing on its own."):
             return
         try:
-            if self._refuse_if_over():
-                return
-            if self.mode == "Watch":
-                self.notify("Watch mode", "The agent is already playing on its own.")
-                return
             if self.mode == "Versus":
                 move, who = players.opponent_move(self.strength, self.agent_info(), self.tower, self.rng,
                                                   self.app.versus)
