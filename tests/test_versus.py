@@ -329,3 +329,25 @@ def test_physics_game_is_lost_by_the_player_whose_move_pybullet_topples():
     rng = np.random.default_rng(0)
     out = play_physics_game(_Scripted(lambda _: (0, 1)), t, "random", agent_first=True, rng=rng)
     assert out == {"agent_won": False, "moves": 1, "physics_vs_rules": 0, "physics_fell_rules_stood": 0}
+
+
+# --- the command line -------------------------------------------------------------------------
+
+def test_cli_eval_versus_prints_the_issue_keys(capsys):
+    import json
+
+    from jenga_viz.cli import main
+
+    assert main(["eval", "--mode", "versus", "--levels", "6-7", "--opponent", "solver", "--games", "4",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert {"games", "wins", "losses", "first_player_games", "value_kept_rate"} <= set(res)
+    assert res["games"] == 4 and res["wins"] + res["losses"] == 4 and res["first_player_games"] == 4
+
+
+def test_cli_versus_refuses_pybullet_in_one_line(capsys):
+    from jenga_viz.cli import main
+
+    assert main(["eval", "--mode", "versus", "--levels", "6", "--physics", "pybullet"]) == 2
+    err = capsys.readouterr().err
+    assert "rules engine only" in err and "Traceback" not in err

@@ -35,6 +35,8 @@ def run_train(args: argparse.Namespace) -> int:
                              f"goes beside --out and --resume continues a run")
     cfg = VersusTrainConfig()
     cfg = replace(cfg, net=replace(cfg.net, dir=getattr(args, "dir", True), heu=getattr(args, "heu", True)))
+    if getattr(args, "lr", None) is not None:
+        cfg = replace(cfg, lr=float(args.lr))
     heights = versus_heights_for_train(int(args.levels))
     out = Path(args.out) if getattr(args, "out", None) else Path("runs") / "versus.safetensors"
     if args.resume and not out.exists():

@@ -12,6 +12,11 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--mode", choices=("single", "versus"), default="single",
+                        help="single-player agent vs the optimum (default) or the two-player agent vs an opponent")
+    parser.add_argument("--opponent", choices=("random", "random_safe", "solver", "dqn"), default="random",
+                        help="versus: the opponent (solver games start from positions it calls winning for the agent)")
+    parser.add_argument("--games", type=int, default=100, help="versus: games to play")
     parser.add_argument("--levels", required=True, help="tower height, or a range such as 3-18 (shipped agents)")
     parser.add_argument("--checkpoint", type=Path, default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules")
@@ -22,6 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "mode", "single") == "versus":
+        from jenga_viz.agent.versus_cli import run_eval
+        return run_eval(args)
     from jenga_viz.agent.api import Agent, default_checkpoint
     from jenga_viz.agent.evaluate import evaluate
     from jenga_viz.commands.solve import parse_levels

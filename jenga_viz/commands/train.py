@@ -14,6 +14,9 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--mode", choices=("single", "versus"), default="single",
+                        help="single-player DQN (default) or the two-player self-play agent "
+                             "(versus: one model for 6..LEVELS levels; see jenga_viz/agent/versus_cli.py)")
     parser.add_argument("--levels", type=int, required=True, help="starting tower height")
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules",
                         help="environment: the batched rules engine (default) or pybullet (slow, fine-tuning)")
@@ -41,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "mode", "single") == "versus":
+        from jenga_viz.agent.versus_cli import run_train
+        return run_train(args)
     from jenga_viz.agent.dqn import Trainer, make_config
 
     if args.levels < 3 or args.levels > 30:
