@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import socket
 import statistics
 import subprocess
 import sys
 import time
 from typing import Any
+
+from jenga_viz.benchmarks.load import free_port, proc_cpu_seconds
 
 POSE = ("SetPositionMessage", "SetOrientationMessage")
 
@@ -43,18 +44,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--extract", choices=("teleport", "push"), default="teleport")
     parser.add_argument("--moves", type=int, default=8, help="safe moves to time (default 8)")
     parser.add_argument("--seed", type=int, default=0, help="seed for choosing moves (default 0)")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
-        fields = fh.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _median(xs: list[float]) -> float | None:
@@ -91,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.moves < 1:
         raise ValueError("--moves must be >= 1")
-    port = _free_port()
+    port = free_port()
     cmd = [sys.executable, "-m", "jenga_viz.cli", "serve", "--port", str(port), "--levels", str(args.levels),
            "--physics", args.physics, "--extract", args.extract]
     server = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -117,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
                 body = slots.index(move)
                 moves_before = tower_moves[0]
                 mark = p.mark()
-                cpu0 = _cpu_seconds(server.pid)
+                cpu0 = proc_cpu_seconds(server.pid)
                 t0 = time.perf_counter()
                 p.click_node(f"/tower/block_{body}")
                 _, first = p.wait_for(lambda r: r.message["type"] in POSE, 20, mark)
@@ -130,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
                     if not any(r.message["type"] in POSE for r in p.received[end:]):
                         break
                     end = p.mark()
-                cpu = _cpu_seconds(server.pid) - cpu0
+                cpu = proc_cpu_seconds(server.pid) - cpu0
                 wins = _windows(p.received, mark, end)
                 tower_moves[0] += 1
                 dest = placement(tower)
