@@ -36,10 +36,8 @@ class AgentInfo:
 def load_agent(path: str | Path, levels: int | None = None) -> Any:
     """Load a checkpoint (for ``levels`` levels, if given); ``ValueError`` (the agent
     module's ``CheckpointError``) saying what is wrong. Loading runs no code (safetensors)."""
-    try:
-        from jenga_viz.agent.api import Agent
-    except ImportError as exc:
-        raise ValueError(f"cannot load {path}: the agent module is not available ({exc})") from None
+    from jenga_viz.agent.api import Agent  # torch is imported only when an agent is needed
+
     return Agent.load(Path(path), levels=levels)
 
 
@@ -120,20 +118,19 @@ class VersusSlot:
         with self._lock:
             if not self._tried:
                 self._tried = True
+                from jenga_viz.agent.versus import VersusAgent
+
                 try:
-                    from jenga_viz.agent.versus import VersusAgent
                     self._agent = VersusAgent.load()
-                except (ImportError, ValueError, OSError) as exc:
+                except (ValueError, OSError) as exc:
                     self._why = f"no versus agent could be loaded ({exc})"
             return self._agent, self._why
 
 
 def default_checkpoint(levels: int) -> Path | None:
     """The shipped checkpoint for ``levels``, if the agent module has one on disk."""
-    try:
-        from jenga_viz.agent.api import default_checkpoint as dc
-    except ImportError:
-        return None
+    from jenga_viz.agent.api import default_checkpoint as dc
+
     try:
         path = Path(dc(levels))
     except (ValueError, OSError):
@@ -170,10 +167,8 @@ def agent_move(info: AgentInfo, tower: Tower, rng: random.Random) -> tuple[Move 
 
 def solver_analysis(tower: Tower) -> tuple[Any | None, str]:
     """``jenga_viz.solver.analyse(tower)``, or ``None`` and why not."""
-    try:
-        from jenga_viz.solver import analyse
-    except ImportError as exc:
-        return None, f"the solver is not available ({exc})"
+    from jenga_viz.solver import analyse
+
     try:
         return analyse(tower), ""
     except ValueError as exc:

@@ -81,11 +81,8 @@ class TrainerService:
         return make_config("tuned", **kw)
 
     def _loop(self) -> None:
-        try:
-            from jenga_viz.agent.api import Trainer
-        except ImportError as exc:
-            self._fail(f"the agent module is not available ({exc})")
-            return
+        from jenga_viz.agent.api import Trainer
+
         resume: Path | None = self.app.config.checkpoint
         while not self._shutdown.is_set():
             if self._paused.is_set():
