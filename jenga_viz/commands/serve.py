@@ -14,6 +14,7 @@ from jenga_viz.commands.args import bounded_int
 #: malloc arena, and a server under load grew 36-72 % in memory over a minute (bench load);
 #: with two arenas the growth stayed under 10 %.
 _M_ARENA_MAX = -8
+SWITCH_INTERVAL_S = 0.0005
 
 
 def _limit_malloc_arenas() -> None:
@@ -45,6 +46,10 @@ def run(args: argparse.Namespace) -> int:
     from jenga_viz.app.server import AppConfig, JengaApp
 
     _limit_malloc_arenas()
+    # Hand the interpreter lock round every 0.5 ms, not 5: pybullet stepping and scene updates
+    # in physics tabs otherwise keep the websocket loop waiting. bench load, 20 tabs, same quiet
+    # machine: click -> update p50/p99 169/1432 ms at 5 ms, 57/437 ms at 0.5 ms.
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     app = JengaApp(AppConfig(levels=args.levels, host=args.host, port=args.port, checkpoint=args.checkpoint,
                              train=args.train, physics=args.physics, extract=args.extract,
                              physics_cap=args.physics_cap))
