@@ -15,3 +15,20 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.fixture
+def app_factory():
+    """Start real ``JengaApp`` servers on free loopback ports; every one is stopped after the test."""
+    from jenga_viz.app.server import AppConfig, JengaApp, free_port
+
+    apps = []
+
+    def make(**kw):
+        app = JengaApp(AppConfig(port=free_port(), **kw)).start()
+        apps.append(app)
+        return app
+
+    yield make
+    for a in apps:
+        a.stop()

@@ -15,33 +15,23 @@ from pathlib import Path
 import pytest
 
 from jenga_viz.app.probe import Probe
-from jenga_viz.app.server import AppConfig, JengaApp
+from jenga_viz.app.server import AppConfig, JengaApp, free_port
 from jenga_viz.cli import main
 from jenga_viz.tower import Tower
 
 pytestmark = pytest.mark.timeout(120)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
-def make_app():
-    apps = []
+def make_app(app_factory):
+    """Servers for these tests: the rules view and 6 levels unless a test says otherwise (quick)."""
 
     def make(**kw) -> JengaApp:
         kw.setdefault("physics", "rules")
         kw.setdefault("levels", 6)
-        app = JengaApp(AppConfig(port=free_port(), **kw)).start()
-        apps.append(app)
-        return app
+        return app_factory(**kw)
 
-    yield make
-    for a in apps:
-        a.stop()
+    return make
 
 
 def connect(app: JengaApp, fast: bool = True) -> tuple[Probe, object]:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import time
 from pathlib import Path
 
@@ -30,15 +29,9 @@ if not (os.path.exists(CHROMIUM) or shutil.which("chromium")):
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e '.[test]')")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def app():
-    from jenga_viz.app.server import AppConfig, JengaApp
+    from jenga_viz.app.server import AppConfig, JengaApp, free_port
 
     a = JengaApp(AppConfig(levels=18, port=free_port(), physics="pybullet")).start()
     yield a

@@ -27,15 +27,10 @@ import pytest
 
 pytest.importorskip("viser")
 from jenga_viz.app.probe import Probe  # noqa: E402
+from jenga_viz.app.server import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(240)
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Server:

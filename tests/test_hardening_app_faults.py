@@ -11,39 +11,18 @@ from __future__ import annotations
 
 import math
 import re
-import socket
 
 import pytest
 
 pytest.importorskip("viser")
 from jenga_viz.app.probe import Probe  # noqa: E402
-from jenga_viz.app.server import AppConfig, JengaApp  # noqa: E402
+from jenga_viz.app.server import JengaApp  # noqa: E402
 
 pytestmark = pytest.mark.timeout(180)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def moves(p: Probe) -> int:
     return int(re.search(r"Moves: (\d+)", p.status()).group(1))
-
-
-@pytest.fixture
-def app_factory():
-    apps = []
-
-    def make(**kw) -> JengaApp:
-        app = JengaApp(AppConfig(port=free_port(), **kw)).start()
-        apps.append(app)
-        return app
-
-    yield make
-    for a in apps:
-        a.stop()
 
 
 def connect(app: JengaApp) -> tuple[Probe, object]:

@@ -55,6 +55,13 @@ class AppConfig:
             raise ValueError("the physics cap must be >= 0")
 
 
+def free_port(host: str = "127.0.0.1") -> int:
+    """A port the OS says is free on ``host`` right now (for tests and benchmarks)."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
 def check_port_free(host: str, port: int) -> None:
     """``ValueError`` when ``host:port`` cannot be bound (taken, or not an address of this machine)."""
     try:

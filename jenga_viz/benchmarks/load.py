@@ -32,7 +32,6 @@ import os
 import platform
 import random
 import re
-import socket
 import statistics
 import subprocess
 import sys
@@ -42,6 +41,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from jenga_viz.app.server import free_port
 
 #: Messages that show a tab the tower moved or its panel changed.
 _ANSWERS = ("SetPositionMessage", "SetOrientationMessage", "SceneNodeUpdateMessage", "GuiUpdateMessage",
@@ -62,12 +63,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # --- the server process ------------------------------------------------------------
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def proc_cpu_seconds(pid: int) -> float:
     with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
