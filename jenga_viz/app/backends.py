@@ -20,7 +20,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from jenga_viz.app import geometry as geo
-from jenga_viz.tower import Move, Tower
+from jenga_viz.tower import Move, Tower, place_on_top
 
 FrameSink = Callable[[np.ndarray, np.ndarray], None]
 PHYSICS = "pybullet"
@@ -57,10 +57,7 @@ class Backend(Protocol):
 
 def placement(before: Tower) -> Move:
     """Where the pulled block goes on ``before``'s top (the rules' placement order)."""
-    top = before.levels[-1]
-    if top == 0b111:
-        return before.height, 0
-    return before.top, next(s for s in range(3) if not top >> s & 1)
+    return place_on_top(before.levels)[1]
 
 
 class RulesBackend:
