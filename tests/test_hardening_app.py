@@ -17,8 +17,6 @@ import math
 import os
 import re
 import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -27,47 +25,15 @@ import pytest
 
 pytest.importorskip("viser")
 from jenga_viz.app.probe import Probe  # noqa: E402
-from jenga_viz.app.server import free_port
+from jenga_viz.benchmarks.load import ServerProcess  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(240)
 
 
-class Server:
-    """``jenga-viz serve`` in a subprocess, stderr to a file we can read at any time."""
-
-    def __init__(self, tmp: Path, *args: str) -> None:
-        self.port = free_port()
-        self.err_path = tmp / f"serve-{self.port}.err"
-        self.out_path = tmp / f"serve-{self.port}.out"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "jenga_viz.cli", "serve", "--port", str(self.port), *args],
-            stdout=open(self.out_path, "w"), stderr=open(self.err_path, "w"), cwd=REPO)
-        deadline = time.monotonic() + 90
-        while "open http" not in self.out_path.read_text():
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"server did not start: {self.err_path.read_text()[-2000:]}")
-            time.sleep(0.2)
-
-    @property
-    def stderr(self) -> str:
-        return self.err_path.read_text()
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(20)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(10)
-
-
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("serve"), "--physics", "rules", "--levels", "5")
+def server():
+    s = ServerProcess(["--physics", "rules", "--levels", "5"], host=None)  # the default bind is under test
     yield s
     s.stop()
 
@@ -243,7 +209,7 @@ def test_buttons_pressed_with_odd_payloads_and_clicks_on_forbidden_blocks(server
 
 def test_no_exception_from_jenga_viz_code_reached_the_server_log(server: Server) -> None:
     """Run last in this module: whatever viser printed about protocol garbage, none of our callbacks raised."""
-    err = server.stderr
+    err = server.stderr()
     ours = [block for block in err.split("Traceback (most recent call last):")[1:] if "jenga_viz/" in block]
     assert not ours, ours[0][-3000:]
 

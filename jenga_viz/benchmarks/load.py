@@ -95,16 +95,21 @@ def machine() -> dict[str, Any]:
 
 
 class ServerProcess:
-    """``jenga-viz serve`` on 127.0.0.1 in a subprocess; its stderr kept in a file."""
+    """``jenga-viz serve`` in a subprocess, on loopback; its stdout and stderr kept in files.
 
-    def __init__(self, args: list[str], start_timeout: float = 120.0) -> None:
+    ``host=None`` leaves ``--host`` out, so the server binds its own default (tests check
+    that default is loopback). Used by ``bench load``, ``bench serve`` and the tests.
+    """
+
+    def __init__(self, args: list[str], start_timeout: float = 120.0, host: str | None = "127.0.0.1") -> None:
         self.port = free_port()
         self._dir = tempfile.TemporaryDirectory(prefix="jenga-bench-")
         self.err_path = Path(self._dir.name) / "serve.err"
         self.out_path = Path(self._dir.name) / "serve.out"
         self._out = open(self.out_path, "w")
         self._err = open(self.err_path, "w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "jenga_viz.cli", "serve", "--host", "127.0.0.1",
+        host_args = ["--host", host] if host is not None else []
+        self.proc = subprocess.Popen([sys.executable, "-m", "jenga_viz.cli", "serve", *host_args,
                                       "--port", str(self.port), *args], stdout=self._out, stderr=self._err,
                                      stdin=subprocess.DEVNULL)
         deadline = time.monotonic() + start_timeout

@@ -24,14 +24,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import statistics
-import subprocess
-import sys
 import time
 from typing import Any
 
-from jenga_viz.benchmarks.load import free_port, proc_cpu_seconds
+from jenga_viz.benchmarks.load import ServerProcess, proc_cpu_seconds
 
 POSE = ("SetPositionMessage", "SetOrientationMessage")
 
@@ -80,22 +77,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.moves < 1:
         raise ValueError("--moves must be >= 1")
-    port = free_port()
-    cmd = [sys.executable, "-m", "jenga_viz.cli", "serve", "--port", str(port), "--levels", str(args.levels),
-           "--physics", args.physics, "--extract", args.extract]
-    server = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    server = ServerProcess(["--levels", str(args.levels), "--physics", args.physics, "--extract", args.extract],
+                           start_timeout=60)
     rng = random.Random(args.seed)
     try:
-        deadline = time.time() + 60
-        while True:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-                break
-            except OSError:
-                if server.poll() is not None or time.time() > deadline:
-                    raise RuntimeError(f"the server did not start: {server.stderr.read() if server.stderr else ''}")
-                time.sleep(0.2)
-        with Probe("127.0.0.1", port) as p:
+        with Probe("127.0.0.1", server.port) as p:
             p.wait_until(lambda: "Blocks:" in p.status(), 60)
             agent = next((t for t in p.markdown() if t.startswith("**Agent:**")), "")
             tower = Tower.initial(args.levels)
@@ -166,11 +152,7 @@ def run(args: argparse.Namespace) -> int:
                         "server_cpu_ms_per_frame": round(cpu * 1e3 / frames, 2) if frames else None,
                         "server_cpu_s": round(cpu, 3), "toppled_in_page": fell}
     finally:
-        server.terminate()
-        try:
-            server.wait(10)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        server.stop()
 
     result = {
         "benchmark": "serve",
