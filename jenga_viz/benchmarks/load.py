@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import random
 import re
 import statistics
@@ -43,6 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from jenga_viz.app.server import free_port
+from jenga_viz.benchmarks.rules import machine
 
 #: Messages that show a tab the tower moved or its panel changed.
 _ANSWERS = ("SetPositionMessage", "SetOrientationMessage", "SceneNodeUpdateMessage", "GuiUpdateMessage",
@@ -79,19 +79,6 @@ def proc_status(pid: int) -> dict[str, int]:
             if key in ("VmRSS", "Threads"):
                 out[key] = int(value.split()[0])
     return out
-
-
-def machine() -> dict[str, Any]:
-    model = ""
-    try:
-        for line in open("/proc/cpuinfo", encoding="utf-8"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": model or platform.processor(), "cores": os.cpu_count(), "python": platform.python_version(),
-            "load_average_at_start": os.getloadavg()[0]}
 
 
 class ServerProcess:
@@ -413,8 +400,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(r))
         return 0
     lat, srv, err = r["latency_ms"], r["server"], r["errors"]
-    print(f"jenga-viz bench load: {r['clients']} tabs for {r['seconds']:.0f} s on {r['machine']['cores']} cores "
-          f"({r['machine']['cpu']}), server {' '.join(r['server_args'])}")
+    print(f"jenga-viz bench load: {r['clients']} tabs for {r['seconds']:.0f} s on {r['machine']['nproc']} cores "
+          f"({r['machine']['cpu_model']}), server {' '.join(r['server_args'])}")
     print(f"  actions {r['actions']} (moves {r['moves_made']}, refusals {r['refusals']}, new games {r['new_games']})")
     for k in ("all", "legal", "forbidden", "agent"):
         v = lat[k]

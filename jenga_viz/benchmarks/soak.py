@@ -33,7 +33,8 @@ import threading
 import time
 from typing import Any
 
-from jenga_viz.benchmarks.load import free_port, machine, proc_status
+from jenga_viz.benchmarks.load import free_port, proc_status
+from jenga_viz.benchmarks.rules import machine
 
 _MOVES = re.compile(r"Moves: (\d+)")
 
@@ -187,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(r))
         return 0
     print(f"jenga-viz bench soak: {r['tabs']} Watch tabs, {r['levels']} levels, {r['physics']}, "
-          f"{r['minutes']} min, trainer on ({r['machine']['cores']} cores, {r['machine']['cpu']})")
+          f"{r['minutes']} min, trainer on ({r['machine']['nproc']} cores, {r['machine']['cpu_model']})")
     print(f"  games {r['games']} (per tab {r['games_per_tab']}), mean moves/game {r['mean_moves_per_game']}")
     print(f"  trainer: {r['trainer']['checkpoints']} checkpoints; {r['trainer']['status']}")
     m = r["memory_mb"]
