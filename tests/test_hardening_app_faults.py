@@ -1,7 +1,7 @@
 """Hardening: faults inside the running web app - an exploding simulation, a trainer that raises.
 
-The app runs in this process (so the test can break its pybullet world or its trainer
-on purpose); the tab is a ``Probe`` speaking viser's websocket protocol. What a user
+The app runs in this process (so the test can break its pybullet world, which runs in
+a child process, or its trainer on purpose); the tab is a ``Probe`` speaking viser's websocket protocol. What a user
 would see go wrong: NaN poses streamed to the page (blocks vanish or the scene
 breaks), a tab stuck after the simulation failed, a trainer error that is silent or
 takes play down, training that cannot be started again from the page.
@@ -10,7 +10,9 @@ takes play down, training that cannot be started again from the page.
 from __future__ import annotations
 
 import math
+import os
 import re
+import signal
 
 import pytest
 
@@ -47,16 +49,15 @@ def _finite_poses(p: Probe, since: int) -> list[str]:
 
 def test_an_exploding_simulation_is_caught_rebuilt_and_never_streamed(app_factory) -> None:
     pytest.importorskip("pybullet")
-    import pybullet as pb
-
     app = app_factory(physics="pybullet", levels=4)
     p, session = connect(app)
     try:
         assert session.backend.name == "pybullet"
-        sim = session.backend._sim
-        # Blow up one block that the move does not touch: its pose becomes NaN.
-        pb.resetBasePositionAndOrientation(sim._bodies[-1], [math.nan] * 3, [0, 0, 0, 1],
-                                           physicsClientId=sim._client)
+        backend = session.backend
+        old_pid = backend.pid
+        # Blow up one block that the move does not touch: its pose becomes NaN (in the game's
+        # own physics process).
+        backend.set_body_pose(len(backend.block_slots()) - 1, [math.nan] * 3, [0, 0, 0, 1])
         mark = p.mark()
         p.press("Agent move")
         _, r = p.wait_for(lambda r: r.message["type"] == "NotificationShowMessage", 30, mark)
@@ -64,13 +65,41 @@ def test_an_exploding_simulation_is_caught_rebuilt_and_never_streamed(app_factor
         assert "simulation failed" in note["title"].lower(), note
         assert "rebuilt" in note["body"].lower(), note
         assert _finite_poses(p, mark) == []          # nothing non-finite reached the page
-        p.wait_until(lambda: session.backend._sim is not sim, 20)  # a fresh world...
+        p.wait_until(lambda: session.backend is not backend, 20)  # a fresh world...
+        assert session.backend.pid != old_pid
         p.wait_until(lambda: "Blocks: 12" in p.status(), 20)
         assert moves(p) == 0                         # ...rebuilt from the rules state before the move
         mark = p.mark()
         p.press("Agent move")                        # and the game goes on
         p.wait_until(lambda: moves(p) == 1, 30)
         assert _finite_poses(p, mark) == []
+    finally:
+        p.close()
+
+
+def test_a_killed_physics_process_is_reported_and_the_game_rebuilt(app_factory) -> None:
+    """A pybullet game is its own process: if it dies (OOM killer, segfault), the tab says so,
+    rebuilds the world from the rules state and plays on; the dead process is reaped."""
+    pytest.importorskip("pybullet")
+    app = app_factory(physics="pybullet", levels=4)
+    p, session = connect(app)
+    try:
+        p.press("Agent move")
+        p.wait_until(lambda: moves(p) == 1, 30)
+        backend = session.backend
+        os.kill(backend.pid, signal.SIGKILL)
+        mark = p.mark()
+        p.press("Agent move")
+        _, r = p.wait_for(lambda r: r.message["type"] == "NotificationShowMessage", 30, mark)
+        note = r.message["props"]
+        assert "simulation failed" in note["title"].lower(), note
+        assert "SIGKILL" in note["body"], note
+        p.wait_until(lambda: session.backend is not backend, 20)
+        assert session.backend.name == "pybullet"
+        assert moves(p) == 1                         # the move before the kill is kept
+        p.press("Agent move")
+        p.wait_until(lambda: moves(p) == 2, 30)
+        assert backend._proc.exitcode == -signal.SIGKILL  # reaped, not a zombie
     finally:
         p.close()
 

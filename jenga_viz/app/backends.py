@@ -8,7 +8,8 @@ pybullet only decides whether the tower stood. The rules view's animation is
 scripted (pull, lift, place; a tipping fall on collapse), and says so in the UI.
 
 A backend has one owner (the game session holds a lock around every call):
-a pybullet client is never touched from two threads.
+a pybullet client is never touched from two threads. The web app's pybullet games run
+``PhysicsBackend`` in a child process (``physics_process.ProcessPhysicsBackend``).
 """
 
 from __future__ import annotations
@@ -279,7 +280,10 @@ def physics_available() -> str | None:
 def make_backend(kind: str, tower: Tower, extract_mode: str = "teleport", seed: int = 0) -> Backend:
     """A backend of ``kind`` (``"pybullet"`` or ``"rules"``) mirroring ``tower``."""
     if kind == PHYSICS:
-        return PhysicsBackend(tower, extract_mode, seed)
+        # In a child process: pybullet holds the GIL while it steps (see physics_process).
+        from jenga_viz.app.physics_process import ProcessPhysicsBackend
+
+        return ProcessPhysicsBackend(tower, extract_mode, seed)
     if kind == RULES:
         return RulesBackend(tower)
     raise ValueError(f"unknown physics {kind!r}: choose pybullet or rules")

@@ -1,0 +1,237 @@
+"""Pybullet games in their own processes, so a simulation never holds the web server's GIL.
+
+pybullet keeps Python's interpreter lock for the whole of every ``stepSimulation``: with
+four physics tabs in the server process, stepping (and building worlds) was about two
+thirds of the server's samples under ``bench load`` and every other tab's websocket
+messages waited behind it (p99 437 ms against a 250 ms goal). Here each physics game is a
+:class:`~jenga_viz.app.backends.PhysicsBackend` in a child process; the server keeps a
+:class:`ProcessPhysicsBackend`, which has the same face as every backend (``poses``,
+``block_slots``, ``play(move, on_frame, fps)``) and forwards frames as they arrive.
+
+Children are forked from a ``forkserver`` that has already imported pybullet and numpy
+(a new game costs a fork, not an interpreter start), and never from the threaded server
+itself. A child that dies, hangs or reports a failure surfaces as a
+:class:`~jenga_viz.physics.PhysicsError` on the server side, which the session answers
+the way it answers a simulation blowing up: the game is rebuilt from the rules state.
+A child exits when its pipe closes, so it cannot outlive the server by more than a read.
+
+The pipe carries only messages between this server and the children it started (never
+data from a page or a file), so multiprocessing's pickling is safe here.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import signal
+import threading
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, FrameSink, MoveOutcome, PhysicsBackend
+from jenga_viz.physics import PhysicsError
+from jenga_viz.tower import Move, Tower
+
+#: Longest wait for a child to build its world (a fresh tower settles 3 s of simulated time).
+START_TIMEOUT_S = 60.0
+#: Longest wait for the next message while a move plays (a frame, or the move's end).
+REPLY_TIMEOUT_S = 30.0
+#: Longest wait for a child to exit after its pipe closed, before it is killed.
+EXIT_TIMEOUT_S = 5.0
+
+_context_lock = threading.Lock()
+_context: Any = None
+
+
+def _mp_context() -> Any:
+    """The forkserver context, preloaded with this module (and so pybullet and numpy)."""
+    global _context
+    with _context_lock:
+        if _context is None:
+            ctx = multiprocessing.get_context("forkserver")
+            ctx.set_forkserver_preload([__name__])
+            _context = ctx
+        return _context
+
+
+# --- the child ----------------------------------------------------------------------
+
+def _error(exc: BaseException) -> tuple[str, str, str]:
+    return ("error", type(exc).__name__, str(exc))
+
+
+def _set_body_pose(backend: PhysicsBackend, body: int, position: Any, xyzw: Any) -> None:
+    """Fault injection for the hardening tests: put one body anywhere (NaN included)."""
+    import pybullet as p
+
+    sim = backend._sim
+    with sim._lock:
+        p.resetBasePositionAndOrientation(sim._bodies[body], list(position), list(xyzw),
+                                          physicsClientId=sim._client)
+
+
+def _serve(conn: Connection, tower: Tower, extract_mode: str, seed: int) -> None:
+    """The child: one PhysicsBackend, driven by messages until the pipe closes."""
+    # Ctrl-C in a terminal reaches the whole process group: the server shuts us down itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        backend = PhysicsBackend(tower, extract_mode, seed)
+    except Exception as exc:
+        conn.send(_error(exc))
+        return
+    try:
+        conn.send(("ready", backend.block_dimensions(), backend.block_slots(), backend.poses()))
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                return
+            op = msg[0]
+            if op == "close":
+                return
+            if op == "play":
+                _, move, fps, mode = msg
+                backend.extract_mode = mode
+                try:
+                    out = backend.play(move, lambda pos, quat: conn.send(("frame", pos, quat)), fps)
+                except Exception as exc:
+                    conn.send(_error(exc))
+                    continue
+                conn.send(("done", out, backend.block_slots(), backend.poses()))
+            elif op == "set_body_pose":
+                _set_body_pose(backend, *msg[1:])
+                conn.send(("ok",))
+    except (BrokenPipeError, EOFError, OSError):
+        return  # the server went away mid-move
+    finally:
+        backend.close()
+
+
+# --- the server side ----------------------------------------------------------------
+
+class ProcessPhysicsBackend:
+    """A pybullet game running in a child process; see the module docstring.
+
+    The rules state, block slots and poses are kept here, as the child last reported
+    them (every change comes through :meth:`play`), so reading them costs no round trip.
+    Like every backend it has one owner; a lock keeps two calls off the pipe at once.
+    """
+
+    name = PHYSICS
+
+    def __init__(self, tower: Tower, extract_mode: str = "teleport", seed: int = 0) -> None:
+        if extract_mode not in EXTRACT_MODES:
+            raise ValueError(f"unknown extraction mode {extract_mode!r}: choose one of {', '.join(EXTRACT_MODES)}")
+        if not isinstance(tower, Tower):
+            raise ValueError(f"a physics game needs a Tower, got {type(tower).__name__}")
+        self.extract_mode = extract_mode
+        self.tower = tower
+        self._lock = threading.Lock()
+        ctx = _mp_context()
+        self._conn, child_end = ctx.Pipe(duplex=True)
+        self._proc = ctx.Process(target=_serve, args=(child_end, tower, extract_mode, int(seed)),
+                                 name="jenga-physics", daemon=True)
+        self._proc.start()
+        child_end.close()
+        try:
+            reply = self._receive(START_TIMEOUT_S, "build the tower")
+            if reply[0] != "ready":
+                raise self._failure(reply)
+        except BaseException:
+            self.close()
+            raise
+        _, self._dims, slots, (self._pos, self._quat) = reply
+        self._slots = [tuple(s) for s in slots]
+
+    @property
+    def pid(self) -> int | None:
+        """The child's process id (for tests and diagnostics)."""
+        return self._proc.pid
+
+    def block_dimensions(self) -> np.ndarray:
+        return self._dims.copy()
+
+    def block_slots(self) -> list[tuple[int, int]]:
+        return list(self._slots)
+
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._pos.copy(), self._quat.copy()
+
+    def play(self, move: Move, on_frame: FrameSink, fps: float) -> MoveOutcome:
+        why = self.tower.forbidden_reason(move)
+        if why is not None:
+            raise ValueError(f"illegal move {move}: {why}")
+        with self._lock:
+            self._send(("play", (int(move[0]), int(move[1])), float(fps), self.extract_mode))
+            while True:
+                reply = self._receive(REPLY_TIMEOUT_S, "play the move")
+                if reply[0] == "frame":
+                    on_frame(reply[1], reply[2])
+                elif reply[0] == "done":
+                    _, out, slots, (self._pos, self._quat) = reply
+                    self._slots = [tuple(s) for s in slots]
+                    self.tower = out.tower
+                    return out
+                else:
+                    raise self._failure(reply)
+
+    def set_body_pose(self, body: int, position: Any, xyzw: Any) -> None:
+        """Fault injection (hardening tests): move one simulated body, NaN allowed."""
+        with self._lock:
+            self._send(("set_body_pose", int(body), [float(v) for v in position], [float(v) for v in xyzw]))
+            reply = self._receive(REPLY_TIMEOUT_S, "move a body")
+            if reply[0] != "ok":
+                raise self._failure(reply)
+
+    def close(self) -> None:
+        """Stop the child (it exits when its pipe closes; killed if it does not)."""
+        try:
+            self._conn.send(("close",))
+        except (OSError, ValueError):
+            pass
+        self._conn.close()
+        self._proc.join(EXIT_TIMEOUT_S)
+        if self._proc.exitcode is None:
+            self._proc.kill()
+            self._proc.join(EXIT_TIMEOUT_S)
+
+    # pipe ---------------------------------------------------------------------------
+    def _send(self, msg: tuple) -> None:
+        try:
+            self._conn.send(msg)
+        except (OSError, ValueError) as exc:
+            raise PhysicsError(f"the physics process is gone ({self._exit_text()})") from exc
+
+    def _receive(self, timeout: float, doing: str) -> tuple:
+        try:
+            if not self._conn.poll(timeout):
+                self._proc.kill()
+                raise PhysicsError(f"the physics process did not {doing} within {timeout:.0f} s; it was stopped")
+            return self._conn.recv()
+        except (EOFError, OSError) as exc:
+            raise PhysicsError(f"the physics process stopped while trying to {doing} ({self._exit_text()})") from exc
+
+    def _exit_text(self) -> str:
+        self._proc.join(0.5)
+        code = self._proc.exitcode
+        if code is None:
+            return "still running"
+        if code < 0:
+            try:
+                return f"killed by signal {signal.Signals(-code).name}"
+            except ValueError:
+                return f"killed by signal {-code}"
+        return f"exit code {code}"
+
+    @staticmethod
+    def _failure(reply: tuple) -> Exception:
+        """The child's exception, as the same kind where callers tell kinds apart."""
+        if reply[0] != "error":
+            return PhysicsError(f"unexpected reply from the physics process: {reply[0]!r}")
+        _, kind, text = reply
+        if kind == "ValueError":
+            return ValueError(text)
+        if kind == "PhysicsError":
+            return PhysicsError(text)
+        return PhysicsError(f"{kind}: {text}")
