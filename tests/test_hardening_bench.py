@@ -48,5 +48,10 @@ def test_bench_soak_plays_watch_games_and_counts_clients_and_threads() -> None:
     r = bench("soak", "--minutes", "0.4", "--tabs", "1", "--levels", "4", "--every", "2")
     assert r["games"] >= 1
     assert r["pybullet_clients"]["after"] == r["pybullet_clients"]["before"]
+    # The tab's pybullet game ran in its own process, and that process is gone afterwards.
+    assert r["physics_processes"] == {"before": 0, "running": 1, "after": 0}
+    # What stays is multiprocessing's forkserver (and resource tracker), kept for the next game.
+    assert r["descendant_processes"]["after"] <= r["descendant_processes"]["before"] + 2
+    assert r["tree_pss_mb"]["end"] > 0
     assert r["threads"]["after"] == r["threads"]["before"]
     assert r["errors"]["tracebacks"] == 0 and r["errors"]["tab_errors"] == []

@@ -18,6 +18,8 @@ waits for the move to finish (the status panel's ``Moves: N``), thinks for a ran
 * ``server``: CPU (percent of one core, from /proc) and resident memory at start (all
   tabs connected) and end, memory growth in percent, thread count, and whether the
   server printed any traceback (``server_exceptions``);
+* ``tree``: the same for the server together with its physics processes (every pybullet
+  game runs in a child process): CPU, and memory as PSS so shared pages count once;
 * ``errors``: actions with no answer within 15 s, disconnects.
 
 Goals (issue 7): p99 <= 250 ms, memory growth <= 10 %, zero server exceptions.
@@ -42,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from jenga_viz.app.server import free_port
+from jenga_viz.benchmarks.procfs import proc_cpu_seconds, proc_status, tree_cpu_seconds, tree_memory
 from jenga_viz.benchmarks.rules import machine
 
 #: Messages that show a tab the tower moved or its panel changed.
@@ -63,23 +66,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # --- the server process ------------------------------------------------------------
-
-def proc_cpu_seconds(pid: int) -> float:
-    with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
-        fields = fh.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def proc_status(pid: int) -> dict[str, int]:
-    """RSS (kB) and thread count from /proc/PID/status."""
-    out = {}
-    with open(f"/proc/{pid}/status", encoding="ascii") as fh:
-        for line in fh:
-            key, _, value = line.partition(":")
-            if key in ("VmRSS", "Threads"):
-                out[key] = int(value.split()[0])
-    return out
-
 
 class ServerProcess:
     """``jenga-viz serve`` in a subprocess, on loopback; its stdout and stderr kept in files.
@@ -137,7 +123,7 @@ class ServerProcess:
 
 
 class Sampler(threading.Thread):
-    """Samples a process's CPU and memory once a second until stopped."""
+    """Samples a process tree's CPU and memory (the server and its physics processes) once a period."""
 
     def __init__(self, pid: int, period: float = 1.0) -> None:
         super().__init__(daemon=True, name="sampler")
@@ -147,15 +133,16 @@ class Sampler(threading.Thread):
         self.t0 = time.perf_counter()
 
     def run(self) -> None:
-        last_cpu, last_t = proc_cpu_seconds(self.pid), time.perf_counter()
+        last_cpu, last_t = tree_cpu_seconds(self.pid), time.perf_counter()
         while not self._halt.wait(self.period):
             try:
-                cpu, st = proc_cpu_seconds(self.pid), proc_status(self.pid)
+                cpu, st, tree = tree_cpu_seconds(self.pid), proc_status(self.pid), tree_memory(self.pid)
             except (OSError, ValueError):
                 return
             now = time.perf_counter()
             self.samples.append({"t": round(now - self.t0, 2), "cpu_pct": 100 * (cpu - last_cpu) / (now - last_t),
-                                 "rss_mb": st.get("VmRSS", 0) / 1024, "threads": st.get("Threads", 0)})
+                                 "rss_mb": st.get("VmRSS", 0) / 1024, "threads": st.get("Threads", 0),
+                                 "tree_pss_mb": tree["pss_mb"], "processes": tree["processes"]})
             last_cpu, last_t = cpu, now
 
     def stop(self) -> None:
@@ -300,6 +287,10 @@ def _lat(xs: list[float]) -> dict[str, Any]:
             "mean": round(statistics.fmean(xs), 1) if xs else None}
 
 
+def _growth(start: float, end: float) -> float | None:
+    return round(100 * (end - start) / start, 1) if start and end else None
+
+
 def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0) -> dict[str, Any]:
     """Run the load; returns the figures (see the module docstring)."""
     if clients < 1 or clients > 200:
@@ -330,8 +321,8 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
         except threading.BrokenBarrierError:
             pass
         connect_s = time.perf_counter() - t_connect
-        start = proc_status(server.pid)
-        cpu0, t0 = proc_cpu_seconds(server.pid), time.perf_counter()
+        start, start_tree = proc_status(server.pid), tree_memory(server.pid)
+        cpu0, tree_cpu0, t0 = proc_cpu_seconds(server.pid), tree_cpu_seconds(server.pid), time.perf_counter()
         sampler.t0 = time.perf_counter()
         sampler.start()
         deadline = time.perf_counter() + seconds
@@ -342,16 +333,20 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
         elapsed = time.perf_counter() - t0
         alive = server.alive()
         end = proc_status(server.pid) if alive else {}
+        end_tree = tree_memory(server.pid) if alive else {}
         cpu = (proc_cpu_seconds(server.pid) - cpu0) if alive else None
+        tree_cpu = (tree_cpu_seconds(server.pid) - tree_cpu0) if alive else None
         # Memory once every tab has gone: what the server keeps (a leak) vs what it was holding for them.
         time.sleep(5.0)
         after = proc_status(server.pid) if server.alive() else {}
+        after_tree = tree_memory(server.pid) if server.alive() else {}
         tracebacks = server.tracebacks()
     finally:
         server.stop()
     all_lat = [x for s in stats for v in s.latency_ms.values() for x in v]
     samples = sampler.samples
     start_rss, end_rss = start.get("VmRSS", 0) / 1024, end.get("VmRSS", 0) / 1024
+    start_pss, end_pss = start_tree.get("pss_mb", 0.0), end_tree.get("pss_mb", 0.0)
     head = samples[: max(1, len(samples) // 10)]
     tail = samples[-max(1, len(samples) // 10):]
     errors = [e for s in stats for e in s.errors]
@@ -365,7 +360,7 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
             "alive_at_end": alive,
             "rss_mb_idle": round(idle.get("VmRSS", 0) / 1024, 1),
             "rss_mb_start": round(start_rss, 1), "rss_mb_end": round(end_rss, 1),
-            "rss_growth_pct": round(100 * (end_rss - start_rss) / start_rss, 1) if start_rss and end_rss else None,
+            "rss_growth_pct": _growth(start_rss, end_rss),
             "rss_mb_after_tabs_closed": round(after.get("VmRSS", 0) / 1024, 1),
             "rss_mb_peak": round(max((x["rss_mb"] for x in samples), default=0.0), 1),
             # RSS swings by +-100 MB while tabs stream moves: the last quarter's median is steadier than one sample.
@@ -377,17 +372,29 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
             "cpu_pct_last_10pct": round(statistics.fmean(s["cpu_pct"] for s in tail), 1) if samples else None,
             "server_exceptions": len(tracebacks), "exception_lines": sorted(set(tracebacks))[:10],
         },
+        # The server with its physics processes (each pybullet game is a child process).
+        "tree": {
+            "processes_start": start_tree.get("processes"), "processes_end": end_tree.get("processes"),
+            "processes_after_tabs_closed": after_tree.get("processes"),
+            "pss_mb_start": start_pss, "pss_mb_end": end_pss,
+            "pss_growth_pct": _growth(start_pss, end_pss),
+            "pss_mb_after_tabs_closed": after_tree.get("pss_mb"),
+            "pss_mb_peak": round(max((x["tree_pss_mb"] for x in samples), default=0.0), 1),
+            "cpu_pct_mean": round(100 * tree_cpu / elapsed, 1) if tree_cpu is not None else None,
+        },
         "errors": {"timeouts": sum(s.timeouts for s in stats), "busy_refusals": sum(s.busy for s in stats),
                    "tab_errors": len(errors), "tab_error_lines": sorted(set(errors))[:10]},
-        "memory_over_time": [{"t": s["t"], "rss_mb": round(s["rss_mb"], 1), "cpu_pct": round(s["cpu_pct"], 1)}
+        "memory_over_time": [{"t": s["t"], "rss_mb": round(s["rss_mb"], 1), "tree_pss_mb": s["tree_pss_mb"],
+                              "processes": s["processes"], "tree_cpu_pct": round(s["cpu_pct"], 1)}
                              for s in samples[:: max(1, len(samples) // 12)]],
         "machine": info,
     }
     lat99 = result["latency_ms"]["all"]["p99"]
     result["goals"] = {
         "p99_le_250ms": lat99 is not None and lat99 <= 250,
-        "memory_growth_le_10pct": result["server"]["rss_growth_pct"] is not None
-        and result["server"]["rss_growth_pct"] <= 10,
+        # Memory of everything the server runs: its own and its physics processes' (PSS).
+        "memory_growth_le_10pct": result["tree"]["pss_growth_pct"] is not None
+        and result["tree"]["pss_growth_pct"] <= 10,
         "zero_server_exceptions": alive and not tracebacks,
     }
     return result
@@ -409,6 +416,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"  server CPU {srv['cpu_pct_mean']}% of a core (first 10% {srv['cpu_pct_first_10pct']}%, "
           f"last 10% {srv['cpu_pct_last_10pct']}%); RSS {srv['rss_mb_start']} -> {srv['rss_mb_end']} MB "
           f"({srv['rss_growth_pct']}%); threads {srv['threads_start']} -> {srv['threads_end']}")
+    tree = r["tree"]
+    print(f"  with its {tree['processes_start']} processes (physics games): CPU {tree['cpu_pct_mean']}% of a core; "
+          f"PSS {tree['pss_mb_start']} -> {tree['pss_mb_end']} MB ({tree['pss_growth_pct']}%)")
     print(f"  server exceptions {srv['server_exceptions']}; timeouts {err['timeouts']}; tab errors {err['tab_errors']}")
     print(f"  goals: {r['goals']}")
     return 0

@@ -28,7 +28,8 @@ import statistics
 import time
 from typing import Any
 
-from jenga_viz.benchmarks.load import ServerProcess, proc_cpu_seconds
+from jenga_viz.benchmarks.load import ServerProcess
+from jenga_viz.benchmarks.procfs import proc_cpu_seconds
 
 POSE = ("SetPositionMessage", "SetOrientationMessage")
 

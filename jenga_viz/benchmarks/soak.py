@@ -11,12 +11,15 @@ resident memory and thread count and each tab's move counter. Figures:
   ``moves`` played, trainer checkpoints written and loaded;
 * ``memory_mb`` over time, growth from the end of warm-up (the first minute, or the
   first fifth of a shorter run) to the last sample;
-* ``pybullet_clients`` and ``threads`` before the app starts, while it runs, and after
-  it stops (a leak shows as a count that does not come back);
+* ``pybullet_clients`` (in this process: should stay 0), ``physics_processes`` (the
+  pybullet games, each its own child process), ``descendant_processes`` (everything
+  below this process in /proc, the forkserver included) and ``threads`` before the app
+  starts, while it runs, and after it stops (a leak shows as a count that does not
+  come back);
 * ``errors``: tracebacks printed by callbacks (viser's thread pool prints them to
   stderr; they are captured), trainer errors, tab disconnects.
 
-In process, so pybullet's own table of connections can be read exactly. Bounded: the
+In process, so pybullet's table of connections and the app's child processes can be read exactly. Bounded: the
 run stops by itself after ``--minutes``.
 """
 
@@ -26,6 +29,7 @@ import argparse
 import contextlib
 import io
 import json
+import os
 import re
 import statistics
 import sys
@@ -33,7 +37,8 @@ import threading
 import time
 from typing import Any
 
-from jenga_viz.benchmarks.load import free_port, proc_status
+from jenga_viz.benchmarks.load import free_port
+from jenga_viz.benchmarks.procfs import descendants, proc_status, tree_memory
 from jenga_viz.benchmarks.rules import machine
 
 _MOVES = re.compile(r"Moves: (\d+)")
@@ -55,6 +60,18 @@ def pybullet_clients(limit: int = 1024) -> int | None:
     except ImportError:
         return None
     return sum(1 for i in range(limit) if p.getConnectionInfo(physicsClientId=i)["isConnected"])
+
+
+def physics_processes() -> int:
+    """Live pybullet game processes this process started (``physics_process`` names them)."""
+    import multiprocessing
+
+    return sum(1 for p in multiprocessing.active_children() if p.name == "jenga-physics")
+
+
+def _counts() -> dict[str, int | None]:
+    return {"pybullet_clients": pybullet_clients(), "physics_processes": physics_processes(),
+            "descendant_processes": len(descendants(os.getpid())), "threads": threading.active_count()}
 
 
 class _Tee(io.TextIOBase):
@@ -86,8 +103,7 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
     from jenga_viz.app.server import AppConfig, JengaApp
 
     info = machine()
-    before = {"pybullet_clients": pybullet_clients(), "threads": threading.active_count(),
-              "os_threads": proc_status_self().get("Threads")}
+    before = {**_counts(), "os_threads": proc_status_self().get("Threads")}
     tee = _Tee(sys.stderr)
     # viser prints its banner on stdout: keep stdout for the report (--json).
     with contextlib.redirect_stderr(tee), contextlib.redirect_stdout(sys.stderr):
@@ -107,7 +123,7 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
                 p.set_value("GuiSliderMessage", "Speed", 4.0)
                 p.set_value("GuiDropdownMessage", "Mode", "Watch")
                 probes.append(p)
-            running = {"pybullet_clients": pybullet_clients(), "threads": threading.active_count()}
+            running = _counts()
             t0 = time.perf_counter()
             deadline = t0 + minutes * 60
             while True:
@@ -126,6 +142,7 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
                 st = proc_status_self()
                 trainer = app.trainer
                 samples.append({"t": round(now - t0, 1), "rss_mb": round(st.get("VmRSS", 0) / 1024, 1),
+                                "tree_pss_mb": tree_memory(os.getpid())["pss_mb"],
                                 "threads": st.get("Threads"), "games": sum(games),
                                 "checkpoints": trainer.checkpoints if trainer else None})
                 if now >= deadline:
@@ -142,8 +159,7 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
             time.sleep(1.0)  # let the server see the disconnects
             app.stop()
     time.sleep(1.0)
-    after = {"pybullet_clients": pybullet_clients(), "threads": threading.active_count(),
-             "os_threads": proc_status_self().get("Threads"),
+    after = {**_counts(), "os_threads": proc_status_self().get("Threads"),
              "thread_names": sorted({t.name.rstrip("0123456789_-") for t in threading.enumerate()})}
     err_text = tee.text()
     tracebacks = [b.strip().splitlines()[-1] for b in err_text.split("Traceback (most recent call last):")[1:]
@@ -152,7 +168,8 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
     warm_t = min(60.0, 0.2 * minutes * 60)
     warm = next((x for x in samples if x["t"] >= warm_t), samples[-1]) if samples else {}
     last = samples[-1] if samples else {}
-    growth = (100 * (last["rss_mb"] - warm["rss_mb"]) / warm["rss_mb"]) if warm and warm.get("rss_mb") else None
+    growth = _growth(warm.get("rss_mb"), last.get("rss_mb"))
+    tree_growth = _growth(warm.get("tree_pss_mb"), last.get("tree_pss_mb"))
     games_total = sum(games)
     return {
         "minutes": minutes, "tabs": tabs, "levels": levels, "physics": physics,
@@ -164,9 +181,14 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
                       "end": last.get("rss_mb"), "growth_pct": round(growth, 1) if growth is not None else None,
                       "max": max((s["rss_mb"] for s in samples), default=None),
                       "median": statistics.median(s["rss_mb"] for s in samples) if samples else None},
+        # This process with its physics processes, as PSS (shared pages counted once).
+        "tree_pss_mb": {"first": samples[0]["tree_pss_mb"] if samples else None,
+                        "after_warmup": warm.get("tree_pss_mb"), "end": last.get("tree_pss_mb"),
+                        "growth_pct": tree_growth,
+                        "max": max((s["tree_pss_mb"] for s in samples), default=None)},
         "memory_over_time": samples[:: max(1, len(samples) // 20)] + ([samples[-1]] if samples else []),
-        "pybullet_clients": {"before": before["pybullet_clients"], "running": running["pybullet_clients"],
-                             "after": after["pybullet_clients"]},
+        **{key: {"before": before[key], "running": running[key], "after": after[key]}
+           for key in ("pybullet_clients", "physics_processes", "descendant_processes")},
         "threads": {"before": before["threads"], "running": running["threads"], "after": after["threads"],
                     "os_before": before["os_threads"], "os_after": after["os_threads"],
                     "names_after": after["thread_names"]},
@@ -176,9 +198,11 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
     }
 
 
-def proc_status_self() -> dict[str, int]:
-    import os
+def _growth(start: float | None, end: float | None) -> float | None:
+    return round(100 * (end - start) / start, 1) if start and end else None
 
+
+def proc_status_self() -> dict[str, int]:
     return proc_status(os.getpid())
 
 
@@ -194,7 +218,12 @@ def run(args: argparse.Namespace) -> int:
     m = r["memory_mb"]
     print(f"  memory {m['first']} MB at start, {m['after_warmup']} after warm-up, {m['end']} at end "
           f"(growth {m['growth_pct']}%), max {m['max']}")
-    print(f"  pybullet clients {r['pybullet_clients']}; threads {r['threads']['before']} -> "
+    t = r["tree_pss_mb"]
+    print(f"  with the physics processes (PSS): {t['first']} MB at start, {t['after_warmup']} after warm-up, "
+          f"{t['end']} at end (growth {t['growth_pct']}%), max {t['max']}")
+    print(f"  pybullet clients in process {r['pybullet_clients']}; physics processes {r['physics_processes']}; "
+          f"all child processes {r['descendant_processes']}")
+    print(f"  threads {r['threads']['before']} -> "
           f"{r['threads']['running']} -> {r['threads']['after']}")
     print(f"  errors {r['errors']}")
     return 0
