@@ -259,3 +259,44 @@ def test_no_control_on_the_page_takes_a_file(server: Server) -> None:
         assert "[project]" not in str(r.message)  # the file's contents were not read back
     finally:
         a.close()
+
+
+def _running(pids: list[int]) -> list[int]:
+    """The pids still alive and not zombies."""
+    alive = []
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            alive.append(pid)
+    return alive
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
+def test_a_stopped_server_leaves_no_physics_process_behind(how: str) -> None:
+    """Each pybullet game is a child process (a forkserver's child): however the server
+    ends, none of them may keep running and eat the machine."""
+    pytest.importorskip("pybullet")
+    import signal
+
+    from jenga_viz.benchmarks.procfs import descendants
+
+    s = ServerProcess(["--physics", "pybullet", "--levels", "4"])
+    try:
+        p = tab(s)
+        p.press("Agent move")
+        p.wait_until(lambda: moves(p) == 1, 30)
+        below = descendants(s.pid)
+        # the physics game, the forkserver it was forked from, multiprocessing's resource tracker
+        assert len(below) >= 2, below
+        s.proc.send_signal(getattr(signal, how))
+        s.proc.wait(20)
+        deadline = time.monotonic() + 15
+        while _running(below) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert _running(below) == []
+        p.close()
+    finally:
+        s.stop()

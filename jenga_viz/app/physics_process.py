@@ -55,6 +55,14 @@ def _mp_context() -> Any:
         return _context
 
 
+def warm_up() -> None:
+    """Start the forkserver now (it imports pybullet once, ~1 s), not on the first game."""
+    _mp_context()
+    import multiprocessing.forkserver
+
+    multiprocessing.forkserver.ensure_running()
+
+
 # --- the child ----------------------------------------------------------------------
 
 def _error(exc: BaseException) -> tuple[str, str, str]:

@@ -206,6 +206,10 @@ class JengaApp:
         server.initial_camera.look_at = (0.0, 0.0, 0.12)
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
+        if self.config.physics == PHYSICS and self._physics_missing is None and self.config.physics_cap > 0:
+            from jenga_viz.app.physics_process import warm_up
+
+            warm_up()  # the first tab's game then costs a fork, not a pybullet import
         if self.trainer is not None:
             self.trainer.start()
         return self
