@@ -94,17 +94,17 @@ class Panels:
         self.agent_move.on_click(lambda _e: s.agent_move())
         self.hint.on_click(lambda _e: s.show_hint())
         self.undo.on_click(lambda _e: s.undo())
-        self.q_toggle.on_update(lambda _e: s.set_q_overlay(bool(self.q_toggle.value)))
-        self.mode.on_update(lambda _e: s.set_mode(str(self.mode.value)))
-        self.strength.on_update(lambda _e: s.set_strength(str(self.strength.value)))
-        self.speed.on_update(lambda _e: s.set_speed(float(self.speed.value)))
-        self.new_game.on_click(lambda _e: s.new_game(int(self.levels.value), str(self.physics.value),
-                                                     str(self.extract.value)))
+        self.q_toggle.on_update(lambda _e: s.set_q_overlay(self.q_toggle.value is True))
+        self.mode.on_update(lambda e: e.client is not None and s.set_mode(self.mode.value))
+        self.strength.on_update(lambda e: e.client is not None and s.set_strength(self.strength.value))
+        self.speed.on_update(lambda e: e.client is not None and s.set_speed(self.speed.value))
+        # The session checks every value: a hand-made message can put anything in a control.
+        self.new_game.on_click(lambda _e: s.new_game(self.levels.value, self.physics.value, self.extract.value))
         # Only the person's changes count: a value the session sets itself fires on_update too.
-        self.physics.on_update(lambda e: e.client is not None and s.set_engine(str(self.physics.value)))
-        self.extract.on_update(lambda e: e.client is not None and s.set_extract(str(self.extract.value)))
+        self.physics.on_update(lambda e: e.client is not None and s.set_engine(self.physics.value))
+        self.extract.on_update(lambda e: e.client is not None and s.set_extract(self.extract.value))
         self.export.on_click(lambda _e: s.export_layout())
-        self.import_.on_click(lambda _e: s.import_layout(str(self.layout.value)))
+        self.import_.on_click(lambda _e: s.import_layout(self.layout.value))
         if self.pause is not None:
             self.pause.on_click(lambda _e: s.pause_training(True))
             self.resume.on_click(lambda _e: s.pause_training(False))

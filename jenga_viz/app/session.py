@@ -9,6 +9,7 @@ has one owner at a time.
 
 from __future__ import annotations
 
+import math
 import random
 import threading
 import time
@@ -18,7 +19,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from jenga_viz.app import players
-from jenga_viz.app.backends import PHYSICS, RULES, Backend, MoveOutcome, make_backend
+from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES, Backend, MoveOutcome, make_backend
 from jenga_viz.app.panels import MAX_LEVELS, MIN_LEVELS, MODES, Panels, legend_html, q_colour
 from jenga_viz.app.scene import GREY, TowerScene
 from jenga_viz.tower import Move, Tower
@@ -27,6 +28,27 @@ if TYPE_CHECKING:  # pragma: no cover
     from jenga_viz.app.server import JengaApp
 
 DISPLAY_FPS = 30.0
+SPEED_MIN, SPEED_MAX = 0.25, 4.0
+
+
+def is_real(value: object) -> bool:
+    """A finite int or float (not a bool, not a string that looks like one)."""
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    if isinstance(value, (int, np.integer)):
+        return True
+    return isinstance(value, (float, np.floating)) and math.isfinite(value)
+
+
+def is_choice(value: object, options: tuple[str, ...]) -> bool:
+    """``value`` is one of ``options`` (and a string: an array or a list is never "in" them)."""
+    return isinstance(value, str) and value in options
+
+
+def short_repr(value: object, limit: int = 40) -> str:
+    """``repr`` cut to ``limit`` characters, for messages about values nobody should send."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 @dataclass
@@ -386,18 +408,33 @@ class GameSession:
         self.panels.show_hint("\n\n".join(lines))
 
     # settings ---------------------------------------------------------------------
-    def set_speed(self, speed: float) -> None:
-        self.speed = float(min(4.0, max(0.25, speed)))
+    # The page only offers valid values; anything else came from a hand-made message.
+    # It is refused with a notification, changes nothing, and the control is put back.
+    def _refuse_setting(self, label: str, value: object, allowed: str, control: object, current: object) -> None:
+        self.notify(f"{label} not changed", f"{short_repr(value)} is not {allowed}.", "red", 6)
+        if not self.closed:
+            control.value = current
 
-    def set_strength(self, strength: str) -> None:
-        if strength in players.STRENGTHS:
-            self.strength = strength
-            self._refresh()
-
-    def set_mode(self, mode: str) -> None:
-        if mode not in MODES:
+    def set_speed(self, speed: object) -> None:
+        if not (is_real(speed) and SPEED_MIN <= speed <= SPEED_MAX):
+            self._refuse_setting("Speed", speed, f"a speed from {SPEED_MIN} to {SPEED_MAX}", self.panels.speed,
+                                 self.speed)
             return
-        self.mode = mode
+        self.speed = float(speed)
+
+    def set_strength(self, strength: object) -> None:
+        if not is_choice(strength, players.STRENGTHS):
+            self._refuse_setting("Opponent", strength, f"one of {', '.join(players.STRENGTHS)}",
+                                 self.panels.strength, self.strength)
+            return
+        self.strength = str(strength)
+        self._refresh()
+
+    def set_mode(self, mode: object) -> None:
+        if not is_choice(mode, MODES):
+            self._refuse_setting("Mode", mode, f"one of {', '.join(MODES)}", self.panels.mode, self.mode)
+            return
+        self.mode = str(mode)
         self._watch_stop.set()
         if mode == "Watch":
             self._watch_stop = threading.Event()
@@ -433,16 +470,20 @@ class GameSession:
                         self._start(Tower.initial(int(self.panels.levels.value)), self.backend.name)
 
     # game controls ----------------------------------------------------------------
-    def new_game(self, levels: int, physics: str, extract: str) -> None:
+    def new_game(self, levels: object, physics: object, extract: object) -> None:
         if self._refuse_if_busy():
             return
         try:
-            if not MIN_LEVELS <= levels <= MAX_LEVELS:
-                self.notify("Bad level count", f"Choose {MIN_LEVELS} to {MAX_LEVELS} levels.", "red")
+            if not (is_real(levels) and levels == int(levels) and MIN_LEVELS <= levels <= MAX_LEVELS):
+                self.notify("Bad level count", f"{short_repr(levels)}: choose {MIN_LEVELS} to {MAX_LEVELS} levels.",
+                            "red")
                 return
-            if physics not in (PHYSICS, RULES) or extract not in ("teleport", "push"):
+            if not (is_choice(physics, (PHYSICS, RULES)) and is_choice(extract, EXTRACT_MODES)):
+                self.notify("No new game", f"Physics {short_repr(physics)} / extraction {short_repr(extract)}: "
+                            f"choose {PHYSICS} or {RULES}, and {' or '.join(EXTRACT_MODES)}.", "red")
                 return
-            self.extract = extract
+            levels = int(levels)
+            self.extract = str(extract)
             kind = self._claim_engine(physics, announce=True)
             self._start(Tower.initial(levels), kind)
             self.scene.frame_camera(levels)
@@ -463,9 +504,12 @@ class GameSession:
         finally:
             self.busy.release()
 
-    def set_engine(self, kind: str) -> None:
+    def set_engine(self, kind: object) -> None:
         """Switch pybullet <-> rules keeping the position and history (the tower is rebuilt)."""
-        if kind not in (PHYSICS, RULES) or kind == self.backend.name:
+        if not is_choice(kind, (PHYSICS, RULES)):
+            self._refuse_setting("Physics", kind, f"{PHYSICS} or {RULES}", self.panels.physics, self.backend.name)
+            return
+        if kind == self.backend.name:
             return
         if self._refuse_if_busy():
             self.panels.physics.value = self.backend.name
@@ -481,9 +525,11 @@ class GameSession:
         finally:
             self.busy.release()
 
-    def set_extract(self, mode: str) -> None:
-        if mode not in ("teleport", "push"):
+    def set_extract(self, mode: object) -> None:
+        if not is_choice(mode, EXTRACT_MODES):
+            self._refuse_setting("Extraction", mode, " or ".join(EXTRACT_MODES), self.panels.extract, self.extract)
             return
+        mode = str(mode)
         self.extract = mode
         with self.busy:  # the backend is not touched mid-move
             if hasattr(self.backend, "extract_mode"):
@@ -494,10 +540,13 @@ class GameSession:
         self.panels.layout.value = self.tower.layout()
         self.notify("Position exported", f"Layout: {self.tower.layout()}", seconds=8)
 
-    def import_layout(self, text: str) -> None:
+    def import_layout(self, text: object) -> None:
         if self._refuse_if_busy():
             return
         try:
+            if not isinstance(text, str):
+                self.notify("Layout not imported", f"{short_repr(text)} is not layout text.", "red")
+                return
             if len(text) > 400:
                 self.notify("Layout not imported", "That text is too long for a tower.", "red")
                 return
