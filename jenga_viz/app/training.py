@@ -31,8 +31,12 @@ class TrainerService:
     def __init__(self, app: "JengaApp", out_dir: Path | None = None, **overrides: Any) -> None:
         self.app = app
         self.levels = app.config.levels
-        out_dir = Path(out_dir) if out_dir is not None else Path(tempfile.gettempdir()) / "jenga-viz-serve-train"
-        out_dir.mkdir(parents=True, exist_ok=True)
+        # A fresh folder per server by default: two servers on one machine must not share a file.
+        out_dir = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="jenga-viz-serve-train-"))
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"cannot use {out_dir} for training output: {exc.strerror or exc}") from exc
         self.out = out_dir / f"serve-levels-{self.levels:02d}.safetensors"
         self.overrides = overrides
         self.episodes: list[float] = []

@@ -34,6 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="agent checkpoint to load (default: the shipped one for --levels, if any)")
     parser.add_argument("--train", action=argparse.BooleanOptionalAction, default=False,
                         help="train a DQN in the background and load each new checkpoint (default: off)")
+    parser.add_argument("--train-dir", type=Path, default=None,
+                        help="folder for --train's checkpoint and metrics (default: a new temporary folder)")
     parser.add_argument("--physics", choices=("pybullet", "rules"), default="pybullet",
                         help="pybullet simulates the tower; rules shows the rules engine's view (default pybullet)")
     parser.add_argument("--extract", choices=("teleport", "push"), default="teleport",
@@ -51,11 +53,13 @@ def run(args: argparse.Namespace) -> int:
     # machine: click -> update p50/p99 169/1432 ms at 5 ms, 57/437 ms at 0.5 ms.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     app = JengaApp(AppConfig(levels=args.levels, host=args.host, port=args.port, checkpoint=args.checkpoint,
-                             train=args.train, physics=args.physics, extract=args.extract,
+                             train=args.train, train_dir=args.train_dir, physics=args.physics, extract=args.extract,
                              physics_cap=args.physics_cap))
     app.start()
     print(f"jenga-viz serve: open {app.url} in a browser (Ctrl-C to stop)", flush=True)
     print(f"jenga-viz serve: agent: {app.agents.get().label}", flush=True)
+    if app.trainer is not None:
+        print(f"jenga-viz serve: training writes {app.trainer.out}", flush=True)
     try:
         threading.Event().wait()
     finally:
