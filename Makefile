@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 ARGS ?=
 PYTEST_ARGS ?=
 
-.PHONY: serve test test-slow bench clean
+.PHONY: serve test test-slow screenshot clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,10 @@ test: $(VENV)/.installed-test /usr/bin/chromium
 
 test-slow: $(VENV)/.installed-test /usr/bin/chromium
 	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
+
+# Rewrite docs/screenshot.png (the README's) from the browser test.
+screenshot: $(VENV)/.installed-test /usr/bin/chromium
+	JENGA_VIZ_UPDATE_SCREENSHOT=1 $(BIN)/python -m pytest tests/test_browser.py -k play_a_game $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

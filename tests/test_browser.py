@@ -2,7 +2,8 @@
 
 They open the page, wait for the tower, click a block on the WebGL canvas, press
 "Agent move", toggle Q-values, check that two tabs keep separate games and that a
-reloaded tab gets a working one, and save ``docs/screenshot.png`` (the README's).
+reloaded tab gets a working one, and take a screenshot (saved as ``docs/screenshot.png``,
+the README's, with ``JENGA_VIZ_UPDATE_SCREENSHOT=1``: ``make screenshot``).
 Skipped, with the reason, where chromium or Playwright is missing.
 """
 
@@ -130,7 +131,7 @@ def wait_text(page, text: str, timeout: float = 30.0) -> None:
     sync_api.expect(page.get_by_text(text, exact=False).first).to_be_visible(timeout=timeout * 1000)
 
 
-def test_play_a_game_in_the_browser(app, browser):
+def test_play_a_game_in_the_browser(app, browser, tmp_path):
     page, session = open_tab(browser, app)
     assert "Moves: 0" in status_text(page)
     # A front block of level 1 (odd levels run along x; slot 0 faces the camera).
@@ -166,8 +167,11 @@ def test_play_a_game_in_the_browser(app, browser):
             pass
         time.sleep(0.3)
     time.sleep(1.5)  # let software WebGL draw the last frame
-    (ROOT / "docs").mkdir(exist_ok=True)
-    page.screenshot(path=str(ROOT / "docs" / "screenshot.png"))
+    # docs/screenshot.png is a tracked file: rewritten only when asked (make screenshot).
+    shot = ROOT / "docs" / "screenshot.png" if os.environ.get("JENGA_VIZ_UPDATE_SCREENSHOT") == "1" \
+        else tmp_path / "screenshot.png"
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 20_000, "the screenshot is (nearly) empty"
 
     page.get_by_role("button", name="Undo").click()
     wait_text(page, "Moves: 1")
