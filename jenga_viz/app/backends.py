@@ -242,27 +242,10 @@ class PhysicsBackend:
     def _fall(self, on_frame: FrameSink, fps: float, seconds: float = FALL_SECONDS) -> int:
         """Keep simulating after a collapse so the page shows the whole fall.
 
-        ``PhysicsTower.settle`` stops at the first sign of collapse (right for a
-        verdict, too early for a picture), so this steps the tower's own pybullet
-        client for ``seconds`` more, under the tower's lock. Uses a public
-        ``fall(seconds, on_frame, fps)`` if the physics module grows one.
+        ``PhysicsTower.extract`` stops at the first sign of collapse (right for a
+        verdict, too early for a picture).
         """
-        sim = self._sim
-        if hasattr(sim, "fall"):
-            return int(sim.fall(seconds, on_frame=on_frame, fps=fps) or 0)
-        import pybullet as p
-
-        from jenga_viz import physics
-
-        steps_per_frame = max(1, round(physics.STEPS_PER_SECOND / fps))
-        frames = 0
-        with sim._lock:
-            for _ in range(max(1, round(seconds * fps))):
-                for _ in range(steps_per_frame):
-                    p.stepSimulation(physicsClientId=sim._client)
-                on_frame(*sim._frame())
-                frames += 1
-        return frames
+        return int(self._sim.fall(seconds, on_frame=on_frame, fps=fps) or 0)
 
     def close(self) -> None:
         self._sim.close()

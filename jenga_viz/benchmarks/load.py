@@ -106,7 +106,9 @@ class ServerProcess:
         """Tracebacks the server printed, each as its last line (the exception)."""
         found = []
         for block in self.stderr().split("Traceback (most recent call last):")[1:]:
-            lines = [ln for ln in block.strip().splitlines() if ln and not ln.startswith(" ")]
+            # The exception line: the first one after the stack that is not a frame or source line.
+            lines = [ln for ln in block.strip().splitlines()
+                     if ln and not ln.startswith(" ") and not ln.lstrip().startswith("File \"")]
             found.append(lines[0] if lines else "?")
         return found
 
@@ -327,20 +329,29 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
         sampler.start()
         deadline = time.perf_counter() + seconds
         deadline_box["t"] = deadline  # the tabs read it on every turn of their loop
-        for th in threads:
-            th.join(max(1.0, deadline - time.perf_counter()) + 60)
-        sampler.stop()
-        elapsed = time.perf_counter() - t0
+        time.sleep(max(0.0, deadline - time.perf_counter()))
+        # "End" is read at the deadline, while every tab is still open (and its physics
+        # process running), so start and end describe the same set of games.
         alive = server.alive()
         end = proc_status(server.pid) if alive else {}
         end_tree = tree_memory(server.pid) if alive else {}
         cpu = (proc_cpu_seconds(server.pid) - cpu0) if alive else None
         tree_cpu = (tree_cpu_seconds(server.pid) - tree_cpu0) if alive else None
+        elapsed = time.perf_counter() - t0
+        sampler.stop()
+        for th in threads:
+            th.join(60)
+        alive = alive and server.alive()
         # Memory once every tab has gone: what the server keeps (a leak) vs what it was holding for them.
         time.sleep(5.0)
         after = proc_status(server.pid) if server.alive() else {}
         after_tree = tree_memory(server.pid) if server.alive() else {}
         tracebacks = server.tracebacks()
+        log = None
+        if tracebacks:  # keep the evidence: the server's temporary folder goes with it
+            fd, log = tempfile.mkstemp(prefix="jenga-bench-load-", suffix=".log")
+            with os.fdopen(fd, "w") as fh:
+                fh.write(server.stderr())
     finally:
         server.stop()
     all_lat = [x for s in stats for v in s.latency_ms.values() for x in v]
@@ -371,6 +382,7 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
             "cpu_pct_first_10pct": round(statistics.fmean(s["cpu_pct"] for s in head), 1) if samples else None,
             "cpu_pct_last_10pct": round(statistics.fmean(s["cpu_pct"] for s in tail), 1) if samples else None,
             "server_exceptions": len(tracebacks), "exception_lines": sorted(set(tracebacks))[:10],
+            "server_log": log,
         },
         # The server with its physics processes (each pybullet game is a child process).
         "tree": {
