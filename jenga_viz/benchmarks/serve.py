@@ -11,7 +11,8 @@ protocol the way the page does. Figures:
   every block moves; during an ordinary move a frame in which nothing moved by more
   than 0.05 mm sends nothing, so ``move_fps`` counts only frames with motion;
 * ``fall``: a toppling move: frames streamed, their rate, and the server's CPU time
-  (user + system, from /proc) per frame while the fall plays out;
+  (user + system, from /proc, with its physics processes') per frame while the fall
+  plays out;
 * ``q_overlay_ms``: from ticking "Q-values" to the first repaint (or, without a
   trained agent, to the panel saying so);
 * ``blocks_per_frame``: pose messages per frame (blocks at rest are not sent).
@@ -29,7 +30,7 @@ import time
 from typing import Any
 
 from jenga_viz.benchmarks.load import ServerProcess
-from jenga_viz.benchmarks.procfs import proc_cpu_seconds
+from jenga_viz.benchmarks.procfs import tree_cpu_seconds
 
 POSE = ("SetPositionMessage", "SetOrientationMessage")
 
@@ -93,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
                 body = slots.index(move)
                 moves_before = tower_moves[0]
                 mark = p.mark()
-                cpu0 = proc_cpu_seconds(server.pid)
+                cpu0 = tree_cpu_seconds(server.pid)
                 t0 = time.perf_counter()
                 p.click_node(f"/tower/block_{body}")
                 _, first = p.wait_for(lambda r: r.message["type"] in POSE, 20, mark)
@@ -106,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
                     if not any(r.message["type"] in POSE for r in p.received[end:]):
                         break
                     end = p.mark()
-                cpu = proc_cpu_seconds(server.pid) - cpu0
+                cpu = tree_cpu_seconds(server.pid) - cpu0
                 wins = _windows(p.received, mark, end)
                 tower_moves[0] += 1
                 dest = placement(tower)
