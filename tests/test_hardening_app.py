@@ -214,6 +214,21 @@ def test_no_exception_from_jenga_viz_code_reached_the_server_log(server: Server)
     assert not ours, ours[0][-3000:]
 
 
+def test_malformed_traffic_is_logged_in_short_rate_limited_lines(server: Server) -> None:
+    """Each malformed message used to print ~15 lines of viser's and websockets' stack: a page
+    looping on garbage could fill the log. Now: one line each, at most 5 a minute."""
+    frames = raw_frames() * 3  # 60 malformed messages, on top of the earlier tests' garbage
+    before = server.stderr()
+    outcomes = asyncio.run(_send_raw(server.port, frames))
+    assert not any(o.startswith("refused") for o in outcomes)
+    time.sleep(1.0)
+    new = server.stderr()[len(before):]
+    assert "Traceback" not in new, new[:3000]
+    dropped = [ln for ln in server.stderr().splitlines() if "dropped a malformed message from a client" in ln]
+    assert dropped, "the malformed messages left no trace at all"
+    assert len(new.splitlines()) <= 12, new  # at most 5 a minute (plus a viser warning or two)
+
+
 # --- exposure -----------------------------------------------------------------------
 
 def _listening_addresses(pid: int, port: int) -> set[str]:

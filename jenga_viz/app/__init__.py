@@ -5,6 +5,8 @@
 * ``scene``    - one tab's 3D scene: wooden blocks, table, lights, camera; pose updates
 * ``panels``   - one tab's control panel (viser GUI)
 * ``backends`` - what moves the blocks: pybullet, or the rules view
+* ``physics_process`` - a pybullet game in a child process (the server's GIL stays free)
+* ``client_errors`` - one short, rate-limited log line per malformed client message
 * ``players``  - the agent, the random fallback and the solver as players
 * ``training`` - the background trainer thread
 * ``probe``    - a minimal viser websocket client, for the benchmark and tests

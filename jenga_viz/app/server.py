@@ -193,6 +193,9 @@ class JengaApp:
             from jenga_viz.app.training import TrainerService
 
             self.trainer = TrainerService(self, self.config.train_dir, **dict(self.config.train_options))
+        from jenga_viz.app import client_errors
+
+        client_errors.install()  # a hostile page must not fill the log with viser's tracebacks
         server = viser.ViserServer(host=self.config.host, port=self.config.port, label="jenga-viz", verbose=False)
         if server.get_port() != self.config.port:  # viser moved to another port after all
             server.stop()
