@@ -45,22 +45,28 @@ _context: Any = None
 
 
 def _mp_context() -> Any:
-    """The forkserver context, preloaded with this module (and so pybullet and numpy)."""
+    """The forkserver context, preloaded with this module (and so pybullet and numpy).
+
+    Where there is no forkserver (Windows), ``spawn``: each game then starts an interpreter.
+    """
     global _context
     with _context_lock:
         if _context is None:
-            ctx = multiprocessing.get_context("forkserver")
-            ctx.set_forkserver_preload([__name__])
+            if "forkserver" in multiprocessing.get_all_start_methods():
+                ctx = multiprocessing.get_context("forkserver")
+                ctx.set_forkserver_preload([__name__])
+            else:  # pragma: no cover - not on Linux
+                ctx = multiprocessing.get_context("spawn")
             _context = ctx
         return _context
 
 
 def warm_up() -> None:
     """Start the forkserver now (it imports pybullet once, ~1 s), not on the first game."""
-    _mp_context()
-    import multiprocessing.forkserver
+    if _mp_context().get_start_method() == "forkserver":
+        import multiprocessing.forkserver
 
-    multiprocessing.forkserver.ensure_running()
+        multiprocessing.forkserver.ensure_running()
 
 
 # --- the child ----------------------------------------------------------------------
