@@ -65,7 +65,8 @@ def test_an_exploding_simulation_is_caught_rebuilt_and_never_streamed(app_factor
         assert "simulation failed" in note["title"].lower(), note
         assert "rebuilt" in note["body"].lower(), note
         assert _finite_poses(p, mark) == []          # nothing non-finite reached the page
-        p.wait_until(lambda: session.backend is not backend, 20)  # a fresh world...
+        # A fresh world, built inside the failed move: wait until that move has let go of the tab.
+        p.wait_until(lambda: session.backend is not backend and not session.busy.locked(), 20)
         assert session.backend.pid != old_pid
         p.wait_until(lambda: "Blocks: 12" in p.status(), 20)
         assert moves(p) == 0                         # ...rebuilt from the rules state before the move
@@ -94,7 +95,8 @@ def test_a_killed_physics_process_is_reported_and_the_game_rebuilt(app_factory) 
         note = r.message["props"]
         assert "simulation failed" in note["title"].lower(), note
         assert "SIGKILL" in note["body"], note
-        p.wait_until(lambda: session.backend is not backend, 20)
+        # The rebuild happens inside the failed move: wait until that move has let go of the tab.
+        p.wait_until(lambda: session.backend is not backend and not session.busy.locked(), 20)
         assert session.backend.name == "pybullet"
         assert moves(p) == 1                         # the move before the kill is kept
         p.press("Agent move")
