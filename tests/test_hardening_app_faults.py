@@ -31,6 +31,8 @@ def connect(app: JengaApp) -> tuple[Probe, object]:
     before = set(app.sessions)
     p = Probe("127.0.0.1", app.config.port)
     p.wait_until(lambda: "Blocks:" in p.status(), 60)
+    # The page shows the game while the session is still being registered: wait for both.
+    p.wait_until(lambda: len(set(app.sessions) - before) == 1, 10)
     (cid,) = set(app.sessions) - before
     p.set_value("GuiSliderMessage", "Speed", 4.0)
     return p, app.sessions[cid]
@@ -86,7 +88,7 @@ def test_a_killed_physics_process_is_reported_and_the_game_rebuilt(app_factory) 
     p, session = connect(app)
     try:
         p.press("Agent move")
-        p.wait_until(lambda: moves(p) == 1, 30)
+        p.wait_until(lambda: moves(p) == 1 and not session.busy.locked(), 30)  # the move is over
         backend = session.backend
         os.kill(backend.pid, signal.SIGKILL)
         mark = p.mark()

@@ -45,7 +45,7 @@ def live():
     app = JengaApp(AppConfig(port=free_port(), physics="rules", levels=5)).start()
     p = Probe("127.0.0.1", app.config.port)
     try:
-        p.wait_until(lambda: "Blocks:" in p.status(), 60)
+        p.wait_until(lambda: "Blocks:" in p.status() and len(app.sessions) == 1, 60)
         (sid,) = app.sessions
         yield p, app.sessions[sid]
     finally:
