@@ -143,7 +143,8 @@ def _values(p: Probe) -> dict[str, tuple[str, list]]:
     """Out-of-range values for every input control the tab shows: label -> (message type, values)."""
     nasty = [None, "", "../../etc/passwd", "/etc/passwd", [], {}, True, -1, 10**18, float("nan"), float("inf"), -1e308]
     return {
-        "Levels": ("GuiSliderMessage", [1000, -5, 0, 2, 19, 3.5, float("nan"), "abc", "18; rm -rf /"] + nasty),
+        # (viser truncates a float to the slider's int before the app sees it: 2.5 arrives as 2.)
+        "Levels": ("GuiSliderMessage", [1000, -5, 0, 2, 19, 2.5, float("nan"), "abc", "18; rm -rf /"] + nasty),
         "Speed": ("GuiSliderMessage", [0, -4, 1e9, float("nan"), float("inf"), "fast"] + nasty),
         "Mode": ("GuiDropdownMessage", ["Evil", "solo", "Watch\x00", "__import__('os')"] + nasty),
         "Opponent": ("GuiDropdownMessage", ["superhuman", "dqn"] + nasty),
@@ -216,17 +217,20 @@ def test_no_exception_from_jenga_viz_code_reached_the_server_log(server: Server)
 
 def test_malformed_traffic_is_logged_in_short_rate_limited_lines(server: Server) -> None:
     """Each malformed message used to print ~15 lines of viser's and websockets' stack: a page
-    looping on garbage could fill the log. Now: one line each, at most 5 a minute."""
-    frames = raw_frames() * 3  # 60 malformed messages, on top of the earlier tests' garbage
+    looping on garbage could fill the log. Now the first of each kind of error keeps its
+    stack (a real bug stays visible), later ones are one line each, at most 5 a minute."""
+    asyncio.run(_send_raw(server.port, raw_frames()))  # every kind of error seen at least once
+    time.sleep(1.0)
     before = server.stderr()
-    outcomes = asyncio.run(_send_raw(server.port, frames))
+    outcomes = asyncio.run(_send_raw(server.port, raw_frames() * 3))  # 60 more malformed messages
     assert not any(o.startswith("refused") for o in outcomes)
     time.sleep(1.0)
     new = server.stderr()[len(before):]
     assert "Traceback" not in new, new[:3000]
-    dropped = [ln for ln in server.stderr().splitlines() if "dropped a malformed message from a client" in ln]
-    assert dropped, "the malformed messages left no trace at all"
     assert len(new.splitlines()) <= 12, new  # at most 5 a minute (plus a viser warning or two)
+    assert "Traceback" in before  # the first of each kind did keep its stack
+    dropped = [ln for ln in server.stderr().splitlines() if "dropped a malformed message from a client" in ln]
+    assert dropped, "the repeated malformed messages left no trace at all"
 
 
 # --- exposure -----------------------------------------------------------------------

@@ -116,6 +116,9 @@ def test_dropdowns_take_one_of_their_options_and_refuse_the_rest(live, value) ->
         if isinstance(value, str) and value in options:
             if attr is not None:
                 assert getattr(session, attr) == value
+            else:
+                assert session.backend.name == value  # the engine switched (same position)
+                assert session.tower == before[0]
             if label == "Mode" and value != "Solo":
                 session.set_mode("Solo")  # Watch would start playing on its own
                 if session._watch_thread is not None:
@@ -141,10 +144,31 @@ def test_new_game_starts_only_a_valid_game(live, levels, physics, extract) -> No
         extract in ("teleport", "push")
     if ok_levels and ok_engine:
         assert session.tower == Tower.initial(int(levels)) and session.moves == []
+        assert session.new_game_levels == int(levels)
     else:
         note = refusal_seen(p, mark)
         assert note["title"] in ("Bad level count", "No new game"), note
         assert state(session) == before
+        assert session.panels.levels.value == session.new_game_levels  # the control is put back
+
+
+@SETTINGS
+@given(value=st.one_of(anything, st.integers(MIN_LEVELS - 2, MAX_LEVELS + 2)))
+def test_the_levels_control_takes_a_level_count_and_refuses_the_rest(live, value) -> None:
+    """The height of the next game, Watch mode's restarts included."""
+    p, session = live
+    fresh(session)
+    session.set_levels(5)
+    before = state(session)
+    mark = p.mark()
+    session.set_levels(value)
+    if is_valid_number(value, MIN_LEVELS, MAX_LEVELS, integral=True):
+        assert session.new_game_levels == int(value)
+    else:
+        note = refusal_seen(p, mark)
+        assert note["title"] == "Levels not changed", note
+        assert session.new_game_levels == 5 and session.panels.levels.value == 5
+    assert state(session) == before  # moving the slider starts nothing by itself
 
 
 @SETTINGS

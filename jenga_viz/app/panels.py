@@ -98,6 +98,7 @@ class Panels:
         self.mode.on_update(lambda e: e.client is not None and s.set_mode(self.mode.value))
         self.strength.on_update(lambda e: e.client is not None and s.set_strength(self.strength.value))
         self.speed.on_update(lambda e: e.client is not None and s.set_speed(self.speed.value))
+        self.levels.on_update(lambda e: e.client is not None and s.set_levels(self.levels.value))
         # The session checks every value: a hand-made message can put anything in a control.
         self.new_game.on_click(lambda _e: s.new_game(self.levels.value, self.physics.value, self.extract.value))
         # Only the person's changes count: a value the session sets itself fires on_update too.

@@ -93,6 +93,7 @@ class JengaApp:
         self.sessions: dict[int, GameSession] = {}
         self._lock = threading.Lock()
         self._physics_holders: set[int] = set()
+        self._gone: set[int] = set()  # tabs that disconnected before their session was registered
         self._physics_missing = physics_available()
         self._load_start_agent()
 
@@ -162,19 +163,32 @@ class JengaApp:
     def _on_connect(self, client) -> None:
         from jenga_viz.app.session import GameSession
 
+        cid = client.client_id
         try:
             session = GameSession(client, self)
         except Exception as exc:  # one tab failing to start must not take the server down
-            self.release_physics_id(client.client_id)
+            self.release_physics_id(cid)
+            with self._lock:
+                self._gone.discard(cid)
             client.add_notification("This tab could not start a game", f"{type(exc).__name__}: {exc}. "
                                     "Reload the page to try again.", color="red")
             raise
         with self._lock:
-            self.sessions[client.client_id] = session
+            # viser runs connect and disconnect as separate jobs: the tab may have gone while
+            # its game was being built (a physics start takes a while). Then nobody else
+            # would ever close this session, its physics slot or its process.
+            gone = cid in self._gone
+            self._gone.discard(cid)
+            if not gone:
+                self.sessions[cid] = session
+        if gone:
+            session.close()
 
     def _on_disconnect(self, client) -> None:
         with self._lock:
             session = self.sessions.pop(client.client_id, None)
+            if session is None:  # still connecting: _on_connect closes it when it is built
+                self._gone.add(client.client_id)
         if session is not None:
             session.close()
 

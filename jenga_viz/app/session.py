@@ -89,6 +89,7 @@ class GameSession:
         self.note = ""
         self.start_optimum: int | None = None
         self.start_levels = cfg.levels
+        self.new_game_levels = cfg.levels  #: the Levels control's last valid value
         self._watch_stop = threading.Event()
         self._watch_thread: threading.Thread | None = None
         self._agent_version = -1
@@ -98,10 +99,14 @@ class GameSession:
                              training=app.trainer is not None)
         kind = self._claim_engine(cfg.physics, announce=True)
         self._start(Tower.initial(cfg.levels), kind)
-        self.scene.frame_camera(cfg.levels)
-        self.agent_changed("")
-        if app.trainer is not None:
-            app.trainer.refresh_session(self)
+        try:
+            self.scene.frame_camera(cfg.levels)
+            self.agent_changed("")
+            if app.trainer is not None:
+                app.trainer.refresh_session(self)
+        except BaseException:
+            self.close()  # the game's physics process and slot must not outlive a failed start
+            raise
 
     # helpers --------------------------------------------------------------------
     @property
@@ -237,6 +242,8 @@ class GameSession:
             out = self.backend.play(move, self._frame_sink(t0), fps=DISPLAY_FPS / self.speed)
             self.scene.set_poses(*self.backend.poses())  # the settled end state
         except Exception as exc:  # a failed simulation must not take the tab down
+            if self.closed:
+                return None  # the tab went away mid-move: nothing to rebuild for
             self.notify("The simulation failed", f"{type(exc).__name__}: {exc}. The tower was rebuilt "
                         "from the rules state before the move.", "red", 12)
             self._start(before, self.backend.name, self.history, self.moves)
@@ -265,7 +272,16 @@ class GameSession:
         return out
 
     def _refuse_if_busy(self) -> bool:
+        """Take ``busy`` and return False; or return True: a move is playing, or the tab has closed.
+
+        A callback viser queued before the tab went away may still run: it must not start
+        anything (a new physics process would have no owner)."""
+        if self.closed:
+            return True
         if self.busy.acquire(blocking=False):
+            if self.closed:  # closed while we waited for the lock
+                self.busy.release()
+                return True
             return False
         self.notify("Please wait", "A move is still playing out; try again when it has finished.", "yellow", 3)
         return True
@@ -422,6 +438,18 @@ class GameSession:
             return
         self.speed = float(speed)
 
+    @staticmethod
+    def _valid_levels(levels: object) -> bool:
+        return is_real(levels) and levels == int(levels) and MIN_LEVELS <= levels <= MAX_LEVELS
+
+    def set_levels(self, levels: object) -> None:
+        """The Levels control moved: the height of the next new game (Watch's restarts too)."""
+        if not self._valid_levels(levels):
+            self._refuse_setting("Levels", levels, f"a whole number of levels from {MIN_LEVELS} to {MAX_LEVELS}",
+                                 self.panels.levels, self.new_game_levels)
+            return
+        self.new_game_levels = int(levels)
+
     def set_strength(self, strength: object) -> None:
         if not is_choice(strength, players.STRENGTHS):
             self._refuse_setting("Opponent", strength, f"one of {', '.join(players.STRENGTHS)}",
@@ -467,22 +495,24 @@ class GameSession:
             if self.game_over and not stop.wait(2.5 / self.speed):
                 with self.busy:
                     if not stop.is_set():
-                        self._start(Tower.initial(int(self.panels.levels.value)), self.backend.name)
+                        self._start(Tower.initial(self.new_game_levels), self.backend.name)
 
     # game controls ----------------------------------------------------------------
     def new_game(self, levels: object, physics: object, extract: object) -> None:
         if self._refuse_if_busy():
             return
         try:
-            if not (is_real(levels) and levels == int(levels) and MIN_LEVELS <= levels <= MAX_LEVELS):
+            if not self._valid_levels(levels):
                 self.notify("Bad level count", f"{short_repr(levels)}: choose {MIN_LEVELS} to {MAX_LEVELS} levels.",
                             "red")
+                if not self.closed:
+                    self.panels.levels.value = self.new_game_levels
                 return
             if not (is_choice(physics, (PHYSICS, RULES)) and is_choice(extract, EXTRACT_MODES)):
                 self.notify("No new game", f"Physics {short_repr(physics)} / extraction {short_repr(extract)}: "
                             f"choose {PHYSICS} or {RULES}, and {' or '.join(EXTRACT_MODES)}.", "red")
                 return
-            levels = int(levels)
+            levels = self.new_game_levels = int(levels)
             self.extract = str(extract)
             kind = self._claim_engine(physics, announce=True)
             self._start(Tower.initial(levels), kind)
