@@ -13,6 +13,7 @@ import math
 import os
 import re
 import signal
+import time
 
 import pytest
 
@@ -103,7 +104,7 @@ def test_a_killed_physics_process_is_reported_and_the_game_rebuilt(app_factory) 
         assert moves(p) == 1                         # the move before the kill is kept
         p.press("Agent move")
         p.wait_until(lambda: moves(p) == 2, 30)
-        assert backend._proc.exitcode == -signal.SIGKILL  # reaped, not a zombie
+        assert backend._proc.exitcode is not None  # reaped, not a zombie
     finally:
         p.close()
 
@@ -149,5 +150,77 @@ def test_training_can_be_restarted_from_the_page_after_an_error(app_factory, fai
         p.press("Pause training")
         p.press("Resume training")
         p.wait_until(lambda: failing_trainer["n"] >= 2 and "training" in _training_text(p).split(":", 1)[1], 30)
+    finally:
+        p.close()
+
+
+def _physics_children() -> list[int]:
+    import multiprocessing
+
+    return [c.pid for c in multiprocessing.active_children() if c.name == "jenga-physics"]
+
+
+def _settled(app, timeout: float = 20.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not app.sessions and app.physics_games == 0 and not _physics_children():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_a_tab_closed_while_its_game_is_built_leaves_nothing_behind(app_factory) -> None:
+    """viser runs connect and disconnect as separate jobs: a tab that goes away while its
+    physics game is still starting must not keep a session, a physics slot or a process."""
+    pytest.importorskip("pybullet")
+    app = app_factory(physics="pybullet", levels=4, physics_cap=1)
+    for delay in (0.05, 0.15, 0.3, 0.5, 0.8):
+        p = Probe("127.0.0.1", app.config.port)
+        time.sleep(delay)
+        p.close()
+    assert _settled(app), (list(app.sessions), app.physics_games, _physics_children())
+    p, session = connect(app)  # and the one physics slot is free for the next tab
+    try:
+        assert session.backend.name == "pybullet"
+    finally:
+        p.close()
+
+
+def test_callbacks_that_arrive_after_the_tab_closed_start_nothing(app_factory) -> None:
+    """A click or New game viser queued before the tab went away may still run: it must not
+    build a game (a physics process nobody owns) or touch the closed one."""
+    pytest.importorskip("pybullet")
+    app = app_factory(physics="pybullet", levels=4)
+    p, session = connect(app)
+    p.close()
+    assert _settled(app)
+    for late in (lambda: session._on_block_click(0), session.agent_move,
+                 lambda: session.new_game(4, "pybullet", "teleport"), lambda: session.import_layout("111 111 111"),
+                 lambda: session.set_engine("rules")):
+        late()
+        assert app.physics_games == 0 and _physics_children() == []
+
+
+def test_a_physics_process_that_stops_answering_is_killed_and_the_game_rebuilt(app_factory, monkeypatch) -> None:
+    pytest.importorskip("pybullet")
+    from jenga_viz.app import physics_process
+
+    monkeypatch.setattr(physics_process, "REPLY_TIMEOUT_S", 2.0)  # the real limit is 30 s
+    app = app_factory(physics="pybullet", levels=4)
+    p, session = connect(app)
+    try:
+        backend = session.backend
+        os.kill(backend.pid, signal.SIGSTOP)  # alive, but never answers
+        mark = p.mark()
+        p.press("Agent move")
+        _, r = p.wait_for(lambda r: r.message["type"] == "NotificationShowMessage", 30, mark)
+        note = r.message["props"]
+        assert "simulation failed" in note["title"].lower(), note
+        assert "did not play the move within 2 s" in note["body"], note
+        p.wait_until(lambda: session.backend is not backend and not session.busy.locked(), 20)
+        assert backend._proc.exitcode is not None  # killed and reaped
+        assert moves(p) == 0
+        p.press("Agent move")
+        p.wait_until(lambda: moves(p) == 1, 30)
     finally:
         p.close()

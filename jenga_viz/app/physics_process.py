@@ -146,8 +146,13 @@ class ProcessPhysicsBackend:
         self._conn, child_end = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=_serve, args=(child_end, tower, extract_mode, int(seed)),
                                  name="jenga-physics", daemon=True)
-        self._proc.start()
-        child_end.close()
+        try:
+            self._proc.start()
+        except BaseException:
+            self._conn.close()
+            raise
+        finally:
+            child_end.close()
         try:
             reply = self._receive(START_TIMEOUT_S, "build the tower")
             if reply[0] != "ready":
@@ -181,7 +186,13 @@ class ProcessPhysicsBackend:
             while True:
                 reply = self._receive(REPLY_TIMEOUT_S, "play the move")
                 if reply[0] == "frame":
-                    on_frame(reply[1], reply[2])
+                    try:
+                        on_frame(reply[1], reply[2])
+                    except BaseException:
+                        # The rest of this move's frames are still in the pipe: the next reply
+                        # would be read as the next move's. This game is over; stop the child.
+                        self._proc.kill()
+                        raise
                 elif reply[0] == "done":
                     _, out, slots, (self._pos, self._quat) = reply
                     self._slots = [tuple(s) for s in slots]
@@ -199,7 +210,10 @@ class ProcessPhysicsBackend:
                 raise self._failure(reply)
 
     def close(self) -> None:
-        """Stop the child (it exits when its pipe closes; killed if it does not)."""
+        """Stop the child (it exits when its pipe closes; killed if it does not).
+
+        Not while :meth:`play` runs on another thread: like every backend's, the caller
+        serialises calls (the session's ``busy`` lock)."""
         try:
             self._conn.send(("close",))
         except (OSError, ValueError):
