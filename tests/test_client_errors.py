@@ -13,11 +13,14 @@ def record(name: str, msg: str, exc: BaseException | None = None) -> logging.Log
     return logging.LogRecord(name, logging.ERROR, __file__, 1, msg, (), exc_info)
 
 
-def test_a_client_error_becomes_one_line_naming_the_exception() -> None:
+def test_the_first_of_a_kind_keeps_its_stack_later_ones_become_one_line() -> None:
     f = ClientErrorFilter(burst=5, window=60.0, clock=lambda: 0.0)
-    r = record("websockets.server", "connection handler failed", KeyError("type"))
+    first = record("websockets.server", "connection handler failed", KeyError("type"))
+    assert f.filter(first)
+    assert first.getMessage() == "connection handler failed" and first.exc_info is not None  # shown whole
+    r = record("websockets.server", "connection handler failed", KeyError("uuid"))
     assert f.filter(r)
-    assert r.getMessage() == "jenga-viz serve: dropped a malformed message from a client (KeyError: 'type')"
+    assert r.getMessage() == "jenga-viz serve: dropped a malformed message from a client (KeyError: 'uuid')"
     assert r.exc_info is None  # no traceback printed
 
 
@@ -25,7 +28,7 @@ def test_at_most_burst_per_window_then_a_count_of_what_was_held_back() -> None:
     now = [0.0]
     f = ClientErrorFilter(burst=3, window=60.0, clock=lambda: now[0])
     shown = [f.filter(record("websockets.server", "connection handler failed", ValueError("x"))) for _ in range(10)]
-    assert shown == [True] * 3 + [False] * 7
+    assert shown == [True] * 3 + [False] * 7  # the first whole, two short lines, then nothing
     now[0] = 61.0  # the next window
     r = record("websockets.server", "connection handler failed", ValueError("y"))
     assert f.filter(r)

@@ -6,7 +6,7 @@
 * ``panels``   - one tab's control panel (viser GUI)
 * ``backends`` - what moves the blocks: pybullet, or the rules view
 * ``physics_process`` - a pybullet game in a child process (the server's GIL stays free)
-* ``client_errors`` - one short, rate-limited log line per malformed client message
+* ``client_errors`` - malformed client messages: the first of a kind whole, then short rate-limited lines
 * ``players``  - the agent, the random fallback and the solver as players
 * ``training`` - the background trainer thread
 * ``probe``    - a minimal viser websocket client, for the benchmark and tests

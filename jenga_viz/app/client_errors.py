@@ -5,9 +5,11 @@ fields) by letting the connection's handler fail, and ``websockets`` logs that w
 full traceback; a GUI update whose value does not convert fails in an asyncio task,
 which asyncio logs the same way. Each is ~15 lines of someone else's stack, so a hostile
 page could fill the server's log with a loop. :class:`ClientErrorFilter`, installed on
-those two loggers, turns each into one line naming the error, lets at most ``burst``
-through per ``window`` seconds, and says how many it held back. Tracebacks from the
-app's own callbacks are printed elsewhere (viser's thread pool) and are left alone.
+those two loggers, lets the first record of each exception type through whole (so a real
+server bug, which would look the same, is still seen with its stack), turns the later ones
+into one line naming the error, lets at most ``burst`` through per ``window`` seconds,
+and says how many it held back. Tracebacks from the app's own callbacks are printed
+elsewhere (viser's thread pool) and are left alone.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ class ClientErrorFilter(logging.Filter):
         self._window_start = -float("inf")
         self._in_window = 0
         self.held_back = 0  #: records dropped since the last one let through
+        self._seen: set[str] = set()  #: exception types already shown with their stack
 
     @staticmethod
     def _about_a_client(record: logging.LogRecord) -> bool:
@@ -57,7 +60,14 @@ class ClientErrorFilter(logging.Filter):
                 self.held_back += 1
                 return False
             held, self.held_back = self.held_back, 0
-        exc = record.exc_info[1] if record.exc_info else None
+            exc = record.exc_info[1] if record.exc_info else None
+            kind = type(exc).__name__ if exc is not None else ""
+            first = kind not in self._seen
+            self._seen.add(kind)
+        if first:
+            with self._lock:
+                self.held_back += held  # still to be reported on the next short line
+            return True  # the whole record, stack and all, once per kind of error
         what = f"{type(exc).__name__}: {str(exc)[:120]}" if exc is not None else "no detail"
         note = f"; {held} more like it not shown" if held else ""
         record.msg = f"jenga-viz serve: dropped a malformed message from a client ({what}){note}"
