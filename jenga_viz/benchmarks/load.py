@@ -137,17 +137,21 @@ class Sampler(threading.Thread):
         self.t0 = time.perf_counter()
 
     def run(self) -> None:
-        last_cpu, last_t = tree_cpu_seconds(self.pid), time.perf_counter()
+        last_own, last_tree = proc_cpu_seconds(self.pid), tree_cpu_seconds(self.pid)
+        last_t = time.perf_counter()
         while not self._halt.wait(self.period):
             try:
-                cpu, st, tree = tree_cpu_seconds(self.pid), proc_status(self.pid), tree_memory(self.pid)
+                own, cpu = proc_cpu_seconds(self.pid), tree_cpu_seconds(self.pid)
+                st, tree = proc_status(self.pid), tree_memory(self.pid)
             except (OSError, ValueError):
                 return
             now = time.perf_counter()
-            self.samples.append({"t": round(now - self.t0, 2), "cpu_pct": 100 * (cpu - last_cpu) / (now - last_t),
+            dt = now - last_t
+            self.samples.append({"t": round(now - self.t0, 2), "cpu_pct": 100 * (own - last_own) / dt,
+                                 "tree_cpu_pct": 100 * (cpu - last_tree) / dt,
                                  "rss_mb": st.get("VmRSS", 0) / 1024, "threads": st.get("Threads", 0),
                                  "tree_pss_mb": tree["pss_mb"], "processes": tree["processes"]})
-            last_cpu, last_t = cpu, now
+            last_own, last_tree, last_t = own, cpu, now
 
     def stop(self) -> None:
         self._halt.set()
@@ -395,11 +399,14 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
             "pss_mb_after_tabs_closed": after_tree.get("pss_mb"),
             "pss_mb_peak": round(max((x["tree_pss_mb"] for x in samples), default=0.0), 1),
             "cpu_pct_mean": round(100 * tree_cpu / elapsed, 1) if tree_cpu is not None else None,
+            "cpu_pct_first_10pct": round(statistics.fmean(s["tree_cpu_pct"] for s in head), 1) if samples else None,
+            "cpu_pct_last_10pct": round(statistics.fmean(s["tree_cpu_pct"] for s in tail), 1) if samples else None,
         },
         "errors": {"timeouts": sum(s.timeouts for s in stats), "busy_refusals": sum(s.busy for s in stats),
                    "tab_errors": len(errors), "tab_error_lines": sorted(set(errors))[:10]},
         "memory_over_time": [{"t": s["t"], "rss_mb": round(s["rss_mb"], 1), "tree_pss_mb": s["tree_pss_mb"],
-                              "processes": s["processes"], "tree_cpu_pct": round(s["cpu_pct"], 1)}
+                              "processes": s["processes"], "cpu_pct": round(s["cpu_pct"], 1),
+                              "tree_cpu_pct": round(s["tree_cpu_pct"], 1)}
                              for s in samples[:: max(1, len(samples) // 12)]],
         "machine": info,
     }
@@ -433,7 +440,8 @@ def run(args: argparse.Namespace) -> int:
           f"last 10% {srv['cpu_pct_last_10pct']}%); RSS {srv['rss_mb_start']} -> {srv['rss_mb_end']} MB "
           f"({srv['rss_growth_pct']}%); threads {srv['threads_start']} -> {srv['threads_end']}")
     tree = r["tree"]
-    print(f"  with its {tree['processes_start']} processes (physics games): CPU {tree['cpu_pct_mean']}% of a core; "
+    print(f"  with its child processes ({tree['processes_start']} in all: the server, multiprocessing's forkserver "
+          f"and resource tracker, the physics games): CPU {tree['cpu_pct_mean']}% of a core; "
           f"PSS {tree['pss_mb_start']} -> {tree['pss_mb_end']} MB ({tree['pss_growth_pct']}%)")
     print(f"  server exceptions {srv['server_exceptions']}; timeouts {err['timeouts']}; tab errors {err['tab_errors']}")
     print(f"  goals: {r['goals']}")
