@@ -117,6 +117,9 @@ class GameSession:
     def notify(self, title: str, body: str, colour: str | None = None, seconds: float = 6.0) -> None:
         if not self.closed:
             self.client.add_notification(title, body, auto_close_seconds=seconds, color=colour)
+            # Sent now, not at viser's next message window (~20 ms later): a refusal should
+            # feel as quick as a move.
+            self.client.flush()
 
     def _claim_engine(self, wanted: str, announce: bool) -> str:
         """Take a physics slot if ``wanted`` is pybullet and one is free; else fall back to rules."""
