@@ -235,13 +235,18 @@ def test_two_tabs_play_separate_games_and_a_new_tab_gets_a_fresh_one(make_app):
         c.wait_until(lambda: "Moves: 1" in c.status(), 10)
 
 
+def versus(p: Probe, session, opponent: str) -> None:
+    """Switch the tab to Versus against ``opponent`` and wait until the session has both."""
+    p.set_value("GuiDropdownMessage", "Mode", "Versus")
+    p.set_value("GuiDropdownMessage", "Opponent", opponent)
+    p.wait_until(lambda: session.mode == "Versus" and session.strength == opponent, 5)
+
+
 def test_versus_the_agent_replies_and_a_topple_decides(make_app):
     app = make_app()
     p, session = connect(app)
     with p:
-        p.set_value("GuiDropdownMessage", "Mode", "Versus")
-        p.set_value("GuiDropdownMessage", "Opponent", "perfect")
-        p.wait_until(lambda: session.mode == "Versus" and session.strength == "perfect", 5)
+        versus(p, session, "perfect")
         p.click_node(block_name(session, (0, 1)))
         p.wait_until(lambda: "Moves: 2" in p.status(), 15)
         assert "agent (perfect" in session.moves[1][1]
@@ -255,9 +260,7 @@ def test_versus_dqn_is_the_self_play_agent_and_the_status_says_if_it_kept_the_wi
     app = make_app(levels=7)
     p, session = connect(app)
     with p:
-        p.set_value("GuiDropdownMessage", "Mode", "Versus")
-        p.set_value("GuiDropdownMessage", "Opponent", "DQN")
-        p.wait_until(lambda: session.mode == "Versus" and session.strength == "DQN", 5)
+        versus(p, session, "DQN")
         p.click_node(block_name(session, (0, 0)))
         p.wait_until(lambda: "Moves: 2" in p.status(), 20)
         assert "versus DQN" in session.moves[1][1]

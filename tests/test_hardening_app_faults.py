@@ -18,6 +18,7 @@ import time
 import pytest
 
 pytest.importorskip("viser")
+from jenga_viz.app.physics_process import live_games  # noqa: E402
 from jenga_viz.app.probe import Probe  # noqa: E402
 from jenga_viz.app.server import JengaApp  # noqa: E402
 
@@ -50,6 +51,19 @@ def _finite_poses(p: Probe, since: int) -> list[str]:
     return bad
 
 
+def agent_move_fails_and_is_rebuilt(p: Probe, session, backend) -> dict:
+    """Press Agent move, expect "The simulation failed", wait for the fresh world; the note's props."""
+    mark = p.mark()
+    p.press("Agent move")
+    _, r = p.wait_for(lambda r: r.message["type"] == "NotificationShowMessage", 30, mark)
+    note = r.message["props"]
+    assert "simulation failed" in note["title"].lower(), note
+    assert "rebuilt" in note["body"].lower(), note
+    # The rebuild happens inside the failed move: wait until that move has let go of the tab.
+    p.wait_until(lambda: session.backend is not backend and not session.busy.locked(), 20)
+    return note
+
+
 def test_an_exploding_simulation_is_caught_rebuilt_and_never_streamed(app_factory) -> None:
     pytest.importorskip("pybullet")
     app = app_factory(physics="pybullet", levels=4)
@@ -62,15 +76,9 @@ def test_an_exploding_simulation_is_caught_rebuilt_and_never_streamed(app_factor
         # own physics process).
         backend.set_body_pose(len(backend.block_slots()) - 1, [math.nan] * 3, [0, 0, 0, 1])
         mark = p.mark()
-        p.press("Agent move")
-        _, r = p.wait_for(lambda r: r.message["type"] == "NotificationShowMessage", 30, mark)
-        note = r.message["props"]
-        assert "simulation failed" in note["title"].lower(), note
-        assert "rebuilt" in note["body"].lower(), note
+        agent_move_fails_and_is_rebuilt(p, session, backend)
         assert _finite_poses(p, mark) == []          # nothing non-finite reached the page
-        # A fresh world, built inside the failed move: wait until that move has let go of the tab.
-        p.wait_until(lambda: session.backend is not backend and not session.busy.locked(), 20)
-        assert session.backend.pid != old_pid
+        assert session.backend.pid != old_pid        # a fresh world...
         p.wait_until(lambda: "Blocks: 12" in p.status(), 20)
         assert moves(p) == 0                         # ...rebuilt from the rules state before the move
         mark = p.mark()
@@ -92,14 +100,8 @@ def test_a_killed_physics_process_is_reported_and_the_game_rebuilt(app_factory) 
         p.wait_until(lambda: moves(p) == 1 and not session.busy.locked(), 30)  # the move is over
         backend = session.backend
         os.kill(backend.pid, signal.SIGKILL)
-        mark = p.mark()
-        p.press("Agent move")
-        _, r = p.wait_for(lambda r: r.message["type"] == "NotificationShowMessage", 30, mark)
-        note = r.message["props"]
-        assert "simulation failed" in note["title"].lower(), note
+        note = agent_move_fails_and_is_rebuilt(p, session, backend)
         assert "SIGKILL" in note["body"], note
-        # The rebuild happens inside the failed move: wait until that move has let go of the tab.
-        p.wait_until(lambda: session.backend is not backend and not session.busy.locked(), 20)
         assert session.backend.name == "pybullet"
         assert moves(p) == 1                         # the move before the kill is kept
         p.press("Agent move")
@@ -154,16 +156,10 @@ def test_training_can_be_restarted_from_the_page_after_an_error(app_factory, fai
         p.close()
 
 
-def _physics_children() -> list[int]:
-    import multiprocessing
-
-    return [c.pid for c in multiprocessing.active_children() if c.name == "jenga-physics"]
-
-
 def _settled(app, timeout: float = 20.0) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if not app.sessions and app.physics_games == 0 and not _physics_children():
+        if not app.sessions and app.physics_games == 0 and not live_games():
             return True
         time.sleep(0.1)
     return False
@@ -178,7 +174,7 @@ def test_a_tab_closed_while_its_game_is_built_leaves_nothing_behind(app_factory)
         p = Probe("127.0.0.1", app.config.port)
         time.sleep(delay)
         p.close()
-    assert _settled(app), (list(app.sessions), app.physics_games, _physics_children())
+    assert _settled(app), (list(app.sessions), app.physics_games, live_games())
     p, session = connect(app)  # and the one physics slot is free for the next tab
     try:
         assert session.backend.name == "pybullet"
@@ -198,7 +194,7 @@ def test_callbacks_that_arrive_after_the_tab_closed_start_nothing(app_factory) -
                  lambda: session.new_game(4, "pybullet", "teleport"), lambda: session.import_layout("111 111 111"),
                  lambda: session.set_engine("rules")):
         late()
-        assert app.physics_games == 0 and _physics_children() == []
+        assert app.physics_games == 0 and live_games() == 0
 
 
 def test_a_physics_process_that_stops_answering_is_killed_and_the_game_rebuilt(app_factory, monkeypatch) -> None:
@@ -211,13 +207,8 @@ def test_a_physics_process_that_stops_answering_is_killed_and_the_game_rebuilt(a
     try:
         backend = session.backend
         os.kill(backend.pid, signal.SIGSTOP)  # alive, but never answers
-        mark = p.mark()
-        p.press("Agent move")
-        _, r = p.wait_for(lambda r: r.message["type"] == "NotificationShowMessage", 30, mark)
-        note = r.message["props"]
-        assert "simulation failed" in note["title"].lower(), note
+        note = agent_move_fails_and_is_rebuilt(p, session, backend)
         assert "did not play the move within 2 s" in note["body"], note
-        p.wait_until(lambda: session.backend is not backend and not session.busy.locked(), 20)
         assert backend._proc.exitcode is not None  # killed and reaped
         assert moves(p) == 0
         p.press("Agent move")

@@ -56,6 +56,13 @@ class Backend(Protocol):
     def close(self) -> None: ...
 
 
+def require_legal(tower: Tower, move: Move) -> None:
+    """Raise ``ValueError`` (saying why) unless ``move`` is legal on ``tower``."""
+    why = tower.forbidden_reason(move)
+    if why is not None:
+        raise ValueError(f"illegal move {move}: {why}")
+
+
 def placement(before: Tower) -> Move:
     """Where the pulled block goes on ``before``'s top (the rules' placement order)."""
     return place_on_top(before.levels)[1]
@@ -85,9 +92,7 @@ class RulesBackend:
         return self._pos.copy(), self._quat.copy()
 
     def play(self, move: Move, on_frame: FrameSink, fps: float) -> MoveOutcome:
-        why = self.tower.forbidden_reason(move)
-        if why is not None:
-            raise ValueError(f"illegal move {move}: {why}")
+        require_legal(self.tower, move)
         before = self.tower
         after = before.play(move)
         body = self._slots.index((int(move[0]), int(move[1])))
@@ -191,10 +196,7 @@ class PhysicsBackend:
         return np.asarray(pos, dtype=float), np.asarray(quat, dtype=float)
 
     def play(self, move: Move, on_frame: FrameSink, fps: float) -> MoveOutcome:
-        before = self._sim.tower
-        why = before.forbidden_reason(move)
-        if why is not None:
-            raise ValueError(f"illegal move {move}: {why}")
+        require_legal(self._sim.tower, move)
         frames = 0
 
         def sink(pos: np.ndarray, quat: np.ndarray) -> None:

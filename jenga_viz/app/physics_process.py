@@ -29,10 +29,12 @@ from typing import Any
 
 import numpy as np
 
-from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, FrameSink, MoveOutcome, PhysicsBackend
+from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, FrameSink, MoveOutcome, PhysicsBackend, require_legal
 from jenga_viz.physics import PhysicsError
 from jenga_viz.tower import Move, Tower
 
+#: The name every game's process carries (``ps``, ``multiprocessing.active_children()``).
+PROCESS_NAME = "jenga-physics"
 #: Longest wait for a child to build its world (a fresh tower settles 3 s of simulated time).
 START_TIMEOUT_S = 60.0
 #: Longest wait for the next message while a move plays (a frame, or the move's end).
@@ -59,6 +61,11 @@ def _mp_context() -> Any:
                 ctx = multiprocessing.get_context("spawn")
             _context = ctx
         return _context
+
+
+def live_games() -> int:
+    """Physics game processes this process started that are still running (reaps the ended)."""
+    return sum(1 for c in multiprocessing.active_children() if c.name == PROCESS_NAME)
 
 
 def warm_up() -> None:
@@ -145,7 +152,7 @@ class ProcessPhysicsBackend:
         ctx = _mp_context()
         self._conn, child_end = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=_serve, args=(child_end, tower, extract_mode, int(seed)),
-                                 name="jenga-physics", daemon=True)
+                                 name=PROCESS_NAME, daemon=True)
         try:
             self._proc.start()
         except BaseException:
@@ -178,9 +185,7 @@ class ProcessPhysicsBackend:
         return self._pos.copy(), self._quat.copy()
 
     def play(self, move: Move, on_frame: FrameSink, fps: float) -> MoveOutcome:
-        why = self.tower.forbidden_reason(move)
-        if why is not None:
-            raise ValueError(f"illegal move {move}: {why}")
+        require_legal(self.tower, move)
         with self._lock:
             self._send(("play", (int(move[0]), int(move[1])), float(fps), self.extract_mode))
             while True:

@@ -295,7 +295,8 @@ def _lat(xs: list[float]) -> dict[str, Any]:
             "mean": round(statistics.fmean(xs), 1) if xs else None}
 
 
-def _growth(start: float, end: float) -> float | None:
+def growth_pct(start: float | None, end: float | None) -> float | None:
+    """How much ``end`` grew over ``start``, in percent (None without both)."""
     return round(100 * (end - start) / start, 1) if start and end else None
 
 
@@ -377,7 +378,7 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
             "alive_at_end": alive,
             "rss_mb_idle": round(idle.get("VmRSS", 0) / 1024, 1),
             "rss_mb_start": round(start_rss, 1), "rss_mb_end": round(end_rss, 1),
-            "rss_growth_pct": _growth(start_rss, end_rss),
+            "rss_growth_pct": growth_pct(start_rss, end_rss),
             "rss_mb_after_tabs_closed": round(after.get("VmRSS", 0) / 1024, 1),
             "rss_mb_peak": round(max((x["rss_mb"] for x in samples), default=0.0), 1),
             # RSS swings by +-100 MB while tabs stream moves: the last quarter's median is steadier than one sample.
@@ -395,7 +396,7 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
             "processes_start": start_tree.get("processes"), "processes_end": end_tree.get("processes"),
             "processes_after_tabs_closed": after_tree.get("processes"),
             "pss_mb_start": start_pss, "pss_mb_end": end_pss,
-            "pss_growth_pct": _growth(start_pss, end_pss),
+            "pss_growth_pct": growth_pct(start_pss, end_pss),
             "pss_mb_after_tabs_closed": after_tree.get("pss_mb"),
             "pss_mb_peak": round(max((x["tree_pss_mb"] for x in samples), default=0.0), 1),
             "cpu_pct_mean": round(100 * tree_cpu / elapsed, 1) if tree_cpu is not None else None,

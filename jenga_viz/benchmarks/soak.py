@@ -37,7 +37,7 @@ import threading
 import time
 from typing import Any
 
-from jenga_viz.benchmarks.load import free_port
+from jenga_viz.benchmarks.load import free_port, growth_pct
 from jenga_viz.benchmarks.procfs import descendants, proc_status, tree_memory
 from jenga_viz.benchmarks.rules import machine
 
@@ -62,15 +62,10 @@ def pybullet_clients(limit: int = 1024) -> int | None:
     return sum(1 for i in range(limit) if p.getConnectionInfo(physicsClientId=i)["isConnected"])
 
 
-def physics_processes() -> int:
-    """Live pybullet game processes this process started (``physics_process`` names them)."""
-    import multiprocessing
-
-    return sum(1 for p in multiprocessing.active_children() if p.name == "jenga-physics")
-
-
 def _counts() -> dict[str, int | None]:
-    return {"pybullet_clients": pybullet_clients(), "physics_processes": physics_processes(),
+    from jenga_viz.app.physics_process import live_games
+
+    return {"pybullet_clients": pybullet_clients(), "physics_processes": live_games(),
             "descendant_processes": len(descendants(os.getpid())), "threads": threading.active_count()}
 
 
@@ -168,8 +163,8 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
     warm_t = min(60.0, 0.2 * minutes * 60)
     warm = next((x for x in samples if x["t"] >= warm_t), samples[-1]) if samples else {}
     last = samples[-1] if samples else {}
-    growth = _growth(warm.get("rss_mb"), last.get("rss_mb"))
-    tree_growth = _growth(warm.get("tree_pss_mb"), last.get("tree_pss_mb"))
+    growth = growth_pct(warm.get("rss_mb"), last.get("rss_mb"))
+    tree_growth = growth_pct(warm.get("tree_pss_mb"), last.get("tree_pss_mb"))
     games_total = sum(games)
     return {
         "minutes": minutes, "tabs": tabs, "levels": levels, "physics": physics,
@@ -196,10 +191,6 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
                    "trainer_error": trainer_state["error"], "tab_errors": sorted(set(errors))},
         "machine": info,
     }
-
-
-def _growth(start: float | None, end: float | None) -> float | None:
-    return round(100 * (end - start) / start, 1) if start and end else None
 
 
 def proc_status_self() -> dict[str, int]:
