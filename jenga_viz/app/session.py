@@ -14,7 +14,7 @@ import random
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, TypeGuard
 
 import numpy as np
 
@@ -40,7 +40,7 @@ def is_real(value: object) -> bool:
     return isinstance(value, (float, np.floating)) and math.isfinite(value)
 
 
-def is_choice(value: object, options: tuple[str, ...]) -> bool:
+def is_choice(value: object, options: tuple[str, ...]) -> TypeGuard[str]:
     """``value`` is one of ``options`` (and a string: an array or a list is never "in" them)."""
     return isinstance(value, str) and value in options
 
@@ -458,14 +458,14 @@ class GameSession:
             self._refuse_setting("Opponent", strength, f"one of {', '.join(players.STRENGTHS)}",
                                  self.panels.strength, self.strength)
             return
-        self.strength = str(strength)
+        self.strength = strength
         self._refresh()
 
     def set_mode(self, mode: object) -> None:
         if not is_choice(mode, MODES):
             self._refuse_setting("Mode", mode, f"one of {', '.join(MODES)}", self.panels.mode, self.mode)
             return
-        self.mode = str(mode)
+        self.mode = mode
         self._watch_stop.set()
         if mode == "Watch":
             self._watch_stop = threading.Event()
@@ -516,7 +516,7 @@ class GameSession:
                             f"choose {PHYSICS} or {RULES}, and {' or '.join(EXTRACT_MODES)}.", "red")
                 return
             levels = self.new_game_levels = int(levels)
-            self.extract = str(extract)
+            self.extract = extract
             kind = self._claim_engine(physics, announce=True)
             self._start(Tower.initial(levels), kind)
             self.scene.frame_camera(levels)
@@ -562,7 +562,6 @@ class GameSession:
         if not is_choice(mode, EXTRACT_MODES):
             self._refuse_setting("Extraction", mode, " or ".join(EXTRACT_MODES), self.panels.extract, self.extract)
             return
-        mode = str(mode)
         self.extract = mode
         with self.busy:  # the backend is not touched mid-move
             if hasattr(self.backend, "extract_mode"):
