@@ -57,15 +57,60 @@ FRICTION_WOOD = 0.45  #: block on block
 FRICTION_TABLE = 0.5  #: block on table
 
 # --- simulation recipe ----------------------------------------------------------
-SCALE = 10.0  #: world lengths are SCALE times real; g and masses unchanged
-STEP_HZ = 240.0  #: steps per simulated second of the scaled world
-SOLVER_ITERATIONS = 20
-CONTACT_ERP = 0.5
-FRICTION_ERP = 0.5
-FRICTION_ANCHOR = True  #: Bullet's anchored friction: a contact at rest does not creep
-TIME_SCALE = math.sqrt(SCALE)  #: scaled-world seconds per real second
-REAL_DT = 1.0 / (STEP_HZ * TIME_SCALE)  #: real seconds per step (~1.32 ms)
-STEPS_PER_SECOND = STEP_HZ * TIME_SCALE  #: steps per real second (~759)
+@dataclass(frozen=True)
+class PhysicsRecipe:
+    """How the pybullet world is set up and judged: every field is a lever measured in docs/physics.md.
+
+    ``scale``: world lengths are ``scale`` times real, g and masses unchanged (statics
+    unchanged, motion ``sqrt(scale)`` times slower). ``step_hz``: steps per simulated
+    second of the scaled world. ``warm_start``: the share of last step's contact impulses
+    the solver starts from (pybullet's default is 0.1; a tall stack needs most of it, or
+    each step re-learns the weight it carries and the contacts sink). ``drop_from``: a
+    block "dropped" when it sank more than half a block below its rest pose (``"rest"``)
+    or below its rest pose less the sinking of the level it stands on (``"support"``).
+    ``placement``: the pulled block is laid over the real centre of the level below
+    (``"local"``) or over the tower's axis (``"axis"``). ``sleeping``: Bullet puts a
+    tower at rest to sleep (every move wakes it). ``split_impulse``: penetration is corrected
+    in a pass of its own that adds no velocity (Bullet's split impulse, for every contact).
+    """
+
+    name: str = "wood"
+    scale: float = 10.0
+    step_hz: float = 480.0
+    solver_iterations: int = 20
+    warm_start: float = 0.6
+    contact_erp: float = 0.5
+    friction_erp: float = 0.5
+    friction_anchor: bool = True
+    split_impulse: bool = False
+    drop_from: Literal["rest", "support"] = "rest"
+    placement: Literal["local", "axis"] = "local"
+    sleeping: bool = True
+
+    @property
+    def time_scale(self) -> float:
+        """Scaled-world seconds per real second."""
+        return math.sqrt(self.scale)
+
+    @property
+    def steps_per_second(self) -> float:
+        """Steps per real second."""
+        return self.step_hz * self.time_scale
+
+    @property
+    def real_dt(self) -> float:
+        """Real seconds per step."""
+        return 1.0 / self.steps_per_second
+
+    def steps(self, seconds: float) -> int:
+        """Steps in ``seconds`` of real time (at least one)."""
+        return max(1, int(round(seconds * self.steps_per_second)))
+
+
+#: The recipe every PhysicsTower uses unless told otherwise (chosen in docs/physics.md).
+RECIPE = PhysicsRecipe()
+#: The recipe of sessions 1-2 (240 Hz, pybullet's warm start), kept for the study's table.
+SESSION1_RECIPE = PhysicsRecipe(name="session-1", step_hz=240.0, warm_start=0.1, sleeping=False)
 
 # --- collapse and rest thresholds (real units) ----------------------------------
 TILT_DEG = 15.0  #: a block tilted more than this has fallen
@@ -74,7 +119,7 @@ REST_SPEED = 0.01  #: m/s: below this (and REST_SPIN) every block counts as at r
 REST_SPIN = 0.2  #: rad/s
 REST_WINDOW = 0.05  #: seconds every block must stay at rest before settle stops early
 MIN_SETTLE = 0.1  #: settle never stops earlier than this (a topple takes time to show)
-CHECK_EVERY = 8  #: steps between checks (~10 ms)
+CHECK_SECONDS = 0.0105  #: real seconds between collapse/rest checks
 MOVED_M = 0.001  #: a block that moved more than this, or tilted more than MOVED_DEG, "moved"
 MOVED_DEG = 2.0
 PLACE_SECONDS = 1.5  #: at most this long to settle after placing
@@ -143,13 +188,19 @@ class PhysicsTower:
     """
 
     # construction ---------------------------------------------------------------
-    def __init__(self, tower: Tower, seed: int = 0, variation: bool = True) -> None:
+    def __init__(self, tower: Tower, seed: int = 0, variation: bool = True,
+                 recipe: PhysicsRecipe = RECIPE) -> None:
         if not isinstance(tower, Tower):
             raise ValueError(f"PhysicsTower needs a Tower, got {type(tower).__name__}")
         if tower.collapsed:
             raise ValueError("cannot build a physics tower from a collapsed Tower: start from a standing one")
+        if not isinstance(recipe, PhysicsRecipe):
+            raise ValueError(f"recipe must be a PhysicsRecipe, got {type(recipe).__name__}")
         self._lock = threading.RLock()
         self._seed = int(seed)
+        self._recipe = recipe
+        self._scale = recipe.scale
+        self._check_every = max(1, int(round(CHECK_SECONDS * recipe.steps_per_second)))
         self.tower = tower
         self._client = p.connect(p.DIRECT)
         try:
@@ -162,21 +213,24 @@ class PhysicsTower:
             raise
 
     @classmethod
-    def from_tower(cls, tower: Tower, seed: int = 0, variation: bool = True) -> "PhysicsTower":
+    def from_tower(cls, tower: Tower, seed: int = 0, variation: bool = True,
+                   recipe: PhysicsRecipe = RECIPE) -> "PhysicsTower":
         """A physics tower for ``tower``; ``variation=False`` makes every block the mean block."""
-        return cls(tower, seed=seed, variation=variation)
+        return cls(tower, seed=seed, variation=variation, recipe=recipe)
 
     @classmethod
     def from_layout(cls, text: str, seed: int = 0, variation: bool = True,
-                    stability: str = "zwick") -> "PhysicsTower":
+                    stability: str = "zwick", recipe: PhysicsRecipe = RECIPE) -> "PhysicsTower":
         """From layout notation (top level first); refuses what ``Tower.from_layout`` refuses."""
-        return cls(Tower.from_layout(text, stability), seed=seed, variation=variation)
+        return cls(Tower.from_layout(text, stability), seed=seed, variation=variation, recipe=recipe)
 
     def _build(self, tower: Tower, rng: np.random.Generator, variation: bool) -> None:
         c = self._client
+        r, SCALE = self._recipe, self._scale  # SCALE: world metres per real metre
         p.setGravity(0, 0, -9.81, physicsClientId=c)
-        p.setPhysicsEngineParameter(fixedTimeStep=1.0 / STEP_HZ, numSolverIterations=SOLVER_ITERATIONS,
-                                    deterministicOverlappingPairs=1, physicsClientId=c)
+        p.setPhysicsEngineParameter(fixedTimeStep=1.0 / r.step_hz, numSolverIterations=r.solver_iterations,
+                                    warmStartingFactor=r.warm_start, deterministicOverlappingPairs=1,
+                                    physicsClientId=c)
         plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
         self._table = p.createMultiBody(0, plane, useMaximalCoordinates=True, physicsClientId=c)
         self._wood = math.sqrt(FRICTION_WOOD)
@@ -201,8 +255,10 @@ class PhysicsTower:
                 body = p.createMultiBody(float(level_mass[slot]), col,
                                          basePosition=[v * SCALE for v in pos], baseOrientation=orn,
                                          useMaximalCoordinates=True, physicsClientId=c)
-                p.changeDynamics(body, -1, lateralFriction=self._wood, frictionAnchor=int(FRICTION_ANCHOR),
-                                 physicsClientId=c)
+                p.changeDynamics(body, -1, lateralFriction=self._wood, frictionAnchor=int(r.friction_anchor),
+                                 activationState=self._activation(), physicsClientId=c)
+                if r.sleeping:  # asleep only when slower than "at rest" (real 10 mm/s, in world units)
+                    p.changeDynamics(body, -1, sleepThreshold=REST_SPEED * r.time_scale, physicsClientId=c)
                 bodies.append(body)
                 dims.append(d)
                 masses.append(float(level_mass[slot]))
@@ -210,7 +266,9 @@ class PhysicsTower:
                 top = max(top, d[2])
             z += top + BUILD_GAP
         # Contact ERP applies to contacts made from now on.
-        p.setPhysicsEngineParameter(contactERP=CONTACT_ERP, frictionERP=FRICTION_ERP, physicsClientId=c)
+        p.setPhysicsEngineParameter(contactERP=r.contact_erp, frictionERP=r.friction_erp, physicsClientId=c)
+        if r.split_impulse:  # a threshold above zero puts every penetration in the split pass
+            p.setPhysicsEngineParameter(useSplitImpulse=1, splitImpulsePenetrationThreshold=1.0, physicsClientId=c)
         self._bodies = bodies
         self._index = {b: i for i, b in enumerate(bodies)}  # pybullet id -> body index
         self._dims = np.array(dims, dtype=float)
@@ -220,6 +278,26 @@ class PhysicsTower:
         self._pusher_constraint: int | None = None
         self._rest = self._positions_orns()
         self._closed = False
+
+    def _activation(self) -> int:
+        """The activation state a block starts with: may Bullet put it to sleep?"""
+        if self._recipe.sleeping:
+            return p.ACTIVATION_STATE_ENABLE_SLEEPING
+        return p.ACTIVATION_STATE_DISABLE_SLEEPING
+
+    def _sleep(self) -> None:
+        """A tower found at rest goes to sleep (sleeping recipes only): its leftover jitter is dropped."""
+        if self._recipe.sleeping:
+            c = self._client
+            for b in self._bodies:
+                p.resetBaseVelocity(b, (0, 0, 0), (0, 0, 0), physicsClientId=c)
+                p.changeDynamics(b, -1, activationState=p.ACTIVATION_STATE_SLEEP, physicsClientId=c)
+
+    def _wake(self) -> None:
+        """Wake every block before a move or a settle (sleeping recipes only)."""
+        if self._recipe.sleeping:
+            for b in self._bodies:
+                p.changeDynamics(b, -1, activationState=p.ACTIVATION_STATE_WAKE_UP, physicsClientId=self._client)
 
     def _slot_pose(self, level: int, slot: int, z: float, width: float) -> tuple[tuple[float, float, float], tuple]:
         """Nominal pose of a block of ``width`` in ``(level, slot)`` with its centre at height ``z``."""
@@ -237,6 +315,11 @@ class PhysicsTower:
     @property
     def seed(self) -> int:
         return self._seed
+
+    @property
+    def recipe(self) -> PhysicsRecipe:
+        """The simulation recipe this tower was built with."""
+        return self._recipe
 
     def block_dimensions(self) -> np.ndarray:
         """``(N, 3)`` length, width, height of each body in metres.
@@ -269,7 +352,7 @@ class PhysicsTower:
             x, q = p.getBasePositionAndOrientation(b, physicsClientId=c)
             pos[i] = x
             orn[i] = q
-        pos /= SCALE
+        pos /= self._scale
         if not (np.isfinite(pos).all() and np.isfinite(orn).all()) or np.abs(pos).max() > ABSURD_M:
             raise PhysicsError("the physics blew up (a block pose is not finite or absurdly far): "
                                "rebuild the PhysicsTower from its rules state")
@@ -279,52 +362,74 @@ class PhysicsTower:
     def _check(self, hand: int | None, rest_pos: np.ndarray) -> tuple[str | None, bool, float]:
         """(collapse reason or None, every block at rest, largest drift in metres)."""
         c = self._client
-        reason = None
+        n = len(self._bodies)
+        pos = np.empty((n, 3))
+        tilt = np.zeros(n)
         at_rest = True
-        drift = 0.0
+        fast = (REST_SPEED * self._recipe.time_scale) ** 2  # real -> scaled: speeds times sqrt(scale)
+        spin = (REST_SPIN / self._recipe.time_scale) ** 2  # spins divided by it
         for i, b in enumerate(self._bodies):
+            x, q = p.getBasePositionAndOrientation(b, physicsClientId=c)
+            pos[i] = x
             if i == hand:
                 continue
-            x, q = p.getBasePositionAndOrientation(b, physicsClientId=c)
-            if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])) \
-                    or max(abs(x[0]), abs(x[1]), abs(x[2])) > ABSURD_M * SCALE:
-                raise PhysicsError(f"the physics blew up (block {i} at {x}): rebuild the PhysicsTower "
-                                   "from its rules state")
-            r = rest_pos[i]
-            dx, dy, dz = x[0] / SCALE - r[0], x[1] / SCALE - r[1], x[2] / SCALE - r[2]
-            drift = max(drift, math.sqrt(dx * dx + dy * dy + dz * dz))
-            if reason is None:
-                tilt = _tilt_deg(q)
-                if tilt > TILT_DEG:
-                    reason = f"block {i} (level {self._slots[i][0]}, slot {self._slots[i][1]}) tilted {tilt:.0f} degrees"
-                elif -dz > DROP_M:
-                    reason = (f"block {i} (level {self._slots[i][0]}, slot {self._slots[i][1]}) dropped "
-                              f"{-dz * 1e3:.1f} mm")
+            tilt[i] = _tilt_deg(q)
             if at_rest:
                 v, w = p.getBaseVelocity(b, physicsClientId=c)
-                # scaled -> real: speeds divide by sqrt(SCALE), spins multiply by it
-                if (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]) > (REST_SPEED * TIME_SCALE) ** 2 or \
-                        (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) > (REST_SPIN / TIME_SCALE) ** 2:
+                if v[0] * v[0] + v[1] * v[1] + v[2] * v[2] > fast or w[0] * w[0] + w[1] * w[1] + w[2] * w[2] > spin:
                     at_rest = False
+        if not np.isfinite(pos).all() or np.abs(pos).max() > ABSURD_M * self._scale:
+            i = int(np.flatnonzero(~np.isfinite(pos).all(axis=1) | (np.abs(pos) > ABSURD_M * self._scale).any(axis=1))[0])
+            raise PhysicsError(f"the physics blew up (block {i} at {tuple(pos[i])}): rebuild the PhysicsTower "
+                               "from its rules state")
+        delta = pos / self._scale - rest_pos
+        mine = np.ones(n, dtype=bool)
+        if hand is not None:
+            mine[hand] = False
+        drift = float(np.sqrt((delta[mine] ** 2).sum(axis=1)).max()) if mine.any() else 0.0
+        drop = -delta[:, 2]
+        if self._recipe.drop_from == "support":
+            drop = drop - self._support_drop(drop, mine)
+        reason = None
+        for i in np.flatnonzero(mine):
+            if tilt[i] > TILT_DEG:
+                reason = f"{self._name(i)} tilted {tilt[i]:.0f} degrees"
+                break
+            if drop[i] > DROP_M:
+                reason = f"{self._name(i)} dropped {drop[i] * 1e3:.1f} mm"
+                break
         if reason is None:
             for contact in p.getContactPoints(bodyA=self._table, physicsClientId=c):
-                body = contact[2]
-                i = self._index.get(body)
+                i = self._index.get(contact[2])
                 if i is not None and i != hand and self._slots[i][0] != 0:
-                    reason = (f"block {i} (level {self._slots[i][0]}, slot {self._slots[i][1]}) "
-                              "touched the table")
+                    reason = f"{self._name(i)} touched the table"
                     break
         return reason, at_rest, drift
+
+    def _name(self, i: int) -> str:
+        level, slot = self._slots[i]
+        return f"block {i} (level {level}, slot {slot})"
+
+    def _support_drop(self, drop: np.ndarray, mine: np.ndarray) -> np.ndarray:
+        """Per block, how far the level it stands on sank (its blocks' mean drop; 0 on the table)."""
+        levels = np.array([lv for lv, _ in self._slots])
+        sunk = np.zeros(levels.max() + 2)
+        for lv in range(levels.max() + 1):
+            here = mine & (levels == lv)
+            if here.any():
+                sunk[lv + 1] = drop[here].mean()
+        return sunk[levels]
 
     def _run(self, max_seconds: float, hand: int | None, on_frame: FrameCallback | None, fps: float,
              per_step: Callable[[int], bool] | None = None, early_stop: bool = True) -> tuple[SettleResult, int]:
         """Step until rest (if ``early_stop``), collapse, ``per_step`` returns True, or ``max_seconds``."""
         c = self._client
+        self._wake()
         rest_pos = self._rest[0]
-        max_steps = max(1, int(round(max_seconds * STEPS_PER_SECOND)))
-        min_steps = int(round(MIN_SETTLE * STEPS_PER_SECOND))
-        window = int(round(REST_WINDOW * STEPS_PER_SECOND))
-        frame_every = STEPS_PER_SECOND / fps if on_frame is not None else math.inf
+        max_steps = self._recipe.steps(max_seconds)
+        min_steps = int(round(MIN_SETTLE * self._recipe.steps_per_second))
+        window = int(round(REST_WINDOW * self._recipe.steps_per_second))
+        frame_every = self._recipe.steps_per_second / fps if on_frame is not None else math.inf
         next_frame = 0.0
         rest_since: int | None = None
         reason, at_rest, drift = None, False, 0.0
@@ -341,7 +446,7 @@ class PhysicsTower:
             if on_frame is not None and step >= next_frame:
                 on_frame(*self._frame())
                 next_frame += frame_every
-            if step % CHECK_EVERY == 0 or stop or step == max_steps:
+            if step % self._check_every == 0 or stop or step == max_steps:
                 reason, at_rest, d = self._check(hand, rest_pos)
                 drift = max(drift, d)
                 if reason is not None:
@@ -355,7 +460,7 @@ class PhysicsTower:
             if stop:
                 break
         collapsed = reason is not None
-        return SettleResult(collapsed, drift * 1e3, step * REAL_DT,
+        return SettleResult(collapsed, drift * 1e3, step * self._recipe.real_dt,
                             bool(at_rest and not collapsed), reason), step
 
     def _frame(self) -> tuple[np.ndarray, np.ndarray]:
@@ -367,6 +472,8 @@ class PhysicsTower:
         result, _ = self._run(max_seconds, hand, on_frame, fps, early_stop=early_stop)
         if not result.collapsed:
             self._rest = self._positions_orns()
+            if result.at_rest:
+                self._sleep()
         return result
 
     # public simulation ----------------------------------------------------------
@@ -403,8 +510,9 @@ class PhysicsTower:
         _check_fps(fps)
         with self._lock:
             self._check_open()
-            steps = max(1, int(round(seconds * STEPS_PER_SECOND)))
-            frame_every = STEPS_PER_SECOND / fps
+            self._wake()
+            steps = self._recipe.steps(seconds)
+            frame_every = self._recipe.steps_per_second / fps
             next_frame = frame_every
             frames = 0
             for step in range(1, steps + 1):
@@ -498,9 +606,10 @@ class PhysicsTower:
         base = max((pos[i, 2] + self._dims[i, 2] / 2 for i in below), default=0.0)
         width = self._dims[index, 1]
         across = 0 if level % 2 == 0 else 1  # the horizontal axis the slots of this level run along
-        # Centre of the tower under the new block: each block below, less its nominal offset.
+        # Centre of the tower under the new block: each block below, less its nominal offset
+        # ("local"), or the tower's axis, where it was built ("axis").
         centre = np.zeros(2)
-        if below:
+        if below and self._recipe.placement == "local":
             for i in below:
                 nominal, _ = self._slot_pose(level - 1, self._slots[i][1], 0.0, self._dims[i, 1])
                 centre += pos[i, :2] - np.array(nominal[:2])
@@ -513,7 +622,7 @@ class PhysicsTower:
                 xyz[across] = pos[n, across] + sign * (self._dims[n, 1] / 2 + width / 2 + SIDE_GAP)
                 break
         xyz = tuple(float(v) for v in xyz)
-        p.resetBasePositionAndOrientation(b, [v * SCALE for v in xyz], orn, physicsClientId=c)
+        p.resetBasePositionAndOrientation(b, [v * self._scale for v in xyz], orn, physicsClientId=c)
         p.resetBaseVelocity(b, (0, 0, 0), (0, 0, 0), physicsClientId=c)
         p.changeDynamics(b, -1, mass=self._masses[index], physicsClientId=c)
         p.setCollisionFilterGroupMask(b, -1, 1, -1, physicsClientId=c)
@@ -535,50 +644,50 @@ class PhysicsTower:
         across, along, height = PUSHER_SIZE
         if self._pusher is None:
             half = (across / 2, along / 2, height / 2)
-            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[v * SCALE for v in half], physicsClientId=c)
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[v * self._scale for v in half], physicsClientId=c)
             # A one-body multibody: pybullet cannot pin a maximal-coordinate body to the world.
-            self._pusher = p.createMultiBody(0.1, col, basePosition=(0, 0, -10 * SCALE), physicsClientId=c)
+            self._pusher = p.createMultiBody(0.1, col, basePosition=(0, 0, -10 * self._scale), physicsClientId=c)
             p.setCollisionFilterGroupMask(self._pusher, -1, 0, 0, physicsClientId=c)
             p.changeDynamics(self._pusher, -1, lateralFriction=0.0, physicsClientId=c)  # a fingertip pushes, it does not drag
             self._pusher_constraint = p.createConstraint(self._pusher, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0),
-                                                         (0, 0, 0), (0, 0, -10 * SCALE), physicsClientId=c)
+                                                         (0, 0, 0), (0, 0, -10 * self._scale), physicsClientId=c)
         pusher, cid = self._pusher, self._pusher_constraint
         p.setCollisionFilterPair(pusher, b, -1, -1, 1, physicsClientId=c)
         yaw = 0.0 if level % 2 == 0 else math.pi / 2
         porn = p.getQuaternionFromEuler((0, 0, yaw))
         begin = start - axis * (length / 2 + along / 2 + 0.0002)
-        p.resetBasePositionAndOrientation(pusher, begin * SCALE, porn, physicsClientId=c)
+        p.resetBasePositionAndOrientation(pusher, begin * self._scale, porn, physicsClientId=c)
         p.resetBaseVelocity(pusher, (0, 0, 0), (0, 0, 0), physicsClientId=c)
         # Pushed out past half its length (its centre just beyond the tower's side), the
         # block would tip over the edge: there the hand takes it, as a player would.
         distance = length / 2 + PUSH_BEYOND
-        per_step = PUSH_SPEED * REAL_DT
+        per_step = PUSH_SPEED * self._recipe.real_dt
         total_steps = int(math.ceil((distance + 0.002) / per_step))  # the pusher lags its target a little
-        grace = int(0.1 * STEPS_PER_SECOND)
+        grace = int(0.1 * self._recipe.steps_per_second)
         forces: list[float] = []
         peak = 0.0
 
         def drive(step: int) -> bool:
             nonlocal peak
             target = begin + axis * per_step * min(step, total_steps)
-            p.changeConstraint(cid, jointChildPivot=(target * SCALE).tolist(), jointChildFrameOrientation=porn,
+            p.changeConstraint(cid, jointChildPivot=(target * self._scale).tolist(), jointChildFrameOrientation=porn,
                                maxForce=PUSH_MAX_FORCE, physicsClientId=c)
             force = sum(cp[9] for cp in p.getContactPoints(pusher, b, physicsClientId=c))
             forces.append(force)
             if len(forces) >= FORCE_WINDOW:
                 peak = max(peak, sum(forces[-FORCE_WINDOW:]) / FORCE_WINDOW)
             x, _ = p.getBasePositionAndOrientation(b, physicsClientId=c)
-            moved = float(np.dot(np.array(x) / SCALE - start, axis))
+            moved = float(np.dot(np.array(x) / self._scale - start, axis))
             # Out far enough, or the pusher reached its end and the block lags (jammed or
             # turned): either way the hand takes it now.
             return moved >= distance or step >= total_steps + grace
 
         drive(0)
-        result, _ = self._run((total_steps + grace + 1) * REAL_DT, index, on_frame, fps, per_step=drive,
+        result, _ = self._run((total_steps + grace + 1) * self._recipe.real_dt, index, on_frame, fps, per_step=drive,
                               early_stop=False)
         p.setCollisionFilterPair(pusher, b, -1, -1, 0, physicsClientId=c)
-        p.resetBasePositionAndOrientation(pusher, (0, 0, -10 * SCALE), porn, physicsClientId=c)
-        p.changeConstraint(cid, jointChildPivot=(0, 0, -10 * SCALE), maxForce=PUSH_MAX_FORCE, physicsClientId=c)
+        p.resetBasePositionAndOrientation(pusher, (0, 0, -10 * self._scale), porn, physicsClientId=c)
+        p.changeConstraint(cid, jointChildPivot=(0, 0, -10 * self._scale), maxForce=PUSH_MAX_FORCE, physicsClientId=c)
         if result.collapsed:
             return result, peak
         return result, peak

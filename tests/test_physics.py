@@ -69,14 +69,78 @@ def test_twelve_centre_only_levels_under_six_full_levels_stand() -> None:
         assert not pt.tower.collapsed
 
 
-def test_lone_side_block_at_level_3_collapses_within_3_seconds() -> None:
+# --- tall towers (issue 11): com-stable layouts of 30-45 levels stand like wood ------------
+
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("name", [
+    "8 x 010 under 28 full",
+    pytest.param("18 x 010 under 22 full", marks=pytest.mark.slow),
+    pytest.param("18 x 101 under 22 full", marks=pytest.mark.slow),
+    pytest.param("12 x 011 under 25 full", marks=pytest.mark.slow),
+    pytest.param("011/110 x 15 under 20 full", marks=pytest.mark.slow),
+])
+def test_tall_com_stable_layout_stands_ten_seconds(name: str, seed: int) -> None:
+    from jenga_viz.benchmarks.verdicts import TALL_LAYOUTS, stand
+
+    result = stand(TALL_LAYOUTS[name], seed, seconds=10.0)
+    assert result["stood"], f"{name}, seed {seed}: {result['reason']}"
+    assert result["drift_mm"] < 15.0  # it may settle a few mm, but not lean over
+
+
+@pytest.mark.slow
+def test_deep_positions_from_safe_random_games_stand() -> None:
+    from jenga_viz.benchmarks.verdicts import deep_positions_stand
+
+    verdict = deep_positions_stand(40)
+    assert verdict.passed, verdict.figure
+    assert min(verdict.details["heights"]) >= 30
+
+
+def test_deep_positions_are_what_the_issue_asks_for() -> None:
+    from jenga_viz.benchmarks.verdicts import deep_positions
+
+    layouts = deep_positions(6)
+    for layout in layouts:
+        tower = Tower.from_layout(layout)
+        assert not tower.collapsed
+        assert len(tower.levels) >= 18 + 60 // 3  # 60-85 moves from 18 levels add at least 20 levels
+    assert len(set(layouts)) == len(layouts)
+    assert deep_positions(6) == layouts  # seeded: the same positions every run
+
+
+@pytest.mark.parametrize("level", [0, 15, 30])
+def test_lone_side_block_of_a_40_level_tower_topples_within_a_second(level: int) -> None:
+    from jenga_viz.benchmarks.verdicts import lone_side_block_falls
+
+    result = lone_side_block_falls(40, level, within=1.0)
+    assert result["fell"], f"level {level} on one side block: {result}"
+
+
+def test_pulling_the_centre_of_a_centre_only_level_topples() -> None:
+    from jenga_viz.benchmarks.verdicts import emptied_level_falls
+
+    verdict = emptied_level_falls()
+    assert verdict.passed, verdict.figure
+
+
+def test_tall_tower_sleeps_at_rest_and_wakes_for_a_move() -> None:
+    """At rest the tower is asleep (pybullet reports zero velocity); a move wakes it and it falls when it must."""
+    with PhysicsTower.from_tower(Tower.initial(12), seed=0) as pt:
+        pt.settle(1.0)
+        speeds = [np.abs(pybullet.getBaseVelocity(b, physicsClientId=pt._client)[0]).max() for b in pt._bodies]
+        assert max(speeds) == 0.0
+        assert not pt.extract((2, 1)).collapsed
+        assert pt.extract((2, 2)).collapsed  # level 2 on one side block: the sleeping tower woke up and fell
+
+
+def test_lone_side_block_at_level_3_collapses_within_a_fifth_of_a_second() -> None:
     with PhysicsTower.from_tower(FULL18, seed=0) as pt:
         first = pt.extract((3, 1))
         assert not first.collapsed  # a side pair still holds everything
         second = pt.extract((3, 2))  # level 3 is now [1,0,0]
         assert second.rules_collapsed
         assert second.collapsed, "the physics kept a tower on a lone side block standing"
-        assert second.sim_seconds <= 3.0
+        assert second.sim_seconds <= 0.2  # a lone side block topples at once
         assert pt.tower.collapsed
         assert len(second.moved_blocks) > 20  # the top of the tower came down
         assert pt.settle(3.0).collapsed  # and settle says so: blocks are far from their rest poses

@@ -32,14 +32,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--games", type=int, default=20, help="random games in the agreement study (default 20)")
     parser.add_argument("--safe-games", type=int, default=10,
                         help="games in the agreement study that pick only zwick-safe moves (default 10)")
+    parser.add_argument("--longest-games", type=int, default=5,
+                        help="games played along the solver's longest line, to the optimum (default 5)")
     parser.add_argument("--levels", type=int, default=18, help="tower height (default 18)")
+    parser.add_argument("--tall-levels", type=int, default=40, help="the tall tower's height (default 40)")
     parser.add_argument("--moves", type=int, default=12, help="timed teleport moves (default 12)")
     parser.add_argument("--push-moves", type=int, default=4, help="timed push moves (default 4)")
     parser.add_argument("--seed", type=int, default=0, help="seed for block variation and move choice")
 
 
-def _timed_moves(levels: int, count: int, mode: str, seed: int) -> tuple[list[float], list[float]]:
-    """Wall and CPU seconds of ``count`` rules-safe moves in ``mode``, rebuilding the tower if it falls.
+def _timed_moves(tower: Tower, count: int, mode: str, seed: int) -> tuple[list[float], list[float]]:
+    """Wall and CPU seconds of ``count`` rules-safe moves in ``mode`` from ``tower``, rebuilding it if it falls.
 
     CPU seconds (this process) are reported beside wall seconds because the machine is
     shared: wall time grows with other people's load, CPU time much less.
@@ -49,14 +52,14 @@ def _timed_moves(levels: int, count: int, mode: str, seed: int) -> tuple[list[fl
     rng = np.random.default_rng(seed)
     times: list[float] = []
     cpu: list[float] = []
-    pt = PhysicsTower.from_tower(Tower.initial(levels), seed=seed)
+    pt = PhysicsTower.from_tower(tower, seed=seed)
     try:
         while len(times) < count:
             safe = pt.tower.safe_moves()
             if pt.tower.collapsed or not safe:
                 pt.close()
                 seed += 1
-                pt = PhysicsTower.from_tower(Tower.initial(levels), seed=seed)
+                pt = PhysicsTower.from_tower(tower, seed=seed)
                 continue
             move = safe[int(rng.integers(len(safe)))]
             start = time.process_time()
@@ -68,17 +71,53 @@ def _timed_moves(levels: int, count: int, mode: str, seed: int) -> tuple[list[fl
     return times, cpu
 
 
-def _frames_rate(levels: int, seed: int, seconds: float = 3.0, fps: float = 30.0) -> dict:
-    """Simulated seconds per wall second for a settle that hands out ``fps`` frames per simulated second."""
-    from ..physics import PhysicsTower
+def _frames_rate(tower: Tower, seed: int, moves: int = 6, fps: float = 30.0) -> dict:
+    """Simulated seconds per wall second while handing out ``fps`` frames per simulated second.
 
-    frames: list[tuple[np.ndarray, np.ndarray]] = []
-    with PhysicsTower.from_tower(Tower.initial(levels), seed=seed) as pt:
-        start, cpu = time.perf_counter(), time.process_time()
-        result = pt.settle(seconds, early_stop=False, on_frame=lambda a, b: frames.append((a, b)), fps=fps)
-        wall, cpu = time.perf_counter() - start, time.process_time() - cpu
-    return {"sim_seconds": result.sim_seconds, "wall_seconds": wall, "cpu_seconds": cpu, "frames": len(frames),
-            "sim_per_wall": result.sim_seconds / wall, "sim_per_cpu": result.sim_seconds / cpu}
+    ``moves``: rules-safe teleport moves played with frames, as the page shows them (the
+    tower sleeps between moves). ``awake``: the same tower held awake for 2 s (the
+    recipe without sleeping), every block simulated: the worst case, as during a fall.
+    """
+    import dataclasses
+
+    from ..physics import RECIPE, PhysicsTower
+
+    rng = np.random.default_rng(seed)
+    frames = [0]
+
+    def count(_a: np.ndarray, _b: np.ndarray) -> None:
+        frames[0] += 1
+
+    out = {}
+    with PhysicsTower.from_tower(tower, seed=seed) as pt:
+        sim = wall = cpu = 0.0
+        for _ in range(moves):
+            safe = pt.tower.safe_moves()
+            move = safe[int(rng.integers(len(safe)))]
+            start, cpu0 = time.perf_counter(), time.process_time()
+            result = pt.extract(move, on_frame=count, fps=fps)
+            wall, cpu = wall + time.perf_counter() - start, cpu + time.process_time() - cpu0
+            sim += result.sim_seconds
+        out["moves"] = {"sim_seconds": sim, "wall_seconds": wall, "cpu_seconds": cpu, "frames": frames[0],
+                        "sim_per_wall": sim / wall, "sim_per_cpu": sim / cpu}
+    frames[0] = 0
+    with PhysicsTower.from_tower(tower, seed=seed, recipe=dataclasses.replace(RECIPE, sleeping=False)) as pt:
+        start, cpu0 = time.perf_counter(), time.process_time()
+        result = pt.settle(2.0, early_stop=False, on_frame=count, fps=fps)
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu0
+        out["awake"] = {"sim_seconds": result.sim_seconds, "wall_seconds": wall, "cpu_seconds": cpu,
+                        "frames": frames[0], "sim_per_wall": result.sim_seconds / wall,
+                        "sim_per_cpu": result.sim_seconds / cpu}
+    return out
+
+
+#: Height bands of the deep agreement study: (label, lowest, highest) tower height in levels.
+HEIGHT_BANDS = (("18-25", 18, 25), ("26-35", 26, 35), ("36-45", 36, 45), ("46+", 46, 10**6))
+POLICIES = ("legal", "safe", "longest")
+
+
+def _band(height: int) -> str | None:
+    return next((label for label, lo, hi in HEIGHT_BANDS if lo <= height <= hi), None)
 
 
 def agreement_study(games: int, levels: int, seed: int, policy: str = "legal") -> dict:
@@ -86,18 +125,23 @@ def agreement_study(games: int, levels: int, seed: int, policy: str = "legal") -
 
     ``policy="legal"`` picks uniformly among the rules' legal moves (toppling ones
     included), so games are short; ``"safe"`` picks among zwick-safe moves while there are
-    any, so games go deep into the positions an agent that plays well reaches. A game ends
-    when pybullet says the tower fell (the physics is the judge here) or no move is left.
+    any, so games go deep; ``"longest"`` picks among the moves that keep the solver's
+    maximum, so games are played to the rules' optimum (98 moves and 50 levels from 18).
+    A game ends when pybullet says the tower fell (the physics is the judge here) or no
+    move is left. Agreement is counted per move, per pattern the pulled block leaves on
+    its level, and per height band of the tower the move was made in.
     """
     from ..physics import PhysicsTower
+    from ..solver import analyse
 
-    if policy not in ("legal", "safe"):
-        raise ValueError(f"unknown policy {policy!r}: choose 'legal' or 'safe'")
-    rng = np.random.default_rng(seed + (1000 if policy == "legal" else 2000))
+    if policy not in POLICIES:
+        raise ValueError(f"unknown policy {policy!r}: choose one of {', '.join(POLICIES)}")
+    rng = np.random.default_rng(seed + {"legal": 1000, "safe": 2000, "longest": 3000}[policy])
     disagreements: list[dict] = []
     moves = 0
     agree = {"zwick": 0, "com": 0}
     per_pattern: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    per_band: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
     confusion = {m: defaultdict(int) for m in agree}
     game_lengths = []
     wall = time.perf_counter()
@@ -110,9 +154,12 @@ def agreement_study(games: int, levels: int, seed: int, policy: str = "legal") -
                     break
                 if policy == "safe":
                     legal = Tower(pt.tower.levels).safe_moves() or legal
+                elif policy == "longest":
+                    legal = analyse(Tower(pt.tower.levels)).longest_moves or legal
                 move = legal[int(rng.integers(len(legal)))]
                 level, slot = move
                 left = pt.tower.levels[level] & ~(1 << slot)
+                height = len(pt.tower.levels)
                 verdicts = {m: Tower(pt.tower.levels, m).play(move).collapsed for m in agree}
                 before = pt.tower.layout()
                 result = pt.extract(move)
@@ -122,81 +169,107 @@ def agreement_study(games: int, levels: int, seed: int, policy: str = "legal") -
                                           "reason": result.reason})
                 length += 1
                 moves += 1
-                key = pattern_to_digits(left)
-                row = per_pattern[key]
-                row["moves"] += 1
-                row["physics_collapsed"] += int(result.collapsed)
+                row = per_pattern[pattern_to_digits(left)]
+                band = per_band[_band(height) or "below 18"]
+                for counts in (row, band):
+                    counts["moves"] += 1
+                    counts["physics_collapsed"] += int(result.collapsed)
                 for m, v in verdicts.items():
                     same = v == result.collapsed
                     agree[m] += int(same)
                     row[f"{m}_agree"] += int(same)
+                    band[f"{m}_agree"] += int(same)
                     confusion[m][f"rules_{'fell' if v else 'stood'}_physics_{'fell' if result.collapsed else 'stood'}"] += 1
                 if result.collapsed:
                     break
             game_lengths.append(length)
     wall = time.perf_counter() - wall
-    table = {k: {"moves": r["moves"], "physics_collapse_rate": r["physics_collapsed"] / r["moves"],
-                 "zwick_agreement": r["zwick_agree"] / r["moves"], "com_agreement": r["com_agree"] / r["moves"]}
-             for k, r in sorted(per_pattern.items())}
+
+    def rates(table: dict[str, dict[str, int]]) -> dict[str, dict[str, float]]:
+        return {k: {"moves": r["moves"], "physics_collapse_rate": r["physics_collapsed"] / r["moves"],
+                    "zwick_agreement": r["zwick_agree"] / r["moves"], "com_agreement": r["com_agree"] / r["moves"]}
+                for k, r in sorted(table.items())}
+
     return {"policy": policy, "games": games, "moves": moves, "wall_seconds": wall,
             "mean_game_length": statistics.fmean(game_lengths) if game_lengths else 0.0,
+            "game_lengths": game_lengths,
             "zwick_agreement": agree["zwick"] / moves if moves else float("nan"),
             "com_agreement": agree["com"] / moves if moves else float("nan"),
             "confusion": {m: dict(c) for m, c in confusion.items()},
-            "per_pattern_left": table, "disagreements": disagreements}
+            "per_pattern_left": rates(per_pattern), "per_height_band": rates(per_band),
+            "disagreements": disagreements}
 
 
 def run(args: argparse.Namespace) -> int:
-    for name in ("games", "safe_games", "levels", "moves", "push_moves"):
+    for name in ("games", "safe_games", "longest_games", "levels", "tall_levels", "moves", "push_moves"):
         value = getattr(args, name)
         least = 0 if name.endswith("games") else 1
         if value < least:
             raise ValueError(f"--{name.replace('_', '-')} must be at least {least}, got {value}")
-    if args.levels < 3:
-        raise ValueError(f"--levels must be at least 3 to have a legal move, got {args.levels}")
+    if args.levels < 3 or args.tall_levels < 3:
+        raise ValueError("--levels and --tall-levels must be at least 3 to have a legal move")
     import pybullet
 
+    from ..physics import RECIPE
+    from .rules import machine
+
     load_before = os.getloadavg()
-    teleport, teleport_cpu = _timed_moves(args.levels, args.moves, "teleport", args.seed)
-    push, push_cpu = _timed_moves(args.levels, args.push_moves, "push", args.seed)
-    frames = _frames_rate(args.levels, args.seed)
+    tall = Tower.from_layout(" ".join(["111"] * args.tall_levels))
+    teleport, teleport_cpu = _timed_moves(Tower.initial(args.levels), args.moves, "teleport", args.seed)
+    tall_teleport, tall_teleport_cpu = _timed_moves(tall, args.moves, "teleport", args.seed)
+    push, push_cpu = _timed_moves(Tower.initial(args.levels), args.push_moves, "push", args.seed)
+    frames = _frames_rate(tall, args.seed)
     studies = [agreement_study(n, args.levels, args.seed, policy)
-               for n, policy in ((args.games, "legal"), (args.safe_games, "safe")) if n]
+               for n, policy in ((args.games, "legal"), (args.safe_games, "safe"), (args.longest_games, "longest"))
+               if n]
+    deep = [s for s in studies if s["policy"] != "legal"]
+    deep_moves = sum(s["moves"] for s in deep)
     out = {
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                    "pybullet_api": pybullet.getAPIVersion(), "load_avg_before": load_before,
-                    "load_avg_after": os.getloadavg()},
+        "machine": {**machine(), "platform": platform.platform(), "pybullet_api": pybullet.getAPIVersion(),
+                    "load_avg_before": load_before, "load_avg_after": os.getloadavg()},
+        "recipe": RECIPE.name,
         "levels": args.levels,
+        "tall_levels": args.tall_levels,
         "teleport_move_s": statistics.median(teleport),
         "teleport_move_s_all": teleport,
         "teleport_move_cpu_s": statistics.median(teleport_cpu),
+        "tall_teleport_move_s": statistics.median(tall_teleport),
+        "tall_teleport_move_cpu_s": statistics.median(tall_teleport_cpu),
         "push_move_s": statistics.median(push),
         "push_move_s_all": push,
         "push_move_cpu_s": statistics.median(push_cpu),
-        "sim_per_wall_30fps": frames["sim_per_wall"],
+        "sim_per_wall_30fps": frames["moves"]["sim_per_wall"],
+        "sim_per_wall_30fps_awake": frames["awake"]["sim_per_wall"],
         "frames": frames,
+        "deep_agreement": (sum(s["zwick_agreement"] * s["moves"] for s in deep) / deep_moves) if deep_moves else None,
         "agreement": studies,
     }
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
     m = out["machine"]
-    print(f"machine: {m['cpus']} CPUs, load {m['load_avg_before'][0]:.1f} -> {m['load_avg_after'][0]:.1f}")
+    print(f"machine: {m['nproc']} CPUs ({m['cpu_model']}), load {m['load_avg_before'][0]:.1f} -> "
+          f"{m['load_avg_after'][0]:.1f}; recipe {out['recipe']!r}")
     print(f"teleport move incl. settle ({args.levels} levels): median {out['teleport_move_s']:.3f} s "
           f"over {len(teleport)} moves (goal <= 0.25 s); CPU {out['teleport_move_cpu_s']:.3f} s")
+    print(f"teleport move incl. settle ({args.tall_levels} levels): median {out['tall_teleport_move_s']:.3f} s "
+          f"(goal <= 0.5 s); CPU {out['tall_teleport_move_cpu_s']:.3f} s")
     print(f"push move incl. settle: median {out['push_move_s']:.3f} s over {len(push)} moves; "
           f"CPU {out['push_move_cpu_s']:.3f} s")
-    print(f"simulated s per wall s at 30 frames/s: {out['sim_per_wall_30fps']:.2f} "
-          f"(per CPU s: {frames['sim_per_cpu']:.2f})")
+    print(f"simulated s per wall s at 30 frames/s, {args.tall_levels} levels: {out['sim_per_wall_30fps']:.2f} playing "
+          f"moves (goal >= 1), {out['sim_per_wall_30fps_awake']:.2f} with every block awake")
     for study in studies:
-        print(f"agreement over {study['games']} random {study['policy']}-move games, {study['moves']} moves "
+        print(f"agreement over {study['games']} {study['policy']}-move games, {study['moves']} moves "
               f"({study['wall_seconds']:.0f} s): zwick {study['zwick_agreement']:.1%}, com {study['com_agreement']:.1%}")
-        print(f"{'level left':>10} {'moves':>6} {'pybullet fell':>13} {'zwick agrees':>12} {'com agrees':>10}")
-        for key, row in study["per_pattern_left"].items():
-            print(f"{key:>10} {row['moves']:>6} {row['physics_collapse_rate']:>13.0%} "
-                  f"{row['zwick_agreement']:>12.0%} {row['com_agreement']:>10.0%}")
+        for title, table in (("level left", study["per_pattern_left"]), ("height", study["per_height_band"])):
+            print(f"{title:>10} {'moves':>6} {'pybullet fell':>13} {'zwick agrees':>12} {'com agrees':>10}")
+            for key, row in table.items():
+                print(f"{key:>10} {row['moves']:>6} {row['physics_collapse_rate']:>13.0%} "
+                      f"{row['zwick_agreement']:>12.0%} {row['com_agreement']:>10.0%}")
         for d in study["disagreements"]:
             print(f"  disagree: {d['layout']} move {tuple(d['move'])}: pybullet {'fell' if d['pybullet_fell'] else 'stood'}"
                   f", zwick {'fell' if d['zwick_fell'] else 'stood'}, com {'fell' if d['com_fell'] else 'stood'}"
                   + (f" ({d['reason']})" if d["reason"] else ""))
+    if deep_moves:
+        print(f"deep-game agreement (safe and longest games): {out['deep_agreement']:.2%} per move (goal >= 99 %)")
     return 0

@@ -8,6 +8,7 @@ import importlib
 TARGETS = {
     "rules": "single-environment steps/s and batched moves/s",
     "physics": "pybullet move timings and rules-vs-physics agreement",
+    "recipes": "every candidate physics recipe against every physics verdict",
     "train": "wall seconds from scratch to an optimal checkpoint",
     "serve": "click-to-update latency, frame rate and overlay latency of the web app",
     "load": "many concurrent websocket clients against the web app",
