@@ -131,9 +131,15 @@ PUSH_SPEED = 0.05  #: m/s, steady pusher speed along the block's long axis
 PUSH_MAX_FORCE = 50.0  #: N, the pusher's strength
 PUSH_BEYOND = 0.004  #: m the block's centre is pushed past the tower's side before the hand takes it
 PUSHER_SIZE = (0.012, 0.010, 0.008)  #: across, along, height (metres)
-FORCE_WINDOW = 8  #: steps; peak force is the peak of this moving average (~10 ms)
+FORCE_SECONDS = 0.0105  #: the push force is averaged over this long; its peak is the peak force
+# --- careful push: it stops when the tower answers (see docs/physics.md for the force limit)
+CAREFUL_MOVED_M = 0.001  #: another block moved more than this from where it was ...
+CAREFUL_TURN_DEG = 2.0  #: ... or turned more than this ...
+CAREFUL_FORCE_N = 3.0  #: ... or the push force passed this
 
 FrameCallback = Callable[[np.ndarray, np.ndarray], None]
+#: ``on_push(position, wxyz, force_n)``: the pusher's pose (real metres) and the push force.
+PushCallback = Callable[[np.ndarray, np.ndarray, float], None]
 
 
 class PhysicsError(RuntimeError):
@@ -147,7 +153,10 @@ class ExtractResult:
     ``collapsed`` is the physics verdict; ``rules_collapsed`` what ``Tower.play`` says.
     ``moved_blocks`` lists bodies (other than the pulled one) that moved more than 1 mm
     or tilted more than 2 degrees. ``peak_force_n`` is the peak push force (0.0 for a
-    teleport). ``sim_seconds`` is real-time-equivalent simulated time.
+    teleport). ``sim_seconds`` is real-time-equivalent simulated time. ``abandoned``: a
+    careful push stopped because the tower answered (the block stays in its slot, the
+    rules state is unchanged); ``pushed_mm`` is how far the block was pushed.
+    ``max_displacement_mm`` is the largest displacement of any other block by the move.
     """
 
     collapsed: bool
@@ -159,6 +168,9 @@ class ExtractResult:
     reason: str | None = None
     placed: Move | None = None
     max_drift_mm: float = 0.0
+    abandoned: bool = False
+    pushed_mm: float = 0.0
+    max_displacement_mm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -170,6 +182,16 @@ class SettleResult:
     sim_seconds: float = 0.0
     at_rest: bool = False
     reason: str | None = None
+
+
+@dataclass(frozen=True)
+class _PushOutcome:
+    """What the pusher did: the simulation while pushing, the peak force, how far, and why it stopped early."""
+
+    result: SettleResult
+    peak_force_n: float
+    pushed_m: float
+    abandoned: str | None
 
 
 def _tilt_deg(quat_xyzw: tuple[float, float, float, float]) -> float:
@@ -525,18 +547,26 @@ class PhysicsTower:
             return frames
 
     def extract(self, move: Move, mode: Literal["teleport", "push"] = "teleport",
-                on_frame: FrameCallback | None = None, fps: float = 30.0) -> ExtractResult:
+                on_frame: FrameCallback | None = None, fps: float = 30.0, careful: bool = False,
+                on_push: PushCallback | None = None) -> ExtractResult:
         """Pull ``move`` = ``(level, slot)`` out and place it on top, as the rules say.
 
         ``teleport`` (the seed's method): the block vanishes into the hand, the tower is
         simulated standing without it, then it is dropped onto the top. ``push``: a
         pusher drives the block out along its long axis at 50 mm/s while the tower reacts
         through friction, recording the peak push force; once clear the block is placed
-        on top. ``on_frame(positions, wxyz)`` is called every ``1/fps`` simulated seconds.
+        on top. ``careful=True`` (push only) stops as soon as the tower answers: another
+        block moved more than 1 mm or turned more than 2 degrees, or the force passed
+        :data:`CAREFUL_FORCE_N`; the block is left, nudged, in its slot, the rules state
+        does not change and the result says ``abandoned``. ``on_frame(positions, wxyz)``
+        is called every ``1/fps`` simulated seconds; during a push ``on_push(position,
+        wxyz, force_n)`` gets the pusher's pose and the force at the same times.
         Illegal moves raise ``ValueError`` and change nothing.
         """
         if mode not in ("teleport", "push"):
             raise ValueError(f"unknown extract mode {mode!r}: choose 'teleport' or 'push'")
+        if careful and mode != "push":
+            raise ValueError("careful=True is for push moves: a teleport cannot feel the tower")
         _check_fps(fps)
         with self._lock:
             self._check_open()
@@ -550,44 +580,44 @@ class PhysicsTower:
             before = self._rest[0].copy(), self._rest[1].copy()
             removed = list(self.tower.levels)
             removed[level] &= ~(1 << slot)
-            peak = 0.0
-            steps_sim = 0.0
             if mode == "push":
-                hold, peak = self._push(index, on_frame, fps)
-                steps_sim += hold.sim_seconds
-                drift = hold.max_drift_mm
+                push = self._push(index, on_frame, fps, careful, on_push)
             else:
-                hold = SettleResult(False, 0.0)
-                drift = 0.0
+                push = _PushOutcome(SettleResult(False, 0.0), 0.0, 0.0, None)
+            hold = push.result
+            sim, drift = hold.sim_seconds, hold.max_drift_mm
             if hold.collapsed:
                 self.tower = Tower(tuple(removed), self.tower.stability, True, f"pybullet: {hold.reason}")
-                return self._result(True, index, before, peak, steps_sim, start, rules_collapsed,
-                                    hold.reason, None, drift)
+                return self._result(True, index, before, push, sim, start, rules_collapsed, hold.reason, None, drift)
+            if push.abandoned is not None:
+                # The tower answered: leave the block where it is and let the tower settle.
+                after = self._settle(PLACE_SECONDS, None, on_frame, fps)
+                if after.collapsed:
+                    self.tower = Tower(self.tower.levels, self.tower.stability, True, f"pybullet: {after.reason}")
+                return self._result(after.collapsed, index, before, push, sim + after.sim_seconds, start,
+                                    rules_collapsed, after.reason if after.collapsed else push.abandoned, None,
+                                    max(drift, after.max_drift_mm), abandoned=True)
             placed_levels, placed = place_on_top(removed)
             self._place(index, placed, placed_levels)
             after = self._settle(PLACE_SECONDS, None, on_frame, fps)
-            steps_sim += after.sim_seconds
-            drift = max(drift, after.max_drift_mm)
             self.tower = Tower(tuple(placed_levels), self.tower.stability, after.collapsed,
                                f"pybullet: {after.reason}" if after.collapsed else None)
-            return self._result(after.collapsed, index, before, peak, steps_sim, start, rules_collapsed,
-                                after.reason, placed, drift)
+            return self._result(after.collapsed, index, before, push, sim + after.sim_seconds, start,
+                                rules_collapsed, after.reason, placed, max(drift, after.max_drift_mm))
 
-    def _result(self, collapsed: bool, index: int, before: tuple[np.ndarray, np.ndarray], peak: float,
+    def _result(self, collapsed: bool, index: int, before: tuple[np.ndarray, np.ndarray], push: "_PushOutcome",
                 sim: float, start: float, rules_collapsed: bool, reason: str | None, placed: Move | None,
-                drift: float) -> ExtractResult:
+                drift: float, abandoned: bool = False) -> ExtractResult:
         pos, orn = self._positions_orns()
-        moved = []
-        for i in range(len(self._bodies)):
-            if i == index:
-                continue
-            dist = float(np.linalg.norm(pos[i] - before[0][i]))
-            dot = min(1.0, abs(float(np.dot(orn[i], before[1][i]))))
-            angle = math.degrees(2 * math.acos(dot))
-            if dist > MOVED_M or angle > MOVED_DEG:
-                moved.append(i)
-        return ExtractResult(collapsed, tuple(moved), float(peak), sim, time.perf_counter() - start,
-                             rules_collapsed, reason, placed, drift)
+        others = np.arange(len(self._bodies)) != index
+        dist = np.linalg.norm(pos - before[0], axis=1)
+        dot = np.minimum(1.0, np.abs((orn * before[1]).sum(axis=1)))
+        angle = np.degrees(2 * np.arccos(dot))
+        moved = np.flatnonzero(others & ((dist > MOVED_M) | (angle > MOVED_DEG)))
+        displaced = float(dist[others].max() * 1e3) if others.any() else 0.0
+        return ExtractResult(collapsed, tuple(int(i) for i in moved), float(push.peak_force_n), sim,
+                             time.perf_counter() - start, rules_collapsed, reason, placed, drift,
+                             abandoned, push.pushed_m * 1e3, displaced)
 
     # moving blocks ----------------------------------------------------------------
     def _place(self, index: int, target: Move, placed_levels: tuple[int, ...]) -> None:
@@ -632,8 +662,9 @@ class PhysicsTower:
         rest_pos[index] = xyz
         rest_orn[index] = orn
 
-    def _push(self, index: int, on_frame: FrameCallback | None, fps: float) -> tuple[SettleResult, float]:
-        """Push body ``index`` out along its long axis; returns (result with it clear, peak force N)."""
+    def _push(self, index: int, on_frame: FrameCallback | None, fps: float, careful: bool = False,
+              on_push: PushCallback | None = None) -> "_PushOutcome":
+        """Push body ``index`` out along its long axis (see :meth:`extract`) and retract the pusher."""
         c = self._client
         b = self._bodies[index]
         pos, orn = self._positions_orns()
@@ -641,56 +672,124 @@ class PhysicsTower:
         level = self._slots[index][0]
         axis = np.array([0.0, 1.0, 0.0]) if level % 2 == 0 else np.array([1.0, 0.0, 0.0])
         length = self._dims[index, 0]
-        across, along, height = PUSHER_SIZE
-        if self._pusher is None:
-            half = (across / 2, along / 2, height / 2)
-            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[v * self._scale for v in half], physicsClientId=c)
-            # A one-body multibody: pybullet cannot pin a maximal-coordinate body to the world.
-            self._pusher = p.createMultiBody(0.1, col, basePosition=(0, 0, -10 * self._scale), physicsClientId=c)
-            p.setCollisionFilterGroupMask(self._pusher, -1, 0, 0, physicsClientId=c)
-            p.changeDynamics(self._pusher, -1, lateralFriction=0.0, physicsClientId=c)  # a fingertip pushes, it does not drag
-            self._pusher_constraint = p.createConstraint(self._pusher, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0),
-                                                         (0, 0, 0), (0, 0, -10 * self._scale), physicsClientId=c)
-        pusher, cid = self._pusher, self._pusher_constraint
+        pusher, cid = self._make_pusher()
         p.setCollisionFilterPair(pusher, b, -1, -1, 1, physicsClientId=c)
         yaw = 0.0 if level % 2 == 0 else math.pi / 2
         porn = p.getQuaternionFromEuler((0, 0, yaw))
-        begin = start - axis * (length / 2 + along / 2 + 0.0002)
+        begin = start - axis * (length / 2 + PUSHER_SIZE[1] / 2 + 0.0002)
         p.resetBasePositionAndOrientation(pusher, begin * self._scale, porn, physicsClientId=c)
         p.resetBaseVelocity(pusher, (0, 0, 0), (0, 0, 0), physicsClientId=c)
         # Pushed out past half its length (its centre just beyond the tower's side), the
         # block would tip over the edge: there the hand takes it, as a player would.
         distance = length / 2 + PUSH_BEYOND
-        per_step = PUSH_SPEED * self._recipe.real_dt
+        r = self._recipe
+        per_step = PUSH_SPEED * r.real_dt
         total_steps = int(math.ceil((distance + 0.002) / per_step))  # the pusher lags its target a little
-        grace = int(0.1 * self._recipe.steps_per_second)
+        grace = r.steps(0.1)
+        window = r.steps(FORCE_SECONDS)
+        frame_every = r.steps_per_second / fps
+        others = np.arange(len(self._bodies)) != index
         forces: list[float] = []
-        peak = 0.0
+        state = {"peak": 0.0, "moved": 0.0, "abandoned": None, "next_frame": 0.0}
 
         def drive(step: int) -> bool:
-            nonlocal peak
             target = begin + axis * per_step * min(step, total_steps)
             p.changeConstraint(cid, jointChildPivot=(target * self._scale).tolist(), jointChildFrameOrientation=porn,
                                maxForce=PUSH_MAX_FORCE, physicsClientId=c)
-            force = sum(cp[9] for cp in p.getContactPoints(pusher, b, physicsClientId=c))
-            forces.append(force)
-            if len(forces) >= FORCE_WINDOW:
-                peak = max(peak, sum(forces[-FORCE_WINDOW:]) / FORCE_WINDOW)
+            forces.append(sum(cp[9] for cp in p.getContactPoints(pusher, b, physicsClientId=c)))
+            force = sum(forces[-window:]) / len(forces[-window:])
+            if len(forces) >= window:
+                state["peak"] = max(state["peak"], force)
             x, _ = p.getBasePositionAndOrientation(b, physicsClientId=c)
-            moved = float(np.dot(np.array(x) / self._scale - start, axis))
+            state["moved"] = moved = float(np.dot(np.array(x) / self._scale - start, axis))
+            if on_push is not None and step >= state["next_frame"]:
+                at, q = p.getBasePositionAndOrientation(pusher, physicsClientId=c)
+                on_push(np.array(at) / self._scale, np.array([q[3], q[0], q[1], q[2]]), force)
+                state["next_frame"] += frame_every
+            if careful and step % self._check_every == 0:
+                why = self._tower_answers(others, pos, orn, force if len(forces) >= window else 0.0)
+                if why is not None:
+                    state["abandoned"] = f"stopped after {max(moved, 0.0) * 1e3:.0f} mm at {force:.1f} N: {why}"
+                    return True
             # Out far enough, or the pusher reached its end and the block lags (jammed or
             # turned): either way the hand takes it now.
             return moved >= distance or step >= total_steps + grace
 
         drive(0)
-        result, _ = self._run((total_steps + grace + 1) * self._recipe.real_dt, index, on_frame, fps, per_step=drive,
+        result, _ = self._run((total_steps + grace + 1) * r.real_dt, index, on_frame, fps, per_step=drive,
                               early_stop=False)
+        # The pusher goes back out of the way (a careful player's finger comes off the block).
         p.setCollisionFilterPair(pusher, b, -1, -1, 0, physicsClientId=c)
         p.resetBasePositionAndOrientation(pusher, (0, 0, -10 * self._scale), porn, physicsClientId=c)
         p.changeConstraint(cid, jointChildPivot=(0, 0, -10 * self._scale), maxForce=PUSH_MAX_FORCE, physicsClientId=c)
-        if result.collapsed:
-            return result, peak
-        return result, peak
+        return _PushOutcome(result, state["peak"], max(state["moved"], 0.0), state["abandoned"])
+
+    def _tower_answers(self, others: np.ndarray, pos0: np.ndarray, orn0: np.ndarray, force: float) -> str | None:
+        """Why a careful push stops now (another block moved or turned, or the force climbed), or None."""
+        if force > CAREFUL_FORCE_N:
+            return f"the force passed {CAREFUL_FORCE_N:.1f} N"
+        pos, orn = self._positions_orns()
+        dist = np.linalg.norm(pos - pos0, axis=1)
+        dot = np.minimum(1.0, np.abs((orn * orn0).sum(axis=1)))
+        turn = np.degrees(2 * np.arccos(dot))
+        moved = np.flatnonzero(others & (dist > CAREFUL_MOVED_M))
+        if len(moved):
+            i = int(moved[np.argmax(dist[moved])])
+            return f"{self._name(i)} moved {dist[i] * 1e3:.1f} mm"
+        turned = np.flatnonzero(others & (turn > CAREFUL_TURN_DEG))
+        if len(turned):
+            i = int(turned[np.argmax(turn[turned])])
+            return f"{self._name(i)} turned {turn[i]:.1f} degrees"
+        return None
+
+    def _make_pusher(self) -> tuple[int, int]:
+        """The fingertip body and the constraint that drives it (made on the first push)."""
+        c = self._client
+        if self._pusher is None:
+            half = [v / 2 * self._scale for v in PUSHER_SIZE]
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
+            # A one-body multibody: pybullet cannot pin a maximal-coordinate body to the world.
+            self._pusher = p.createMultiBody(0.1, col, basePosition=(0, 0, -10 * self._scale), physicsClientId=c)
+            p.setCollisionFilterGroupMask(self._pusher, -1, 0, 0, physicsClientId=c)
+            # A fingertip pushes, it does not drag.
+            p.changeDynamics(self._pusher, -1, lateralFriction=0.0, physicsClientId=c)
+            self._pusher_constraint = p.createConstraint(self._pusher, -1, -1, -1, p.JOINT_FIXED, (0, 0, 0),
+                                                         (0, 0, 0), (0, 0, -10 * self._scale), physicsClientId=c)
+        return self._pusher, self._pusher_constraint
+
+    # preview ----------------------------------------------------------------------
+    def preview(self, moves: list[Move] | None = None, mode: Literal["teleport", "push"] = "teleport",
+                careful: bool = False, workers: int | None = None,
+                on_result: Callable[[Move, "MovePreview"], None] | None = None) -> dict[Move, "MovePreview"]:
+        """What each move would do, played from the current state in a copy of the world.
+
+        ``moves=None`` previews every legal move (the toppling ones included). Each move is
+        played exactly as :meth:`extract` would play it, in a forked copy of this process,
+        so the verdict is the one the move will get; this tower is never stepped, and its
+        poses and every later result stay bit-identical to a twin that never previewed.
+        ``workers`` processes (default: one per core) share the moves; ``on_result(move,
+        preview)`` is called as each arrives. An illegal move, or a collapsed or closed
+        tower, raises ``ValueError`` and changes nothing. See :mod:`jenga_viz.physics_preview`.
+        """
+        from .physics_preview import preview_moves
+
+        if mode not in ("teleport", "push"):
+            raise ValueError(f"unknown extract mode {mode!r}: choose 'teleport' or 'push'")
+        if careful and mode != "push":
+            raise ValueError("careful=True is for push moves: a teleport cannot feel the tower")
+        with self._lock:
+            self._check_open()
+            if self.tower.collapsed:
+                raise ValueError("the tower has collapsed: there is nothing to preview")
+            if moves is None:
+                moves = self.tower.legal_moves()
+            else:
+                for m in moves:
+                    why = self.tower.forbidden_reason(m)
+                    if why is not None:
+                        raise ValueError(f"illegal move {m!r}: {why}")
+                moves = [(int(m[0]), int(m[1])) for m in moves]
+            return preview_moves(self, list(dict.fromkeys(moves)), mode, careful, workers, on_result)
 
     # lifetime -------------------------------------------------------------------
     def _check_open(self) -> None:
@@ -719,6 +818,29 @@ class PhysicsTower:
             self.close()
         except Exception:
             pass
+
+
+@dataclass(frozen=True)
+class MovePreview:
+    """What one previewed move would do (see :meth:`PhysicsTower.preview`).
+
+    ``collapsed``, ``reason``, ``max_drift_mm`` and ``peak_force_n`` are those of the
+    :class:`ExtractResult` the move would get; ``abandoned`` says a careful push would stop.
+    ``error`` is set (and the rest is empty) when the preview of this move failed.
+    """
+
+    collapsed: bool
+    max_drift_mm: float
+    peak_force_n: float
+    reason: str | None
+    abandoned: bool = False
+    max_displacement_mm: float = 0.0
+    error: str | None = None
+
+    @classmethod
+    def of(cls, result: ExtractResult) -> "MovePreview":
+        return cls(result.collapsed, result.max_drift_mm, result.peak_force_n, result.reason, result.abandoned,
+                   result.max_displacement_mm)
 
 
 def _check_fps(fps: float) -> None:

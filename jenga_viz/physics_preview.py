@@ -1,0 +1,122 @@
+"""Previews: every candidate move played in a copy of the world, both cores at work.
+
+A copy of a pybullet world is a forked process: ``fork`` copies the whole simulation
+(bodies, contact caches, warm-start impulses) exactly, so a move played in the copy gets
+the verdict it will get in the original, and the original is never stepped. A
+:class:`~concurrent.futures.ProcessPoolExecutor` with the ``fork`` start method forks its
+workers from the caller while the tower is locked and quiet; each worker keeps its copy
+untouched by forking once more for every move it previews (a copy of the copy, gone after
+the move). A worker that dies breaks the pool: the moves it had not answered are
+previewed again by a fresh pool (forked from the same untouched tower), and the failure is
+reported in :data:`FAILURES` and the log. Needs ``fork`` (Linux, macOS); elsewhere
+:func:`preview_moves` raises ``RuntimeError``.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import pickle
+import threading
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from typing import TYPE_CHECKING, Callable
+
+if TYPE_CHECKING:
+    from .physics import MovePreview, PhysicsTower
+    from .tower import Move
+
+log = logging.getLogger(__name__)
+
+#: Pools rebuilt because a worker died (for the tests and the page's status line).
+FAILURES = {"pools_rebuilt": 0, "moves_failed": 0}
+#: How many times the moves of a dead pool are tried again before they are reported failed.
+RETRIES = 2
+#: The tower the forked workers copy (set by the caller just before the pool forks).
+_TOWER: "PhysicsTower | None" = None
+
+
+def preview_moves(tower: "PhysicsTower", moves: list["Move"], mode: str, careful: bool, workers: int | None,
+                  on_result: Callable[["Move", "MovePreview"], None] | None = None) -> dict["Move", "MovePreview"]:
+    """Preview ``moves`` of ``tower`` (locked by the caller) in forked copies; see the module docstring."""
+    from .physics import MovePreview
+
+    if "fork" not in multiprocessing.get_all_start_methods():
+        raise RuntimeError("previews need the fork start method (Linux or macOS)")
+    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
+        raise ValueError(f"workers must be a positive whole number, got {workers!r}")
+    global _TOWER
+    out: dict[Move, MovePreview] = {}
+    pending = list(moves)
+    attempt = 0
+    _TOWER = tower
+    try:
+        while pending:
+            try:
+                with ProcessPoolExecutor(max_workers=min(workers or os.cpu_count() or 1, len(pending)),
+                                         mp_context=multiprocessing.get_context("fork")) as pool:
+                    futures = {pool.submit(_preview_in_copy, m, mode, careful): m for m in pending}
+                    for future in as_completed(futures):
+                        move = futures[future]
+                        out[move] = future.result()
+                        pending.remove(move)
+                        if on_result is not None:
+                            on_result(move, out[move])
+            except BrokenProcessPool as exc:
+                attempt += 1
+                FAILURES["pools_rebuilt"] += 1
+                log.warning("a preview worker died (%s); %d move(s) left to preview, attempt %d of %d",
+                            exc, len(pending), attempt, RETRIES + 1)
+                if attempt > RETRIES:
+                    for move in pending:
+                        out[move] = MovePreview(False, 0.0, 0.0, None, error=f"the preview worker died: {exc}")
+                        FAILURES["moves_failed"] += 1
+                        if on_result is not None:
+                            on_result(move, out[move])
+                    pending = []
+    finally:
+        _TOWER = None
+    return {m: out[m] for m in moves}
+
+
+def _preview_in_copy(move: "Move", mode: str, careful: bool) -> "MovePreview":
+    """In a pool worker: play ``move`` in a fork of this worker's copy of the tower, so the copy stays untouched."""
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the copy of the copy: play the move, send the preview, vanish
+        try:  # nothing may escape: this process is a copy of a pool worker and must never act as one
+            os.close(read)
+            try:
+                data = pickle.dumps(("ok", _play(move, mode, careful)))
+            except BaseException as exc:  # noqa: BLE001 - everything goes back to the caller
+                data = pickle.dumps(("error", f"{type(exc).__name__}: {exc}"))
+            with os.fdopen(write, "wb") as fh:
+                fh.write(data)
+        finally:
+            os._exit(0)
+    os.close(write)
+    with os.fdopen(read, "rb") as fh:
+        data = fh.read()
+    _, status = os.waitpid(pid, 0)
+    if not data:
+        raise RuntimeError(f"the preview of move {move} died ({_status_text(status)})")
+    kind, payload = pickle.loads(data)
+    if kind == "error":
+        raise RuntimeError(f"the preview of move {move} failed: {payload}")
+    return payload
+
+
+def _play(move: "Move", mode: str, careful: bool) -> "MovePreview":
+    from .physics import MovePreview
+
+    tower = _TOWER
+    assert tower is not None, "no tower to preview: preview_moves sets it before forking"
+    tower._lock = threading.RLock()  # the caller's thread holds the copied lock; this process has one thread
+    return MovePreview.of(tower.extract(move, mode=mode, careful=careful))  # type: ignore[arg-type]
+
+
+def _status_text(status: int) -> str:
+    if os.WIFSIGNALED(status):
+        return f"killed by signal {os.WTERMSIG(status)}"
+    return f"exit status {os.WEXITSTATUS(status)}"

@@ -1,0 +1,175 @@
+"""Previews and careful pushes (issue 12): see the physics before you pull, feel it when you push.
+
+What a user would see go wrong: the Risk overlay says a block is safe and pulling it
+topples the tower; asking for a preview nudges the tower; a careful push drags the tower
+anyway, or gives up on a block that would have come out.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from jenga_viz import physics_preview
+from jenga_viz.physics import MovePreview, PhysicsTower
+from jenga_viz.tower import Tower
+
+OPENING = [(0, 1), (4, 0), (7, 2)]
+
+
+def _tower(seed: int = 3, levels: int = 12) -> PhysicsTower:
+    pt = PhysicsTower.from_tower(Tower.initial(levels), seed=seed)
+    for move in OPENING:
+        assert not pt.extract(move).collapsed
+    return pt
+
+
+def test_preview_verdicts_equal_what_the_moves_then_do_on_twin_towers() -> None:
+    moves = [(1, 1), (3, 2), (5, 0), (9, 1), (4, 2)]  # (4, 2) leaves level 4 on its centre alone: still stands
+    with _tower() as pt:
+        previews = pt.preview(moves)
+    assert list(previews) == moves
+    for move in moves:
+        with _tower() as twin:
+            result = twin.extract(move)
+        got = previews[move]
+        assert got.error is None
+        assert (got.collapsed, got.reason, got.max_drift_mm, got.peak_force_n) == \
+            (result.collapsed, result.reason, result.max_drift_mm, result.peak_force_n), move
+
+
+def test_a_preview_leaves_the_tower_bit_identical_to_a_twin_that_never_previewed() -> None:
+    with _tower() as pt, _tower() as twin:
+        before = pt.poses()
+        pt.preview()  # every legal move
+        after = pt.poses()
+        assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1])
+        assert pt.tower == twin.tower
+        mine, theirs = pt.extract((2, 0)), twin.extract((2, 0))
+        assert (mine.collapsed, mine.sim_seconds, mine.max_drift_mm) == \
+            (theirs.collapsed, theirs.sim_seconds, theirs.max_drift_mm)
+        assert np.array_equal(pt.poses()[0], twin.poses()[0]) and np.array_equal(pt.poses()[1], twin.poses()[1])
+
+
+def test_a_toppling_move_is_predicted_as_toppling() -> None:
+    with _tower() as pt:
+        assert not pt.extract((2, 1)).collapsed  # level 2 is now 101
+        previews = pt.preview()
+        assert previews[(2, 0)].collapsed and previews[(2, 2)].collapsed  # a lone side block
+        assert "level" in previews[(2, 0)].reason
+        toppling = {m for m, v in previews.items() if v.collapsed}
+        assert toppling == {m for m in pt.tower.legal_moves() if pt.tower.play(m).collapsed}  # as the rules say
+        assert pt.extract((2, 0)).collapsed  # and so it does
+
+
+def test_preview_runs_every_legal_move_by_default_and_reports_each_as_it_arrives() -> None:
+    seen: list[tuple[int, int]] = []
+    with PhysicsTower.from_tower(Tower.initial(6), seed=0) as pt:
+        previews = pt.preview(on_result=lambda move, preview: seen.append(move), workers=2)
+        assert sorted(previews) == sorted(pt.tower.legal_moves())
+        assert sorted(seen) == sorted(previews)
+        assert all(isinstance(v, MovePreview) and v.error is None for v in previews.values())
+
+
+def test_a_dead_preview_worker_is_reported_and_its_moves_previewed_again() -> None:
+    killed: list[int] = []
+
+    def kill_a_worker(move: tuple[int, int], preview: MovePreview) -> None:
+        if not killed:
+            workers = [p for p in multiprocessing.active_children() if p.is_alive()]
+            os.kill(workers[0].pid, signal.SIGKILL)
+            killed.append(workers[0].pid)
+
+    rebuilt = physics_preview.FAILURES["pools_rebuilt"]
+    with _tower(levels=9) as pt:
+        previews = pt.preview(on_result=kill_a_worker, workers=2)
+        assert killed
+        assert physics_preview.FAILURES["pools_rebuilt"] == rebuilt + 1
+        assert sorted(previews) == sorted(pt.tower.legal_moves())
+        assert all(v.error is None for v in previews.values())
+        with _tower(levels=9) as twin:  # and the answers are still the real ones
+            result = twin.extract((1, 1))
+        assert previews[(1, 1)].max_drift_mm == result.max_drift_mm
+
+
+@pytest.mark.parametrize("bad, words", [((12, 0), "top level"), ((0, 1), "no block"), ((0, 5), "slot 5"),
+                                        ("x", "pair")])
+def test_preview_of_an_illegal_move_is_refused_and_changes_nothing(bad, words: str) -> None:
+    with _tower() as pt:
+        before, tower = pt.poses(), pt.tower
+        with pytest.raises(ValueError, match=words):
+            pt.preview([(1, 1), bad])
+        assert pt.tower == tower and np.array_equal(before[0], pt.poses()[0])
+        with pytest.raises(ValueError, match="careful"):
+            pt.preview(mode="teleport", careful=True)
+        with pytest.raises(ValueError, match="workers"):
+            pt.preview([(1, 1)], workers=0)
+
+
+def test_preview_of_a_collapsed_or_closed_tower_is_refused() -> None:
+    with PhysicsTower.from_tower(Tower.initial(6), seed=0) as pt:
+        pt.extract((1, 1))
+        assert pt.extract((1, 0)).collapsed
+        with pytest.raises(ValueError, match="collapsed"):
+            pt.preview()
+    with pytest.raises(ValueError, match="closed"):
+        pt.preview()
+
+
+# --- careful pushes ------------------------------------------------------------------------
+
+def test_a_careful_push_of_a_tight_block_is_abandoned_before_the_tower_moves() -> None:
+    # Seed 0, 12 levels: block (6, 0) is a tight one; a plain push drags the tower 33 mm.
+    with PhysicsTower.from_tower(Tower.initial(12), seed=0) as pt:
+        before_pos, _ = pt.poses()
+        tower = pt.tower
+        index = pt.block_slots().index((6, 0))
+        result = pt.extract((6, 0), mode="push", careful=True)
+        after_pos, _ = pt.poses()
+        assert result.abandoned and not result.collapsed and result.placed is None
+        assert pt.tower == tower  # the rules state is unchanged: the block is still in its slot
+        assert pt.block_slots()[index] == (6, 0)
+        others = np.arange(len(before_pos)) != index
+        assert np.linalg.norm(after_pos - before_pos, axis=1)[others].max() < 0.002
+        assert 0.0 < result.pushed_mm < 10.0 and result.peak_force_n > 0.0
+        assert "stopped after" in result.reason
+    with PhysicsTower.from_tower(Tower.initial(12), seed=0) as plain:
+        dragged = plain.extract((6, 0), mode="push")
+        assert dragged.max_displacement_mm > 10.0  # what careful pushing spared the tower
+
+
+def test_a_careful_push_of_a_loose_block_runs_through() -> None:
+    with PhysicsTower.from_tower(Tower.initial(12), seed=2) as pt:
+        result = pt.extract((6, 0), mode="push", careful=True)
+        assert not result.abandoned and not result.collapsed
+        assert result.placed == (12, 0) and pt.tower.levels[6] == 0b110
+        assert result.max_displacement_mm < 1.0
+
+
+def test_after_an_abandoned_push_another_block_can_be_played() -> None:
+    with PhysicsTower.from_tower(Tower.initial(12), seed=0) as pt:
+        assert pt.extract((6, 0), mode="push", careful=True).abandoned
+        result = pt.extract((6, 1), mode="push", careful=True)
+        assert not result.collapsed
+        assert result.abandoned or result.placed == (12, 0)
+
+
+def test_push_reports_the_pusher_and_the_force_as_it_moves() -> None:
+    seen: list[tuple[np.ndarray, np.ndarray, float]] = []
+    with PhysicsTower.from_tower(Tower.initial(12), seed=2) as pt:
+        start = pt.poses()[0][pt.block_slots().index((6, 0))]
+        result = pt.extract((6, 0), mode="push", careful=True, on_push=lambda a, q, f: seen.append((a, q, f)))
+    assert len(seen) > 10
+    travel = [float(np.dot(a - start, (0.0, 1.0, 0.0))) for a, _, _ in seen]  # level 6 is pushed along +y
+    assert travel == sorted(travel) and travel[-1] - travel[0] > 0.03
+    assert max(f for _, _, f in seen) <= result.peak_force_n * 1.5 and max(f for _, _, f in seen) > 0.0
+
+
+def test_careful_is_only_for_pushes() -> None:
+    with PhysicsTower.from_tower(Tower.initial(6), seed=0) as pt:
+        with pytest.raises(ValueError, match="careful"):
+            pt.extract((1, 1), mode="teleport", careful=True)
