@@ -31,6 +31,11 @@ STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
 # physics itself calls rest); a slow drift is still sent once it adds up.
 _POS_EPS = 2.5e-4
 _QUAT_EPS = 1.5e-3
+#: The browser's camera this far (metres) from where the page sent it means the user moved it.
+_CAMERA_MOVED_M = 0.02
+#: The push fingertip as drawn: across, along, height (physics.PUSHER_SIZE; a test keeps them equal), steel.
+PUSHER_EXTENTS = (0.012, 0.010, 0.008)
+PUSHER_COLOUR = (150, 156, 166)
 
 
 def _convex_face(points: list[np.ndarray]) -> list[list[np.ndarray]]:
@@ -115,7 +120,12 @@ class TowerScene:
         self._sent_quat = np.zeros((0, 4))
         self._sent_colour: list[tuple[int, int, int]] = []
         self.messages_sent = 0          # pose/colour updates sent (for the benchmark and tests)
+        self._pusher = None
+        self._framed_levels = 0
+        #: The user turned or zoomed the camera since New game: the tower no longer reframes it.
+        self.user_moved_camera = False
         self._add_environment()
+        client.camera.on_update(self._camera_reported)
 
     # static parts ---------------------------------------------------------------
     def _add_environment(self) -> None:
@@ -145,7 +155,21 @@ class TowerScene:
                               position=(0.0, 0.0, -0.015), cast_shadow=False)
 
     def frame_camera(self, levels: int) -> None:
-        """Point this client's camera at the whole tower."""
+        """Point this client's camera at the whole tower (New game: the user's own view is forgotten)."""
+        self.user_moved_camera = False
+        self._aim(levels)
+
+    def follow_tower(self, levels: int) -> bool:
+        """Reframe for a tower of ``levels`` when it outgrew the view, unless the user moved the camera.
+
+        Returns whether the camera was moved. The user's camera is theirs until New game.
+        """
+        if self.user_moved_camera or levels <= self._framed_levels:
+            return False
+        self._aim(levels)
+        return True
+
+    def _aim(self, levels: int) -> None:
         height = max(levels, 3) * geo.BLOCK_HEIGHT
         look = np.array([0.0, 0.0, height * 0.5])
         dist = 0.08 + 1.0 * height
@@ -153,10 +177,40 @@ class TowerScene:
         direction /= np.linalg.norm(direction)
         #: Where the camera was sent (the browser reports its camera back asynchronously).
         self.camera_target = (look + dist * direction, look)
+        self._framed_levels = levels
         cam = self._client.camera
         cam.up_direction = (0.0, 0.0, 1.0)
         cam.position = self.camera_target[0]  # position first: setting it drags look_at along
         cam.look_at = look
+
+    def _camera_reported(self, camera) -> None:
+        """The browser says where its camera is: far from where we sent it means the user moved it."""
+        target = getattr(self, "camera_target", None)
+        if target is None:
+            return
+        off = max(float(np.linalg.norm(np.asarray(camera.position) - target[0])),
+                  float(np.linalg.norm(np.asarray(camera.look_at) - target[1])))
+        if off > _CAMERA_MOVED_M:
+            self.user_moved_camera = True
+
+    # the pusher -------------------------------------------------------------------
+    def show_pusher(self, position: np.ndarray, wxyz: np.ndarray) -> None:
+        """Draw the push fingertip at ``position`` (metres) turned by ``wxyz``."""
+        with self._lock:
+            if self._pusher is None:
+                box = trimesh.creation.box(extents=PUSHER_EXTENTS)
+                self._pusher = self._scene.add_mesh_simple("/pusher", box.vertices, box.faces, color=PUSHER_COLOUR,
+                                                           position=tuple(position), wxyz=tuple(wxyz))
+            else:
+                self._pusher.position = tuple(float(v) for v in position)
+                self._pusher.wxyz = tuple(float(v) for v in wxyz)
+                self._pusher.visible = True
+            self._client.flush()
+
+    def hide_pusher(self) -> None:
+        with self._lock:
+            if self._pusher is not None:
+                self._pusher.visible = False
 
     # blocks ---------------------------------------------------------------------
     def build(self, dims: np.ndarray, positions: np.ndarray, wxyz: np.ndarray) -> None:
@@ -234,3 +288,6 @@ class TowerScene:
             for h in self._handles:
                 h.remove()
             self._handles = []
+            if self._pusher is not None:
+                self._pusher.remove()
+                self._pusher = None

@@ -111,6 +111,25 @@ def _frames_rate(tower: Tower, seed: int, moves: int = 6, fps: float = 30.0) -> 
     return out
 
 
+def _preview_time(tower: Tower, seed: int, repeats: int = 3) -> dict:
+    """Wall seconds to preview every legal move of ``tower`` (one worker per core), and per move in one process."""
+    from ..physics import PhysicsTower
+
+    walls = []
+    with PhysicsTower.from_tower(tower, seed=seed) as pt:
+        moves = len(pt.tower.legal_moves())
+        for _ in range(repeats):
+            start = time.perf_counter()
+            previews = pt.preview()
+            walls.append(time.perf_counter() - start)
+        toppling = sum(p.collapsed for p in previews.values())
+        start = time.perf_counter()
+        pt.preview(pt.tower.legal_moves()[:6], workers=1)
+        one = (time.perf_counter() - start) / 6
+    return {"moves": moves, "toppling": toppling, "wall_s": statistics.median(walls), "wall_s_all": walls,
+            "workers": os.cpu_count(), "one_worker_s_per_move": one}
+
+
 #: Height bands of the deep agreement study: (label, lowest, highest) tower height in levels.
 HEIGHT_BANDS = (("18-25", 18, 25), ("26-35", 26, 35), ("36-45", 36, 45), ("46+", 46, 10**6))
 POLICIES = ("legal", "safe", "longest")
@@ -219,6 +238,7 @@ def run(args: argparse.Namespace) -> int:
     tall_teleport, tall_teleport_cpu = _timed_moves(tall, args.moves, "teleport", args.seed)
     push, push_cpu = _timed_moves(Tower.initial(args.levels), args.push_moves, "push", args.seed)
     frames = _frames_rate(tall, args.seed)
+    preview = _preview_time(Tower.initial(args.levels), args.seed)
     studies = [agreement_study(n, args.levels, args.seed, policy)
                for n, policy in ((args.games, "legal"), (args.safe_games, "safe"), (args.longest_games, "longest"))
                if n]
@@ -241,6 +261,8 @@ def run(args: argparse.Namespace) -> int:
         "sim_per_wall_30fps": frames["moves"]["sim_per_wall"],
         "sim_per_wall_30fps_awake": frames["awake"]["sim_per_wall"],
         "frames": frames,
+        "preview_all_s": preview["wall_s"],
+        "preview": preview,
         "deep_agreement": (sum(s["zwick_agreement"] * s["moves"] for s in deep) / deep_moves) if deep_moves else None,
         "agreement": studies,
     }
@@ -258,6 +280,9 @@ def run(args: argparse.Namespace) -> int:
           f"CPU {out['push_move_cpu_s']:.3f} s")
     print(f"simulated s per wall s at 30 frames/s, {args.tall_levels} levels: {out['sim_per_wall_30fps']:.2f} playing "
           f"moves (goal >= 1), {out['sim_per_wall_30fps_awake']:.2f} with every block awake")
+    print(f"preview of all {preview['moves']} legal moves ({args.levels} levels, {preview['workers']} workers): "
+          f"median {preview['wall_s']:.2f} s (goal <= 1 s); {preview['one_worker_s_per_move']:.3f} s per move "
+          f"in one worker")
     for study in studies:
         print(f"agreement over {study['games']} {study['policy']}-move games, {study['moves']} moves "
               f"({study['wall_seconds']:.0f} s): zwick {study['zwick_agreement']:.1%}, com {study['com_agreement']:.1%}")
