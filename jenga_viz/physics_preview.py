@@ -14,10 +14,11 @@ reported in :data:`FAILURES` and the log. Needs ``fork`` (Linux, macOS); elsewhe
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import multiprocessing
 import os
-import pickle
+import json
 import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -88,9 +89,9 @@ def _preview_in_copy(move: "Move", mode: str, careful: bool) -> "MovePreview":
         try:  # nothing may escape: this process is a copy of a pool worker and must never act as one
             os.close(read)
             try:
-                data = pickle.dumps(("ok", _play(move, mode, careful)))
+                data = json.dumps(["ok", dataclasses.asdict(_play(move, mode, careful))]).encode()
             except BaseException as exc:  # noqa: BLE001 - everything goes back to the caller
-                data = pickle.dumps(("error", f"{type(exc).__name__}: {exc}"))
+                data = json.dumps(["error", f"{type(exc).__name__}: {exc}"]).encode()
             with os.fdopen(write, "wb") as fh:
                 fh.write(data)
         finally:
@@ -101,10 +102,12 @@ def _preview_in_copy(move: "Move", mode: str, careful: bool) -> "MovePreview":
     _, status = os.waitpid(pid, 0)
     if not data:
         raise RuntimeError(f"the preview of move {move} died ({_status_text(status)})")
-    kind, payload = pickle.loads(data)
+    kind, payload = json.loads(data)  # plain data: a preview never carries code
     if kind == "error":
         raise RuntimeError(f"the preview of move {move} failed: {payload}")
-    return payload
+    from .physics import MovePreview
+
+    return MovePreview(**payload)
 
 
 def _play(move: "Move", mode: str, careful: bool) -> "MovePreview":
