@@ -83,7 +83,9 @@ def _train_argv(levels: int, out: Path, every: int, resume: bool, steps: int) ->
     return argv + (["--resume"] if resume else [])
 
 
-def _fork_child(argv: list[str], log: str | None = None) -> None:  # runs in a forked child
+def _fork_child(argv: list[str], log: str | None = None, env: dict[str, str] | None = None) -> None:
+    # Runs in a child of the fork server, which has the server's environment, not the caller's.
+    os.environ.update(env or {})
     fd = os.open(log or os.devnull, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
@@ -105,12 +107,13 @@ class _Runner:
             self.ctx.set_forkserver_preload(["torch", "jenga_viz.cli", "jenga_viz.agent.dqn",
                                              "jenga_viz.commands.train", "jenga_viz.solver"])
 
-    def start(self, argv: list[str], log: str | None = None):
+    def start(self, argv: list[str], log: str | None = None, env: dict[str, str] | None = None):
+        """Start ``jenga-viz ARGV``; ``env``: extra environment variables for it."""
         if self.mode == "fork":
-            p = self.ctx.Process(target=_fork_child, args=(argv, log), daemon=True)
+            p = self.ctx.Process(target=_fork_child, args=(argv, log, env), daemon=True)
             p.start()
             return p
-        return subprocess.Popen([sys.executable, "-m", "jenga_viz.cli", *argv],
+        return subprocess.Popen([sys.executable, "-m", "jenga_viz.cli", *argv], env={**os.environ, **(env or {})},
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
     @staticmethod
@@ -136,15 +139,17 @@ class _Runner:
             return None
 
 
-def train_once(argv: list[str], mode: str = "fork", timeout: float = 300) -> tuple[int | None, str]:
-    """Run ``jenga-viz ARGV`` to the end: (exit status, stdout and stderr together)."""
+def train_once(argv: list[str], mode: str = "fork", timeout: float = 300,
+               env: dict[str, str] | None = None) -> tuple[int | None, str]:
+    """Run ``jenga-viz ARGV`` to the end: (exit status, stdout and stderr together); a
+    negative status is the signal that ended it, None a run still going at ``timeout`` (killed)."""
     if mode == "cli":
         done = subprocess.run([sys.executable, "-m", "jenga_viz.cli", *argv], capture_output=True, text=True,
-                              timeout=timeout)
+                              timeout=timeout, env={**os.environ, **(env or {})})
         return done.returncode, done.stdout + done.stderr
     with tempfile.NamedTemporaryFile("r", suffix=".log") as log:
         runner = _Runner(mode)
-        p = runner.start(argv, log.name)
+        p = runner.start(argv, log.name, env)
         code = runner.wait(p, timeout)
         if code is None:
             runner.kill(p)

@@ -16,6 +16,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
+import signal
 import stat
 import struct
 import tempfile
@@ -77,6 +79,16 @@ def _temp_prefix(path: Path) -> str:
     return f".{path.name}."
 
 
+#: Test-only fault injection (tests/test_hardening_faults.py): the stage of a write at which
+#: :func:`write_atomically` SIGKILLs its own process, ``STAGE[@K]`` for the K-th write of the
+#: process (default the first): ``bytes:N`` (N bytes of the temporary file written),
+#: ``fsync`` (the temporary file whole and fsynced, not yet renamed), ``rename`` (renamed
+#: into place, the folder not yet fsynced). Read once, at the first write.
+KILL_ENV = "JENGA_VIZ_KILL_IN_WRITE"
+_KILL_SPEC = re.compile(r"(?:(bytes):(\d+)|(fsync|rename))(?:@([1-9]\d*))?")
+_kill: dict[str, Any] = {}  # "at": (stage, n_bytes, k) or None, "writes": writes so far
+
+
 def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
     """Write ``data`` to ``path`` so a reader sees the old file or the new one, never half.
 
@@ -85,15 +97,34 @@ def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
     writer left when it was killed mid-write are removed first. On any error the
     temporary file is removed, the old file is untouched and the ``OSError`` is raised.
     """
+    if not _kill:  # the fault-injection hook, parsed at the first write
+        spec = os.environ.get(KILL_ENV, "")
+        m = _KILL_SPEC.fullmatch(spec)
+        if spec and m is None:
+            raise ValueError(f"{KILL_ENV}={spec!r}: give bytes:N, fsync or rename, optionally @K")
+        _kill.update(at=(m[1] or m[3], int(m[2] or 0), int(m[4] or 1)) if m else None, writes=0)
+    _kill["writes"] += 1
+    at = _kill["at"]
+    kill_at = at[0] if at is not None and at[2] == _kill["writes"] else None
+
+    def die() -> None:
+        os.kill(os.getpid(), signal.SIGKILL)
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale_temporaries(path)
     fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
+            if kill_at == "bytes":
+                f.write(data[:at[1]])
+                f.flush()
+                die()
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        if kill_at == "fsync":
+            die()
         os.chmod(tmp, 0o644)  # mkstemp makes it private; a checkpoint is meant to be shared
         os.replace(tmp, path)
     except BaseException:
@@ -102,6 +133,8 @@ def write_atomically(path: str | os.PathLike, data: bytes) -> Path:
         except FileNotFoundError:
             pass
         raise
+    if kill_at == "rename":
+        die()
     try:  # make the rename itself durable
         dfd = os.open(path.parent, os.O_RDONLY)
         try:
