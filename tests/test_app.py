@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import random
 import socket
-import time
-from pathlib import Path
 
 import pytest
 
@@ -45,6 +43,29 @@ def connect(app: JengaApp, fast: bool = True) -> tuple[Probe, object]:
         p.set_value("GuiSliderMessage", "Speed", 4.0)
         p.wait_until(lambda: session.speed == 4.0, 5)
     return p, session
+
+
+def idle(p: Probe, session, condition=lambda: True, timeout: float = 10.0) -> None:
+    """Wait until ``condition`` holds and the tab's last action has let go of the tab.
+
+    An action sends its status (and notifications) from inside, while it still holds the
+    session's ``busy`` lock: the page can show "Moves: 1" a moment before the click that
+    made it has finished, and a press in that moment is refused ("Please wait"). A test
+    that acts on what it sees must wait for both, as a person's next click always does."""
+    p.wait_until(lambda: condition() and not session.busy.locked(), timeout)
+
+
+def barrier(p: Probe) -> int:
+    """Press Export and wait for its notification; returns its index in ``p.received``.
+
+    The server sends a tab's messages in order, so whatever the server sent this tab
+    before it handled the press arrived before the answer: the absence of a message
+    before the barrier is known, not hoped for after a sleep."""
+    mark = p.mark()
+    p.press("Export")
+    i, _ = p.wait_for(lambda r: r.message["type"] == "NotificationShowMessage"
+                      and r.message["props"]["title"] == "Position exported", 10, mark)
+    return i
 
 
 def block_name(session, move) -> str:
@@ -116,7 +137,7 @@ def test_forbidden_click_says_why_and_changes_nothing(make_app):
         p.click_node(block_name(session, (5, 1)))  # the top level
         props = wait_notification(p, "top level", mark)
         assert "can't take" in props["title"]
-        time.sleep(0.3)
+        idle(p, session)  # the click has been handled to the end
         assert session.tower == before and "Moves: 0" in p.status()
 
 
@@ -129,9 +150,10 @@ def test_clicks_during_an_animation_are_refused_not_interleaved(make_app):
         p.wait_for(lambda r: r.message["type"] == "SetPositionMessage", 5, mark)
         p.click_node(block_name(session, (2, 0)))   # while the first still plays out
         wait_notification(p, "still playing out", mark)
-        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
-        time.sleep(0.5)
+        idle(p, session, lambda: "Moves: 1" in p.status())
+        barrier(p)
         assert len(session.moves) == 1 and session.tower.levels[2] == 0b111
+        assert "Moves: 1" in p.status()
 
 
 def test_blocks_at_rest_are_not_sent_and_a_move_streams_frames(make_app):
@@ -141,7 +163,7 @@ def test_blocks_at_rest_are_not_sent_and_a_move_streams_frames(make_app):
         moved = block_name(session, (2, 1))
         mark = p.mark()
         p.click_node(moved)
-        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        idle(p, session, lambda: "Moves: 1" in p.status())
         poses = [r.message for r in p.received[mark:]
                  if r.message["type"] in ("SetPositionMessage", "SetOrientationMessage")]
         assert {m["name"] for m in poses} == {moved}, "blocks at rest were sent"
@@ -150,8 +172,8 @@ def test_blocks_at_rest_are_not_sent_and_a_move_streams_frames(make_app):
         frames = [m for m in poses if m["type"] == "SetPositionMessage"]
         assert len(frames) >= 25, f"a one-second move streamed only {len(frames)} frames"
         mark = p.mark()
-        time.sleep(0.5)
-        assert not [r for r in p.received[mark:] if r.message["type"] == "SetPositionMessage"]
+        end = barrier(p)  # nothing moves once the move is over
+        assert not [r for r in p.received[mark:end] if r.message["type"] == "SetPositionMessage"]
 
 
 def test_agent_move_button_plays_a_labelled_move(make_app):
@@ -172,7 +194,7 @@ def test_undo_restores_the_position(make_app):
     with p:
         start = session.tower
         p.click_node(block_name(session, (0, 0)))
-        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        idle(p, session, lambda: "Moves: 1" in p.status())
         p.press("Undo")
         p.wait_until(lambda: "Moves: 0" in p.status(), 10)
         assert session.tower == start
@@ -186,7 +208,10 @@ def test_new_game_and_layout_import_export(make_app):
         p.set_value("GuiSliderMessage", "Levels", 4)
         p.wait_until(lambda: session.panels.levels.value == 4, 5)
         p.press("New game")
-        p.wait_until(lambda: "Blocks: 12" in p.status(), 10)
+        # New game shows the tower, then puts its layout in the Layout box and frames the
+        # camera: a layout typed (or Import pressed) before it lets go would be overwritten
+        # (or refused). This was the cause of the test's one timeout (issue #15).
+        idle(p, session, lambda: "Blocks: 12" in p.status())
         # A bad layout: a notification saying what is wrong, and nothing changes.
         before = session.tower
         for bad in ("111 121 111", "../../etc/passwd", "__import__('os')"):
@@ -195,14 +220,17 @@ def test_new_game_and_layout_import_export(make_app):
             p.wait_until(lambda: session.panels.layout.value == bad, 5)
             p.press("Import")
             wait_notification(p, "not imported", mark)
+            idle(p, session)
             assert session.tower == before
         p.set_value("GuiTextMessage", "Layout", "011 111 111")
         p.wait_until(lambda: session.panels.layout.value == "011 111 111", 5)
         p.press("Import")
-        p.wait_until(lambda: "Blocks: 8" in p.status(), 10)
+        idle(p, session, lambda: "Blocks: 8" in p.status())
         assert session.tower == Tower.from_layout("011 111 111")
+        mark = p.mark()
         p.press("Export")
-        wait_notification(p, "011 111 111")
+        props = wait_notification(p, "exported", mark)
+        assert "011 111 111" in props["body"]
 
 
 def test_no_page_input_can_name_a_file():
@@ -221,8 +249,8 @@ def test_two_tabs_play_separate_games_and_a_new_tab_gets_a_fresh_one(make_app):
     b, sb = connect(app)
     with a, b:
         a.click_node(block_name(sa, (1, 0)))
-        a.wait_until(lambda: "Moves: 1" in a.status(), 10)
-        time.sleep(0.3)
+        idle(a, sa, lambda: "Moves: 1" in a.status())
+        barrier(b)  # anything A's move sent to B has arrived by now
         assert "Moves: 0" in b.status() and sb.tower == Tower.initial(6)
         # B's click on the same body name acts on B's game only.
         b.click_node(block_name(sb, (2, 2)))
@@ -248,7 +276,7 @@ def test_versus_the_agent_replies_and_a_topple_decides(make_app):
     with p:
         versus(p, session, "perfect")
         p.click_node(block_name(session, (0, 1)))
-        p.wait_until(lambda: "Moves: 2" in p.status(), 15)
+        idle(p, session, lambda: "Moves: 2" in p.status(), 15)
         assert "agent (perfect" in session.moves[1][1]
         # A pull the rules say topples the tower: you lose.
         level, slot = next(m for m in session.tower.legal_moves() if session.tower.play(m).collapsed)
@@ -262,7 +290,8 @@ def test_versus_dqn_is_the_self_play_agent_and_the_status_says_if_it_kept_the_wi
     with p:
         versus(p, session, "DQN")
         p.click_node(block_name(session, (0, 0)))
-        p.wait_until(lambda: "Moves: 2" in p.status(), 20)
+        # "Moves: 2" is shown as soon as the agent's move is played, the solver's note a moment later.
+        idle(p, session, lambda: "Moves: 2" in p.status(), 20)
         assert "versus DQN" in session.moves[1][1]
         assert "By the solver, the agent" in p.status()
 
@@ -329,7 +358,7 @@ def test_q_overlay_paints_legal_blocks_greys_forbidden_and_lists_the_top_three(m
         assert session.scene.colour_of(slots.index((5, 0))) == GREY       # the top level: forbidden
         # After a move the top is unfinished, so the level under it turns grey too.
         p.click_node(block_name(session, (0, 1)))
-        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        idle(p, session, lambda: "Moves: 1" in p.status())  # the overlay is repainted after the status
         slots = session.backend.block_slots()
         assert session.scene.colour_of(slots.index((5, 0))) == GREY       # under the unfinished top
         assert session.scene.colour_of(slots.index((6, 0))) == GREY       # the new top
@@ -376,10 +405,7 @@ def test_physics_cap_sends_later_tabs_to_the_rules_engine(make_app):
         b.click_node(block_name(sb, (0, 0)))
         b.wait_until(lambda: "Moves: 1" in b.status(), 10)
     # The first tab's slot is freed when it goes away.
-    deadline = time.time() + 5
-    while app.physics_games and time.time() < deadline:
-        time.sleep(0.1)
-    assert app.physics_games == 0
+    a.wait_until(lambda: app.physics_games == 0, 20)
 
 
 def test_a_physics_move_streams_and_settles(make_app):
@@ -397,6 +423,8 @@ def test_a_physics_move_streams_and_settles(make_app):
 
 
 def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
+    from jenga_viz.agent.checkpoint import read_metadata
+
     app = make_app(levels=4, train=True, train_dir=tmp_path,
                    train_options=(("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
     p, session = connect(app)
@@ -406,18 +434,18 @@ def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
         info = app.agents.get()
         assert not info.is_fallback and info.metadata["levels"] == 4
         p.wait_until(lambda: any("Training" in t and "checkpoints" in t for t in p.markdown()), 10)
-        plot = p.gui[p.find("GuiUplotMessage")]
-        assert plot["props"]["data"], "the validation plot got no data"
+        # (The probe does not decode the plot's binary arrays: read what the tab's plot holds.)
+        p.wait_until(lambda: len(session.panels.plot.data[0]) >= 1, 10)  # the validation plot got data
         p.press("Agent move")
         p.wait_until(lambda: "Moves: 1" in p.status(), 10)
         assert session.moves[0][1] == "the agent (DQN)"
         p.press("Pause training")
         p.wait_until(lambda: app.trainer.paused and not app.trainer.running, 20)
-        n = app.trainer.checkpoints
-        time.sleep(1.0)
-        assert app.trainer.checkpoints == n, "training went on while paused"
+        n, paused_at = app.trainer.checkpoints, read_metadata(app.trainer.out)["step"]
         p.press("Resume training")
-        assert app.trainer.wait_for_checkpoints(app.trainer.checkpoints + 1, 60)
+        assert app.trainer.wait_for_checkpoints(n + 1, 60)
+        # The resumed run started where the pause left the checkpoint: nothing trained meanwhile.
+        assert f"resumed at step {paused_at})" in app.trainer.text(), (paused_at, app.trainer.text())
         # A damaged file where the trainer writes: the page keeps the agent it has.
         p.press("Pause training")
         p.wait_until(lambda: app.trainer.paused and not app.trainer.running, 20)
@@ -447,10 +475,10 @@ def test_switching_engine_mid_game_keeps_the_position(make_app):
     p, session = connect(app)
     with p:
         p.click_node(block_name(session, (0, 1)))
-        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        idle(p, session, lambda: "Moves: 1" in p.status())
         position = session.tower
         p.set_value("GuiDropdownMessage", "Physics", "pybullet")
-        p.wait_until(lambda: session.backend.name == "pybullet" and "Engine: pybullet" in p.status(), 20)
+        idle(p, session, lambda: session.backend.name == "pybullet" and "Engine: pybullet" in p.status(), 20)
         assert session.tower == position and "Moves: 1" in p.status()
         p.press("Undo")   # undo rebuilds the physics from the rules state
         p.wait_until(lambda: "Moves: 0" in p.status(), 20)
