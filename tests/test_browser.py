@@ -47,39 +47,56 @@ def browser():
         b.close()
 
 
+def wait_for(condition, timeout: float, what: str) -> None:
+    """Poll ``condition`` (server-side state) every 20 ms until it holds."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def drawn(page) -> None:
+    """Wait until the page has drawn two more frames: the picture shows the scene and camera
+    as they were when this was called."""
+    page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(() => r())))")
+
+
+def idle(session, timeout: float = 30.0) -> None:
+    """Wait until the tab's last action has let go of it: the status is sent from inside a
+    move, so the page can read "Moves: 1" while the move still holds the tab, and a click
+    in that moment is refused ("Please wait")."""
+    wait_for(lambda: not session.busy.locked(), timeout, "the move to let go of the tab")
+
+
 def open_tab(browser, app):
     """A new tab on the app, waited on until its tower is built; returns (page, session)."""
     before = set(app.sessions)
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     page.goto(app.url)
     sync_api.expect(page.get_by_text("Blocks:", exact=False).first).to_be_visible(timeout=60_000)
-    deadline = time.time() + 30
-    while time.time() < deadline:
-        new = set(app.sessions) - before
-        if new:
-            session = app.sessions[new.pop()]
-            wait_camera(session)
-            return page, session
-        time.sleep(0.1)
-    raise AssertionError("no session was created for the new tab")
+    wait_for(lambda: set(app.sessions) - before, 30, "the new tab's session")
+    session = app.sessions[(set(app.sessions) - before).pop()]
+    wait_camera(page, session)
+    return page, session
 
 
-def wait_camera(session, timeout: float = 30.0) -> None:
-    """Wait until the browser reports the camera the app framed (so projections match the picture)."""
+def wait_camera(page, session, timeout: float = 30.0) -> None:
+    """Wait until the browser reports the camera the app framed and has drawn with it
+    (so projections match the picture)."""
+    from jenga_viz.app.geometry import quat_rotate
+
     position, look = session.scene.camera_target
     want = (look - position) / np.linalg.norm(look - position)
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        st = session.client.camera._state
-        from jenga_viz.app.geometry import quat_rotate
 
+    def framed() -> bool:
+        st = session.client.camera._state
         forward = quat_rotate(np.asarray(st.wxyz), np.array([0.0, 0.0, 1.0]))  # OpenCV: +z looks forward
-        if st.image_width > 0 and np.allclose(st.position, position, atol=1e-4) and \
-                np.allclose(forward, want, atol=1e-3):
-            time.sleep(0.3)  # let the picture catch up with the reported camera
-            return
-        time.sleep(0.1)
-    raise AssertionError("the browser never reported the framed camera")
+        return st.image_width > 0 and np.allclose(st.position, position, atol=1e-4) and \
+            np.allclose(forward, want, atol=1e-3)
+
+    wait_for(framed, timeout, "the browser to report the framed camera")
+    drawn(page)
 
 
 def status_text(page) -> str:
@@ -138,15 +155,18 @@ def test_play_a_game_in_the_browser(app, browser, tmp_path):
     click_block(page, session, (1, 0))
     wait_text(page, "Moves: 1")
     assert session.tower.levels[1] == 0b110, "the clicked block was not the one taken"
+    idle(session)
     # A forbidden block: the top level. The page says why and nothing changes.
     top = max(k for k, _ in session.backend.block_slots())
     slot = next(s for (k, s) in session.backend.block_slots() if k == top)
     click_block(page, session, (top, slot))
     wait_text(page, "top level", timeout=15)
     assert "Moves: 1" in status_text(page)
+    idle(session)
 
     page.get_by_role("button", name="Agent move").click()
     wait_text(page, "Moves: 2")
+    idle(session)
 
     page.get_by_text("Q-values", exact=True).first.click()
     if app.agents.get().is_fallback:
@@ -159,14 +179,16 @@ def test_play_a_game_in_the_browser(app, browser, tmp_path):
 
         assert any(c != wood_tone(i) for i, c in enumerate(painted)), "legal blocks were not painted by Q"
     notes = page.locator(".mantine-Notification-root")
-    deadline = time.time() + 15
-    while notes.count() and time.time() < deadline:  # a clean picture: dismiss the notifications
+    for _ in range(20):  # a clean picture: dismiss the notifications, one at a time
+        n = notes.count()
+        if n == 0:
+            break
         try:
             notes.first.locator("button").first.click(timeout=2000)
-        except sync_api.Error:
-            pass
-        time.sleep(0.3)
-    time.sleep(1.5)  # let software WebGL draw the last frame
+            sync_api.expect(notes).to_have_count(n - 1, timeout=5000)
+        except (sync_api.Error, AssertionError):
+            pass  # it closed by itself meanwhile, or is still leaving: look again
+    drawn(page)
     # docs/screenshot.png is a tracked file: rewritten only when asked (make screenshot).
     shot = ROOT / "docs" / "screenshot.png" if os.environ.get("JENGA_VIZ_UPDATE_SCREENSHOT") == "1" \
         else tmp_path / "screenshot.png"
@@ -184,7 +206,10 @@ def test_tabs_are_separate_and_reload_gets_a_working_game(app, browser):
     assert sa is not sb
     click_block(a, sa, (1, 0))
     wait_text(a, "Moves: 1")
-    time.sleep(1.0)
+    idle(sa)
+    # A barrier: B's hint comes after anything the server sent B before it.
+    b.get_by_role("button", name="Hint").click()
+    wait_text(b, "Agent's choice", timeout=15)
     assert "Moves: 0" in status_text(b), "tab B saw tab A's move"
     assert sb.tower.levels[1] == 0b111
 
@@ -192,11 +217,9 @@ def test_tabs_are_separate_and_reload_gets_a_working_game(app, browser):
     a.reload()
     sync_api.expect(a.get_by_text("Blocks:", exact=False).first).to_be_visible(timeout=60_000)
     wait_text(a, "Moves: 0")
-    deadline = time.time() + 20
-    while not (set(app.sessions) - before) and time.time() < deadline:
-        time.sleep(0.1)
+    wait_for(lambda: set(app.sessions) - before, 20, "the reloaded tab's session")
     sa2 = app.sessions[(set(app.sessions) - before).pop()]
-    wait_camera(sa2)
+    wait_camera(a, sa2)
     a.get_by_role("button", name="Agent move").click()
     wait_text(a, "Moves: 1")
     assert "Moves: 0" in status_text(b)
