@@ -227,17 +227,32 @@ def test_special_files_are_refused_not_read_forever(tmp_path: Path, special: str
         import resource
         resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
         from jenga_viz.agent import checkpoint as ckpt
+        print("READY", flush=True)
         try:
             ckpt.load_checkpoint({path!r})
             print("ACCEPTED")
         except ValueError as exc:
             print("REFUSED", exc)
     """
+    # The 6 s are for the load alone: they start once the child has imported torch, which
+    # took up to 6 s by itself on a loaded machine (this test failed that way, issue #15).
+    proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(code)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=REPO)
     try:
-        done = _run_isolated(code, timeout=6)
-    except subprocess.TimeoutExpired:
-        pytest.fail(f"load_checkpoint({special}) was still reading after 6 s")
-    assert "REFUSED" in done.stdout, (done.stdout + done.stderr)[-800:]
+        ready = proc.stdout.readline()
+        assert ready == "READY\n", ready + proc.stderr.read()[-800:]
+        try:
+            proc.wait(timeout=6)  # (its output is a line or two: the pipes cannot fill up)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"load_checkpoint({special}) was still reading after 6 s")
+        out, err = proc.stdout.read(), proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
+    assert "REFUSED" in out, (out + err)[-800:]
 
 
 def _cli(capsys, argv: list[str]) -> tuple[int, str]:
