@@ -51,16 +51,32 @@ def moves(p: Probe) -> int:
     return int(m.group(1))
 
 
+def refused_busy(r) -> bool:
+    return r.message["type"] == "NotificationShowMessage" and r.message["props"]["title"] == "Please wait"
+
+
+def press_until(p: Probe, label: str, done, timeout: float = 30.0) -> None:
+    """Press ``label`` until ``done()`` holds.
+
+    The page is told a move's outcome a moment before the move lets go of the tab, and a
+    press in that moment is refused with "Please wait" (the server is another process: the
+    test sees only what the page is told). Each press waits for its answer - ``done()``, or
+    that refusal - and a refused one is pressed again."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        mark = p.mark()
+        p.press(label)
+        p.wait_for(lambda r: done() or refused_busy(r), max(deadline - time.monotonic(), 0.1), mark)
+
+
 def play_one_legal(p: Probe) -> None:
     """One move through the page: "Agent move" (always a legal move); a finished game is restarted first."""
     st = p.status()
     if any(w in st for w in ("fell", "No legal move", "No safe move", "toppled")):
         p.set_value("GuiSliderMessage", "Levels", 5)
-        p.press("New game")
-        p.wait_until(lambda: "Moves: 0" in p.status(), 20)
+        press_until(p, "New game", lambda: "Moves: 0" in p.status(), 20)
     n = moves(p)
-    p.press("Agent move")
-    p.wait_until(lambda: moves(p) == n + 1, 30)
+    press_until(p, "Agent move", lambda: moves(p) > n)
 
 
 def raw_frames() -> list[bytes | str]:
@@ -171,7 +187,12 @@ def test_out_of_range_gui_values_change_nothing_and_the_tab_keeps_working(server
             # After each control's barrage, press the buttons that read it.
             a.press("New game")
             a.press("Import")
-        time.sleep(1.0)
+        # The answer to a last Import: the server has worked through the presses before it.
+        # (The Layout box holds the last junk value, so it is refused, or "Please wait".)
+        mark = a.mark()
+        a.press("Import")
+        a.wait_for(lambda r: r.message["type"] == "NotificationShowMessage"
+                   and r.message["props"]["title"] in ("Layout not imported", "Please wait"), 20, mark)
         assert server.alive()
         # Nothing typed above is a valid position or level count the game should have started...
         status = a.status()
@@ -180,7 +201,6 @@ def test_out_of_range_gui_values_change_nothing_and_the_tab_keeps_working(server
         # ...and the tab still plays once sane values are back.
         a.set_value("GuiDropdownMessage", "Mode", "Solo")
         a.set_value("GuiSliderMessage", "Speed", 4.0)
-        time.sleep(0.5)
         play_one_legal(a)
         # The other tab saw none of it.
         assert b.status() == b_status
@@ -198,9 +218,13 @@ def test_buttons_pressed_with_odd_payloads_and_clicks_on_forbidden_blocks(server
             a.send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": updates})
         top = a.block_names()[-1]  # the top level's blocks are forbidden
         n = moves(a)
+        mark = a.mark()
         for _ in range(5):
             a.click_node(top)
-        time.sleep(0.5)
+        # Each forbidden click is answered: why not, or "Please wait" while an odd press plays.
+        answers = ("You can't take that block", "Please wait")
+        a.wait_until(lambda: sum(r.message["type"] == "NotificationShowMessage"
+                                 and r.message["props"]["title"] in answers for r in a.received[mark:]) >= 5, 30)
         assert server.alive()
         assert moves(a) >= n  # at most the odd "Agent move" presses played; the forbidden clicks did nothing
         play_one_legal(a)
