@@ -293,7 +293,7 @@ def test_second_thread_waits_for_the_first() -> None:
         def slow_frame(pos: np.ndarray, quat: np.ndarray) -> None:
             if not inside.is_set():
                 inside.set()
-                release.wait(5)
+                assert release.wait(120), "the main thread never released the first frame"
 
         def first() -> None:
             pt.settle(0.2, early_stop=False, on_frame=slow_frame)
@@ -301,15 +301,15 @@ def test_second_thread_waits_for_the_first() -> None:
 
         t = threading.Thread(target=first)
         t.start()
-        inside.wait(5)
+        assert inside.wait(120), "the settle never sent its first frame"
         got: list[str] = []
         t2 = threading.Thread(target=lambda: (pt.poses(), got.append("poses")))
         t2.start()
         t2.join(0.3)
         assert got == []  # still waiting: the settle holds the tower
         release.set()
-        t.join(10)
-        t2.join(10)
+        t.join(120)
+        t2.join(120)
         assert order == ["settle"] and got == ["poses"]
 
 
