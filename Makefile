@@ -4,8 +4,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 ARGS ?=
 PYTEST_ARGS ?=
+N ?= 5
 
-.PHONY: serve test test-slow screenshot clean
+.PHONY: serve test test-slow test-repeat screenshot clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +36,16 @@ test: $(VENV)/.installed-test /usr/bin/chromium
 
 test-slow: $(VENV)/.installed-test /usr/bin/chromium
 	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
+
+# The default suite N times in a row (make test-repeat N=5): a pass count, and exit 1 if any run failed.
+test-repeat: $(VENV)/.installed-test /usr/bin/chromium
+	@passed=0; \
+	for i in $$(seq 1 $(N)); do \
+		echo "== test-repeat: run $$i of $(N)"; \
+		if $(BIN)/python -m pytest $(PYTEST_ARGS); then passed=$$((passed + 1)); fi; \
+	done; \
+	echo "$$passed/$(N) runs passed"; \
+	test $$passed -eq $(N)
 
 # Rewrite docs/screenshot.png (the README's) from the browser test.
 screenshot: $(VENV)/.installed-test /usr/bin/chromium
