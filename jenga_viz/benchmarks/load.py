@@ -213,6 +213,11 @@ class TabStats:
     errors: list[str] = field(default_factory=list)
 
 
+def _refused_busy(r) -> bool:
+    """The tab's answer to a press while its last action still held it."""
+    return r.message.get("type") == "NotificationShowMessage" and r.message["props"].get("title") == "Please wait"
+
+
 def _answer(since: int):
     def pred(r) -> bool:
         t = r.message.get("type")
@@ -238,9 +243,16 @@ def _tab(probe_cls, port: int, deadline: dict[str, float], seed: int, stats: Tab
         while time.perf_counter() < deadline["t"]:
             status = p.status()
             if any(w in status for w in _GAME_OVER):
-                mark = p.mark()
-                p.press("New game")
-                p.wait_until(lambda: p.moves() == 0 and not any(w in p.status() for w in _GAME_OVER), 30)
+                # The page says the game is over a moment before the move that ended it lets go
+                # of the tab; a New game pressed in that moment is refused ("Please wait") and is
+                # pressed again (waiting 30 s for a game that never comes would end the tab).
+                fresh = lambda: p.moves() == 0 and not any(w in p.status() for w in _GAME_OVER)  # noqa: E731
+                give_up = time.perf_counter() + 30
+                while not fresh():
+                    p.forget()
+                    mark = p.mark()
+                    p.press("New game")
+                    p.wait_for(lambda r: fresh() or _refused_busy(r), max(give_up - time.perf_counter(), 0.1), mark)
                 stats.new_games += 1
                 time.sleep(0.3)
                 continue
@@ -266,6 +278,8 @@ def _tab(probe_cls, port: int, deadline: dict[str, float], seed: int, stats: Tab
             stats.latency_ms[kind].append((r.at - t0) * 1000)
             if kind == "forbidden":
                 stats.refusals += r.message.get("type") == "NotificationShowMessage"
+            elif _refused_busy(r):
+                stats.busy += 1  # answered at once: the last move had not let go of the tab yet
             else:
                 try:  # the move plays out; wait until the status counts it (or says the tab was busy)
                     p.wait_until(lambda: (p.moves() or 0) > before or any(w in p.status() for w in _GAME_OVER), 30)
