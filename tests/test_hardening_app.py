@@ -38,6 +38,23 @@ def server():
     s.stop()
 
 
+def _our_tracebacks(server: Server) -> list[str]:
+    return [block for block in server.stderr().split("Traceback (most recent call last):")[1:] if "jenga_viz/" in block]
+
+
+@pytest.fixture(autouse=True)
+def no_exception_from_jenga_viz_code_reaches_the_server_log(request):
+    """After every test on the shared server, whatever the order they run in: whatever viser
+    printed about protocol garbage, none of our callbacks raised. (This was one test that had
+    to run after the others, or it checked an empty log.)"""
+    server = request.getfixturevalue("server") if "server" in request.fixturenames else None
+    seen = len(_our_tracebacks(server)) if server is not None else 0
+    yield
+    if server is not None:
+        ours = _our_tracebacks(server)[seen:]  # the ones printed during this test
+        assert not ours, ours[0][-3000:]
+
+
 def tab(server: Server) -> Probe:
     p = Probe("127.0.0.1", server.port)
     p.wait_until(lambda: "Blocks:" in p.status(), 30)
@@ -230,13 +247,6 @@ def test_buttons_pressed_with_odd_payloads_and_clicks_on_forbidden_blocks(server
         play_one_legal(a)
     finally:
         a.close()
-
-
-def test_no_exception_from_jenga_viz_code_reached_the_server_log(server: Server) -> None:
-    """Run last in this module: whatever viser printed about protocol garbage, none of our callbacks raised."""
-    err = server.stderr()
-    ours = [block for block in err.split("Traceback (most recent call last):")[1:] if "jenga_viz/" in block]
-    assert not ours, ours[0][-3000:]
 
 
 def test_malformed_traffic_is_logged_in_short_rate_limited_lines(server: Server) -> None:
