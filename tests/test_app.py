@@ -365,6 +365,7 @@ def test_q_overlay_paints_legal_blocks_greys_forbidden_and_lists_the_top_three(m
         assert session.scene.colour_of(slots.index((4, 2))) == q_colour(1.0)
         p.set_value("GuiCheckboxMessage", "Q-values", False)
         p.wait_until(lambda: session.scene.colour_of(slots.index((4, 2))) != q_colour(1.0), 5)
+        p.wait_until(lambda: not any("Top moves (Q)" in t for t in p.markdown()), 5)  # the list goes too
 
 
 def test_without_a_trained_agent_the_page_says_so_instead_of_showing_q_values(make_app):
