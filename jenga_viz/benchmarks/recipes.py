@@ -18,6 +18,7 @@ import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 from typing import Any
 
 from ..physics import RECIPE, SESSION1_RECIPE, PhysicsRecipe
@@ -60,6 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: one per core)")
     parser.add_argument("--only", action="append", default=[], metavar="NAME",
                         help="run only the candidates whose name contains NAME (repeatable)")
+    parser.add_argument("--results", type=Path, default=None, metavar="FILE",
+                        help="append each verdict to FILE (JSON lines) as it is found, and skip the ones "
+                             "FILE already has: a long study can be stopped and resumed")
 
 
 def _run(job: tuple[int, int, Any]) -> tuple[int, int, Verdict]:
@@ -67,17 +71,40 @@ def _run(job: tuple[int, int, Any]) -> tuple[int, int, Verdict]:
     return candidate, verdict, call()
 
 
+def _key(recipe: PhysicsRecipe, verdict: int, positions: int, stand_seconds: float) -> str:
+    return json.dumps([dataclasses.asdict(recipe), verdict, positions, stand_seconds], sort_keys=True)
+
+
 def study(candidates: list[tuple[PhysicsRecipe, str]], positions: int, stand_seconds: float,
-          workers: int, progress: bool = True) -> list[dict[str, Any]]:
-    """Run every verdict for every candidate; one dict per candidate, its verdicts in order."""
-    jobs = [(c, v, call) for c, (recipe, _) in enumerate(candidates)
-            for v, call in enumerate(all_verdicts(recipe, positions, stand_seconds))]
-    results: dict[tuple[int, int], Verdict] = {}
+          workers: int, progress: bool = True, results_file: Path | None = None) -> list[dict[str, Any]]:
+    """Run every verdict for every candidate; one dict per candidate, its verdicts in order.
+
+    With ``results_file`` each verdict is appended to it as JSON as soon as it is known,
+    and verdicts already there (same recipe, verdict and settings) are not run again.
+    """
+    known: dict[str, Verdict] = {}
+    if results_file is not None and results_file.exists():
+        for line in results_file.read_text(encoding="utf-8").splitlines():
+            if line.strip():
+                row = json.loads(line)
+                known[row["key"]] = Verdict(**row["verdict"])
+    jobs, results = [], {}
+    for c, (recipe, _) in enumerate(candidates):
+        for v, call in enumerate(all_verdicts(recipe, positions, stand_seconds)):
+            key = _key(recipe, v, positions, stand_seconds)
+            if key in known:
+                results[c, v] = known[key]
+            else:
+                jobs.append((c, v, call))
     start = time.perf_counter()
     with ProcessPoolExecutor(max_workers=workers) as pool:
         # Longest first (deep positions, then stands) keeps both workers busy to the end.
         for done, (c, v, verdict) in enumerate(pool.map(_run, sorted(jobs, key=lambda j: -j[1])), 1):
             results[c, v] = verdict
+            if results_file is not None:
+                with results_file.open("a", encoding="utf-8") as fh:
+                    fh.write(json.dumps({"key": _key(candidates[c][0], v, positions, stand_seconds),
+                                         "verdict": dataclasses.asdict(verdict)}, default=str) + "\n")
             if progress:
                 print(f"[{done}/{len(jobs)} {time.perf_counter() - start:.0f} s] {candidates[c][0].name}: "
                       f"{verdict.name}: {'pass' if verdict.passed else 'FAIL'} ({verdict.figure})",
@@ -118,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
                          + ", ".join(repr(c[0].name) for c in CANDIDATES))
     from .rules import machine
 
-    rows = study(candidates, args.positions, args.stand_seconds, args.workers)
+    rows = study(candidates, args.positions, args.stand_seconds, args.workers, results_file=args.results)
     if args.json:
         print(json.dumps({"machine": machine(), "positions": args.positions, "stand_seconds": args.stand_seconds,
                           "candidates": rows}, indent=2))

@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..physics import RECIPE, PhysicsRecipe, PhysicsTower
+from ..physics import RECIPE, PhysicsError, PhysicsRecipe, PhysicsTower
 from ..tower import Tower
 
 #: Com-stable tall layouts (top level first): ``n`` stripped levels under ``full`` full ones.
@@ -43,8 +43,12 @@ class Verdict:
 
 
 def _timed(name: str, fn: Callable[[], tuple[bool, str, dict[str, Any]]]) -> Verdict:
+    """Run one verdict; a tower the recipe cannot build or that blows up fails it, with the reason."""
     start = time.process_time()
-    passed, figure, details = fn()
+    try:
+        passed, figure, details = fn()
+    except (ValueError, PhysicsError) as exc:
+        passed, figure, details = False, f"refused: {str(exc).split(': ', 1)[-1]}", {"error": str(exc)}
     return Verdict(name, bool(passed), figure, time.process_time() - start, details)
 
 
