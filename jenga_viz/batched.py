@@ -36,6 +36,7 @@ import numpy as np
 
 from jenga_viz.tower import (
     FULL,
+    SLOT_BITS,
     STABILITY_MODELS,
     ZWICK_TOPPLING,
     Tower,
@@ -87,8 +88,8 @@ _COUNT = np.array([len(_bits(p)) for p in _PATTERNS], dtype=np.int32)
 _OFFSET = np.array([sum(s - 1 for s in _bits(p)) for p in _PATTERNS], dtype=np.int32)
 _LO = np.array([2 * _bits(p)[0] - 3 if p else 0 for p in _PATTERNS], dtype=np.int32)
 _HI = np.array([2 * _bits(p)[-1] - 1 if p else 0 for p in _PATTERNS], dtype=np.int32)
-#: Pattern -> its three slots as 0/1 bytes (one board row).
-_SLOT_BITS = np.array([[p >> s & 1 for s in range(3)] for p in _PATTERNS], dtype=np.uint8)
+#: Pattern -> its three slots as 0/1 bytes (one board row): the rules' table.
+_SLOT_BITS = np.ascontiguousarray(SLOT_BITS)
 _ROW_DTYPE = np.dtype("V3")
 #: Pattern -> its board row as one 3-byte element.
 _ROW_CELLS = _SLOT_BITS.view(_ROW_DTYPE).reshape(8)
@@ -338,9 +339,7 @@ class BatchedTowers:
             raise ValueError(f"set_tower needs a Tower, got {type(tower).__name__}")
         if tower.stability != self.stability:
             raise ValueError(f"tower uses the {tower.stability} model but this batch plays {self.stability}")
-        # A move only adds a level on top of a full one, which needs at least two blocks per
-        # extra level, so a tower of b blocks never grows past max(height, b - 2) levels.
-        need = max(tower.height, tower.block_count - 2)
+        need = tower.max_levels
         if need > self.h_max:
             raise ValueError(f"tower {tower.layout()!r} may reach {need} levels, more than this batch's "
                              f"h_max={self.h_max}: build the batch with a larger h_max")

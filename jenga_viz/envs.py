@@ -18,6 +18,7 @@ import numpy as np
 from gymnasium import spaces
 
 from jenga_viz.tower import (
+    SLOT_BITS,
     STABILITY_MODELS,
     Tower,
     direction_channel,
@@ -25,15 +26,15 @@ from jenga_viz.tower import (
     pattern_to_digits,
     reward as seed_reward,
     reward_config,
+    versus_outcome,
 )
 
 ENV_ID = "jenga_viz/Jenga-v0"
 OBSERVATIONS: tuple[str, ...] = ("occupancy", "direction")
 PHYSICS: tuple[str, ...] = ("rules", "pybullet")
 
-#: pattern -> the board row it draws (digit ``s`` is slot ``s``).
-_ROWS = np.array([[p >> s & 1 for s in range(3)] for p in range(8)], dtype=np.uint8)
-_ROW_BYTES = [bytes(row) for row in _ROWS]
+#: pattern -> the board row it draws (digit ``s`` is slot ``s``), as bytes.
+_ROW_BYTES = [bytes(row) for row in SLOT_BITS]
 _EMPTY_ROW = bytes(3)
 
 
@@ -41,6 +42,9 @@ def register_envs() -> None:
     """Register ``jenga_viz/Jenga-v0`` with Gymnasium (idempotent)."""
     if ENV_ID not in gymnasium.registry:
         gymnasium.register(id=ENV_ID, entry_point="jenga_viz.envs:JengaEnv")
+
+
+register_envs()  # importing this module is what makes gymnasium.make(ENV_ID) work
 
 
 def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
@@ -86,7 +90,6 @@ class _Game:
             self.obs[1] = direction_channel(self.h_max)
         self.board = self.obs[0]  # a view: patching the board patches the observation
         self._cells = memoryview(self.obs).cast("B")  # byte view: channel 0 is the first 3*H_max bytes
-        self._present = self.board.reshape(-1).view(bool)  # the board's 0/1 cells read as bools
         self.mask = np.zeros(3 * self.h_max, dtype=bool)
         self.tower = Tower.initial(self.levels, self.stability)
         self.moves = 0
@@ -127,12 +130,7 @@ class _Game:
         self._refresh_mask()
 
     def _refresh_mask(self) -> None:
-        # Legal moves are exactly the present blocks on takeable levels, i.e. on the
-        # board's bottom rows (Tower.takeable_levels is range(0, n)).
-        n = 0 if self.tower.collapsed else self.tower.takeable_levels.stop
-        cut = 3 * (self.h_max - n)
-        self.mask[:cut] = False
-        self.mask[cut:] = self._present[cut:]
+        self.mask = self.tower.action_mask(self.h_max)  # the rules say what is legal
 
     def _patch(self, before: Tower, after: Tower, level: int) -> None:
         # A move changes the pulled level and the top (placing may open a new level).
@@ -426,7 +424,10 @@ class VersusEnv(AECEnv):  # type: ignore[misc,valid-type]
     * a move that topples the tower: the mover loses;
     * a standing move after which the opponent has only toppling moves (no safe move): the
       game ends at once and the opponent loses, since every move left to them topples;
-      ``infos[agent]["reason"]`` says "no safe move left";
+      ``infos[agent]["reason"]`` says "the opponent is left with only toppling moves";
+
+    Both verdicts are :func:`jenga_viz.tower.versus_outcome`'s, the one place the
+    two-player end of a game is decided.
     * an illegal action (not in the mask): the player who sent it loses, the board is
       unchanged and ``infos[agent]["illegal"]`` is True. It never raises.
 
@@ -501,10 +502,12 @@ class VersusEnv(AECEnv):  # type: ignore[misc,valid-type]
         self._clear_rewards()
         other = self.possible_agents[1 - self.possible_agents.index(agent)]
         loser = None
-        if out.fell:  # toppled, or an illegal action: the mover loses
+        if out.illegal:  # the board is unchanged and the player who sent it loses
             loser, reason = agent, out.reason
-        elif out.goal:  # the opponent is left with only toppling moves
-            loser, reason = other, "no safe move left"
+        else:  # the rules' two-player verdict on a legal move
+            verdict = versus_outcome(self._game.tower)
+            if verdict.over:
+                loser, reason = (agent if verdict.mover_lost else other), verdict.reason
         if loser is not None:
             self.winner = other if loser == agent else agent
             self.rewards[self.winner] = 1

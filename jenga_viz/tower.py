@@ -41,6 +41,14 @@ ZWICK_TOPPLING = frozenset({0b000, 0b001, 0b100})
 #: The seed's heuristic patterns, as bit patterns: [0,1,0] and [1,0,1].
 PATTERN_CENTRE_ONLY = 0b010
 PATTERN_SIDES_ONLY = 0b101
+#: Two blocks with a side gap, layouts "110" and "011": besides a full level, the only
+#: pattern with a removal the zwick model lets stand (its other side block).
+PATTERN_SIDE_GAPS = (0b011, 0b110)
+#: Pattern -> its three slots as 0/1 (one board row, digit ``s`` = slot ``s``): the one
+#: pattern-to-bits table every encoding reads.
+SLOT_BITS = np.array([[p >> s & 1 for s in range(3)] for p in range(8)], dtype=np.uint8)
+SLOT_BITS.setflags(write=False)
+_ROW_BYTES = [bytes(row) for row in SLOT_BITS]
 
 _GROUP = re.compile(r"^[01]{3}$")
 
@@ -211,6 +219,16 @@ class Tower:
         return h_max_for(self.initial_levels)
 
     @property
+    def max_levels(self) -> int:
+        """The most levels this tower can ever reach: ``max(height, blocks - 2)``.
+
+        A move adds a level only on top of a full one, and a new level needs blocks from
+        below, so a tower of ``b`` blocks never grows past ``b - 2`` levels. A board (or a
+        network) of ``h`` rows can play this tower to the end iff ``max_levels <= h``.
+        """
+        return max(self.height, self.block_count - 2)
+
+    @property
     def top_complete(self) -> bool:
         return self.levels[-1] == FULL
 
@@ -318,12 +336,16 @@ class Tower:
         return cls.from_layout(format_layout(levels), stability)
 
     def action_mask(self, h_max: int | None = None) -> np.ndarray:
-        """Boolean mask over the ``3 * H_max`` flat actions: True where legal."""
+        """Boolean mask over the ``3 * H_max`` flat actions: True where legal (the moves of
+        :meth:`legal_moves`: a present block on a takeable level)."""
         h = self.h_max if h_max is None else h_max
-        mask = np.zeros(3 * h, dtype=bool)
-        for move in self.legal_moves():
-            mask[action_index(move, h)] = True
-        return mask
+        if self.height > h:
+            raise ValueError(f"a tower of {self.height} levels does not fit a board of H_max={h}")
+        n = 0 if self.collapsed else self.takeable_levels.stop
+        # Flat actions run top row first, so the n takeable levels are the last 3n entries.
+        cells = bytearray(3 * (h - n))
+        cells += b"".join([_ROW_BYTES[p] for p in self.levels[n - 1::-1]]) if n else b""
+        return np.frombuffer(cells, dtype=bool)
 
     def ros_block(self, move: Move) -> int:
         """The ROS block number of a present block: reading top to bottom, the first is 0."""
@@ -351,7 +373,7 @@ class Tower:
         return self.levels.count(PATTERN_CENTRE_ONLY), self.levels.count(PATTERN_SIDES_ONLY)
 
 
-_ZWICK_HAS_SAFE = frozenset({0b111, 0b011, 0b110})
+_ZWICK_HAS_SAFE = frozenset({FULL, *PATTERN_SIDE_GAPS})
 
 
 def _lowest_free_slot(pattern: int) -> int:
@@ -377,13 +399,9 @@ def levels_to_board(levels: tuple[int, ...], h_max: int) -> np.ndarray:
     """Level patterns (bottom first) -> ``H_max x 3`` uint8 board, row 0 the highest level."""
     if len(levels) > h_max:
         raise ValueError(f"a tower of {len(levels)} levels does not fit a board of H_max={h_max}")
-    board = np.zeros((h_max, 3), dtype=np.uint8)
-    for k, p in enumerate(levels):
-        row = h_max - 1 - k
-        for s in range(3):
-            if p >> s & 1:
-                board[row, s] = 1
-    return board
+    rows = np.zeros(h_max, dtype=np.uint8)
+    rows[h_max - len(levels):] = levels[::-1]
+    return SLOT_BITS[rows]
 
 
 def action_index(move: Move, h_max: int) -> int:
@@ -406,6 +424,41 @@ def direction_channel(h_max: int) -> np.ndarray:
     """The seed's directional map: row ``i`` is 1 when level ``H_max - 1 - i`` is even, else 0."""
     rows = (h_max - 1 - np.arange(h_max)) % 2 == 0
     return np.repeat(rows[:, None], 3, axis=1).astype(np.uint8)
+
+
+# --- the two-player game -------------------------------------------------------------
+
+class VersusOutcome(NamedTuple):
+    """The two-player verdict on one move: whoever topples the tower loses, and so does a
+    player left with only toppling moves (or none)."""
+
+    #: the game ended with this move
+    over: bool
+    #: ... and the player who made it lost (False: the opponent lost, or the game goes on)
+    mover_lost: bool
+    #: why it ended (None while it goes on)
+    reason: str | None
+
+
+VERSUS_GOES_ON = VersusOutcome(False, False, None)
+
+
+def versus_outcome(after: Tower, fell: bool | None = None) -> VersusOutcome:
+    """Who lost, and why, once a move left the tower as ``after``.
+
+    ``fell`` overrides ``after.collapsed`` when something else decided the fall (the
+    physics); the rest is the rules'. Every two-player game in the project (the
+    environments, evaluation, the web app, games on pybullet) ends here; the batched
+    engine's ``collapsed``/``goal`` are its vectorised form (``tests/test_batched.py``).
+    """
+    fell = after.collapsed if fell is None else bool(fell)
+    if fell:
+        why = f" ({after.failure})" if after.failure else ""
+        return VersusOutcome(True, True, f"the mover toppled the tower{why}")
+    if not after.has_safe_move():
+        left = "no legal move" if not after.legal_moves() else "only toppling moves"
+        return VersusOutcome(True, False, f"the opponent is left with {left}")
+    return VERSUS_GOES_ON
 
 
 # --- reward (seed section 5.3) ------------------------------------------------------

@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jenga_viz.batched import BatchedTowers, _com_safe_slots, _com_stands
-from jenga_viz.tower import Tower, action_index, h_max_for, move_from_action, stability_failure
+from jenga_viz.tower import Tower, action_index, h_max_for, move_from_action, stability_failure, versus_outcome
 
 
 def expected_safe_mask(tower: Tower, h_max: int) -> np.ndarray:
@@ -57,7 +57,7 @@ def start_towers(draw: st.DrawFn, levels: int, stability: str) -> Tower:
 def test_random_games_match_tower(data: st.DataObject, stability: str, levels: int, pad: int,
                                   n: int, n_steps: int) -> None:
     starts = [data.draw(start_towers(levels, stability)) for _ in range(n)]
-    h = max([h_max_for(levels)] + [max(t.height, t.block_count - 2) for t in starts]) + pad
+    h = max([h_max_for(levels)] + [t.max_levels for t in starts]) + pad
     bt = BatchedTowers(n, levels, stability, h_max=h)
     towers = [Tower.initial(levels, stability)] * n
     moves = [0] * n
@@ -94,6 +94,11 @@ def test_random_games_match_tower(data: st.DataObject, stability: str, levels: i
                 assert result.illegal[i]
             assert result.collapsed[i] == after.collapsed
             assert result.goal[i] == (not after.collapsed and not after.has_safe_move())
+            if not result.illegal[i]:
+                # The two-player verdict, vectorised: collapsed = the mover lost, goal = the opponent lost.
+                verdict = versus_outcome(after)
+                assert verdict.over == (result.collapsed[i] or result.goal[i])
+                assert verdict.mover_lost == result.collapsed[i]
             towers[i] = after
         assert_matches(bt, towers, moves)
         if data.draw(st.booleans()):

@@ -6,7 +6,6 @@ Flat action index = (H_max - 1 - level) * 3 + slot. For a 3-level tower H_max = 
 
 from __future__ import annotations
 
-import importlib.util
 import warnings
 
 import gymnasium
@@ -296,7 +295,7 @@ def test_versus_game_left_without_safe_move_loses() -> None:
     assert all(env.terminations.values())
     assert env.rewards == {"player_0": -1, "player_1": 1}
     assert env.winner == "player_1"
-    assert env.infos["player_0"]["reason"] == "no safe move left"
+    assert env.infos["player_0"]["reason"] == "the opponent is left with only toppling moves"
     obs, r, term, _, _ = env.last()
     assert term and r == -1  # player_0 is told they lost
     assert (obs["observation"][0] == rows("110", "111", "101", "101")).all()
@@ -351,13 +350,8 @@ def test_versus_reset_with_layout() -> None:
     assert obs["action_mask"].dtype == np.int8 and obs["action_mask"].sum() == 5
 
 
-# --- the solver as an oracle (OpenSpiel style), when it is there ------------------
+# --- the solver as an oracle (OpenSpiel style) ---------------------------------------
 
-needs_solver = pytest.mark.skipif(importlib.util.find_spec("jenga_viz.solver") is None,
-                                  reason="jenga_viz.solver not built yet")
-
-
-@needs_solver
 @pytest.mark.parametrize("levels", range(2, 9))
 def test_versus_perfect_play_winner_is_the_solvers(levels: int) -> None:
     from jenga_viz.solver import analyse, mover_wins
@@ -371,7 +365,6 @@ def test_versus_perfect_play_winner_is_the_solvers(levels: int) -> None:
     assert env.winner == ("player_0" if first_wins else "player_1")
 
 
-@needs_solver
 @pytest.mark.parametrize("levels", [3, 5, 8])
 def test_longest_play_reaches_the_goal_after_the_solvers_optimum(levels: int) -> None:
     from jenga_viz.solver import analyse
@@ -384,10 +377,9 @@ def test_longest_play_reaches_the_goal_after_the_solvers_optimum(levels: int) ->
     assert info["goal"] and r == 10.0 and info["moves"] == best
 
 
-# --- physics (only when the physics module is there) ------------------------------
+# --- physics ---------------------------------------------------------------------------
 
 @pytest.mark.slow
-@pytest.mark.skipif(importlib.util.find_spec("jenga_viz.physics") is None, reason="jenga_viz.physics not built yet")
 def test_pybullet_env_matches_rules_encodings() -> None:
     env = JengaEnv(levels=3, physics="pybullet")
     try:
@@ -404,7 +396,6 @@ def test_pybullet_env_matches_rules_encodings() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(importlib.util.find_spec("jenga_viz.physics") is None, reason="jenga_viz.physics not built yet")
 def test_pybullet_env_passes_the_checker_and_plays_out() -> None:
     env = gymnasium.make("jenga_viz/Jenga-v0", levels=3, physics="pybullet").unwrapped
     try:

@@ -9,6 +9,7 @@ import pytest
 
 from jenga_viz.tower import (
     REWARD_PRESETS,
+    VERSUS_GOES_ON,
     RewardConfig,
     Tower,
     action_index,
@@ -17,6 +18,7 @@ from jenga_viz.tower import (
     move_from_action,
     parse_layout,
     reward,
+    versus_outcome,
 )
 
 
@@ -132,6 +134,31 @@ def test_random_games_keep_block_count_and_end() -> None:
                 if t.collapsed:
                     break
             assert t.collapsed or not t.legal_moves()
+
+
+def test_two_player_outcome_of_a_played_game() -> None:
+    # Top first: a full top, a dead 010, and 110 at the bottom. The only safe move, (0, 0),
+    # leaves two dead levels: the opponent has only toppling moves, so the mover wins.
+    t = Tower.from_layout("111 010 110")
+    assert versus_outcome(t) == VERSUS_GOES_ON
+    won = versus_outcome(t.play((0, 0)))
+    assert won.over and not won.mover_lost and "only toppling moves" in won.reason
+    lost = versus_outcome(t.play((0, 1)))  # leaves one side block on level 0
+    assert lost.over and lost.mover_lost and "toppled" in lost.reason and "level 0" in lost.reason
+    # The physics may overrule the fall, never the rest.
+    assert versus_outcome(t.play((0, 0)), fell=True).mover_lost
+    assert not versus_outcome(Tower.initial(4).play((0, 0)), fell=False).over
+
+
+def test_max_levels_bounds_every_game() -> None:
+    rng = random.Random(5)
+    for levels in (3, 6, 9):
+        for _ in range(30):
+            t = Tower.initial(levels)
+            bound = t.max_levels
+            while t.safe_moves():
+                t = t.play(rng.choice(t.safe_moves()))
+                assert t.height <= bound and t.max_levels <= bound
 
 
 # --- stability models ----------------------------------------------------------------
