@@ -1,16 +1,37 @@
 #!/usr/bin/env bash
-# How the shipped checkpoints were trained: one model per height, tuned preset.
+# How the shipped checkpoints were trained.
+#
+# Solo (checkpoints/dqn-levels-NN.safetensors): one model per height, tuned preset.
 #  1. seed 0 from scratch, up to 150,000 moves, stopping at the first greedy validation game
 #     (every 1,000 moves) that reaches the solver's optimum after at least 1,000 updates;
 #  2. if it did not get there, --resume that run at a lower learning rate (2e-4) up to
-#     400,000 moves, same stopping rule (this is how 17 and 18 levels were finished);
+#     400,000 moves, same stopping rule (this is how 16, 17 and 18 levels were finished);
 #  3. if still not, the next seed, and so on.
+#  They were trained in checkpoint format 1 and rewritten in format 2 (the same weights, new
+#  metadata) by scripts/convert_checkpoints_v1.py; the unified trainer reproduces the
+#  from-scratch runs move for move (e.g. 10 levels, seed 0: 36,000 moves, 1,061 updates). A
+#  --resume now also restores the optimizer state when the checkpoint holds one (format 1
+#  files held none, so step 2 restarted Adam's moments).
+#
+# Versus (checkpoints/versus.safetensors, metrics checkpoints/versus.csv): one model for every
+#  height 6..18, tuned preset, seed 0, 896,000 moves (the preset's default; 14,000 batched
+#  steps of 64 games), validated and checkpointed every 32,000 moves.
+#
 # Several copies may run at once (e.g. heights in opposite orders): a height is claimed by
 # creating runs/claim-NN, and skipped when its checkpoint already exists.
 # Usage: checkpoints/train_shipped.sh [HEIGHTS...]   (default 3..18)
+#        checkpoints/train_shipped.sh versus
 set -euo pipefail
 cd "$(dirname "$0")/.."
 mkdir -p runs
+if [ "${1:-}" = versus ]; then
+  [ -e checkpoints/versus.safetensors ] && { echo "checkpoints/versus.safetensors exists: move it away first"; exit 1; }
+  .venv/bin/jenga-viz train --mode versus --levels 18 --preset tuned --seed 0 \
+    --out runs/versus-seed0.safetensors --no-progress --json | tee -a runs/shipped.jsonl
+  mv runs/versus-seed0.safetensors checkpoints/versus.safetensors
+  mv runs/versus-seed0.csv checkpoints/versus.csv
+  exit 0
+fi
 heights=("$@")
 [ ${#heights[@]} -eq 0 ] && heights=($(seq 3 18))
 train() {  # train OUT ARGS... ; succeeds when the run reached the optimum

@@ -431,20 +431,28 @@ class BatchedTowers:
         return ~self.collapsed[idx] & safe.any(axis=1)
 
     # --- playing ----------------------------------------------------------------------
-    def step(self, actions: np.ndarray) -> StepResult:
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> StepResult:
         """Play ``actions[i]`` (a flat action index) in every tower ``i`` at once.
 
-        See the module docstring for illegal actions and collapsed towers.
+        ``active`` (``(n,)`` bool): only those towers move; the others are left untouched,
+        like collapsed ones, and report False in every ``StepResult`` field. See the module
+        docstring for illegal actions and collapsed towers.
         """
         a = np.asarray(actions)
         if a.shape != (self.n,):
             raise ValueError(f"actions must have shape ({self.n},), got {a.shape}")
         if a.dtype.kind not in "iu":
             raise ValueError(f"actions must be whole numbers, got dtype {a.dtype}")
+        live = ~self.collapsed
+        if active is not None:
+            act = np.asarray(active)
+            if act.shape != (self.n,) or act.dtype != bool:
+                raise ValueError(f"active must be a boolean array of shape ({self.n},)")
+            live &= act
         if a.min() < 0 or a.max() >= self.n_actions:
-            # Only collapsed towers may be sent anything (e.g. sample_actions' -1): they ignore it.
+            # Only collapsed (or inactive) towers may be sent anything (e.g. sample_actions' -1): they ignore it.
             out_of_range = (a < 0) | (a >= self.n_actions)
-            if (out_of_range & ~self.collapsed).any():
+            if (out_of_range & live).any():
                 raise ValueError(f"actions must lie in 0..{self.n_actions - 1} (3 * h_max - 1) "
                                  "for every tower still standing")
             a = np.where(out_of_range, 0, a)
@@ -456,7 +464,6 @@ class BatchedTowers:
         top_at = self._base + self.heights - 1
         top = flat.take(top_at)
         full = top == FULL
-        live = ~self.collapsed
         legal = live & ((p & bit) != 0) & (level < self.heights - 2 + full)
         illegal = live & ~legal
         removed = p ^ (bit * legal)  # unchanged where not legal

@@ -104,7 +104,7 @@ class _Runner:
         self.mode = mode
         if mode == "fork":
             self.ctx = mp.get_context("forkserver")
-            self.ctx.set_forkserver_preload(["torch", "jenga_viz.cli", "jenga_viz.agent.dqn",
+            self.ctx.set_forkserver_preload(["torch", "jenga_viz.cli", "jenga_viz.agent.train",
                                              "jenga_viz.commands.train", "jenga_viz.solver"])
 
     def start(self, argv: list[str], log: str | None = None, env: dict[str, str] | None = None):

@@ -1,4 +1,4 @@
-"""The DQN agent: networks, masks, the TD target, n-step returns, the reward, the API."""
+"""The DQN agent's pieces: network, encodings, masks, the TD target, n-step backups, replay, the API."""
 
 from __future__ import annotations
 
@@ -10,20 +10,14 @@ import torch
 
 from jenga_viz.agent.api import Agent, AgentHolder
 from jenga_viz.agent.checkpoint import save_checkpoint
-from jenga_viz.agent.dqn import (
-    NEG,
-    NStepAccumulator,
-    ReplayBuffer,
-    RulesVecEnv,
-    greedy_actions,
-    make_config,
-    masked_max,
-    seed_rewards,
-    td_targets,
-)
-from jenga_viz.agent.network import NetConfig, QNetwork, RowConv2d, heuristic_features, patterns_to_boards
+from jenga_viz.agent.encoding import encode, heuristic_features, patterns_to_boards, removal_table, towers_to_arrays
+from jenga_viz.agent.network import NetConfig, QNetwork, RowConv2d
+from jenga_viz.agent.play import RulesGames, seed_rewards
+from jenga_viz.agent.replay import NStepBackups, ReplayBuffer, Transitions
+from jenga_viz.agent.targets import MASK_VALUE, greedy_actions, masked_max, td_targets
+from jenga_viz.agent.train import make_config
 from jenga_viz.batched import BatchedTowers
-from jenga_viz.tower import Tower, direction_channel, reward
+from jenga_viz.tower import Tower, direction_channel, h_max_for, reward
 
 
 def _net(levels: int = 4, **kw) -> QNetwork:
@@ -76,9 +70,8 @@ def test_encodings_match_the_seed():
 # --- masks and the TD target ------------------------------------------------------------
 
 def test_td_target_by_hand_with_masks_and_a_terminal_row():
-    rewards = torch.tensor([1.0, 2.0, -10.0, 0.5])
-    dones = torch.tensor([0.0, 0.0, 1.0, 0.0])
-    discounts = torch.tensor([0.9, 0.81, 0.0, 0.9])
+    returns = torch.tensor([1.0, 2.0, -10.0, 0.5])
+    factors = torch.tensor([0.9, 0.81, 0.0, 0.9])      # 0: the game ended, nothing to bootstrap
     next_q = torch.tensor([[5.0, 9.0, 1.0],
                            [5.0, 9.0, 1.0],
                            [3.0, 3.0, 3.0],
@@ -87,18 +80,35 @@ def test_td_target_by_hand_with_masks_and_a_terminal_row():
                          [False, True, False],
                          [False, False, False],  # terminal: all false
                          [False, False, False]])  # no legal move: no bootstrap either
-    y = td_targets(rewards, dones, discounts, mask, next_q)
+    y = td_targets(returns, factors, mask, next_q)
     expected = torch.tensor([1.0 + 0.9 * 5.0, 2.0 + 0.81 * 9.0, -10.0, 0.5])
     assert torch.allclose(y, expected)
     assert torch.isfinite(y).all()
     # Double DQN: the online net picks (among legal), the target net values
     online = torch.tensor([[0.0, 100.0, 1.0], [0.0, 1.0, 0.0], [1.0, 2.0, 3.0], [1.0, 2.0, 3.0]])
-    y2 = td_targets(rewards, dones, discounts, mask, next_q, online)
+    y2 = td_targets(returns, factors, mask, next_q, online)
     assert torch.allclose(y2, torch.tensor([1.0 + 0.9 * 1.0, 2.0 + 0.81 * 9.0, -10.0, 0.5]))
 
 
+def test_negamax_target_is_minus_the_opponents_best_legal_value():
+    # Toppled (the mover lost), the opponent left with no safe move (the mover won), and two
+    # positions that go on, valued for the opponent to move: the target is minus its best.
+    returns = torch.tensor([-1.0, 1.0, 0.0, 0.0])
+    factors = torch.tensor([0.0, 0.0, -1.0, -1.0])
+    next_q = torch.tensor([[0.9, 0.9, 0.9, 0.9],
+                           [0.9, 0.9, 0.9, 0.9],
+                           [0.7, -0.2, 0.95, 0.1],      # 0.95 is illegal: the opponent's best is 0.7
+                           [-0.4, -0.6, 5.0, -0.9]])   # every legal reply loses: best -0.4
+    mask = torch.tensor([[False] * 4, [False] * 4, [True, True, False, True], [True, True, False, True]])
+    assert td_targets(returns, factors, mask, next_q).tolist() == pytest.approx([-1.0, 1.0, -0.7, 0.4])
+    # Two plies on, the same player moves again: the factor is +gamma**2; clip bounds the target.
+    y = td_targets(torch.zeros(1), torch.tensor([0.81]), torch.tensor([[True, True]]), torch.tensor([[0.3, 9.0]]),
+                   clip=1.0)
+    assert y.item() == pytest.approx(1.0)
+
+
 def test_masked_max_is_finite_for_all_false_rows():
-    q = torch.tensor([[NEG * 10, 1.0], [float("-inf"), 2.0]])
+    q = torch.tensor([[MASK_VALUE * 10, 1.0], [float("-inf"), 2.0]])
     m = torch.zeros(2, 2, dtype=bool)
     assert torch.equal(masked_max(q, m), torch.zeros(2))
 
@@ -110,7 +120,7 @@ def test_untrained_network_never_picks_an_illegal_move():
         towers = BatchedTowers(64, levels)
         for _ in range(6 * levels):
             masks = towers.action_masks()
-            a = greedy_actions(net, towers.patterns, masks)
+            a = greedy_actions(net.q_patterns(towers.patterns), masks)
             live = masks.any(axis=1)
             assert masks[np.flatnonzero(live), a[live]].all()
             assert (a[~live] == -1).all()
@@ -153,43 +163,75 @@ def test_vectorised_reward_equals_tower_reward():
         towers.reset(towers.collapsed | res.goal)
 
 
-def test_env_reports_finished_games_and_resets():
-    env = RulesVecEnv(8, 3, seed=0)
+def test_games_report_finished_games_and_reset():
+    games = RulesGames(8, [3], h_max_for(3), seed=0)
     seen = 0
     for _ in range(50):
-        obs, masks = env.observe()
-        step = env.step(env.random_actions())
+        step = games.step(games.random_actions())
         seen += len(step.finished)
         assert len(step.finished) == int(step.dones.sum())
-        for moves, _, _ in step.finished:
-            assert 0 <= moves <= 8
+        for i, moves, _, _ in step.finished:
+            assert step.dones[i] and 0 <= moves <= 8
+            assert games.moves[i] == 0   # the game restarted
     assert seen > 0
+
+
+def _push_game(backups: NStepBackups, rewards, dones, follow=None) -> Transitions:
+    """One game in one slot, position k written as the pattern k (so a transition names its positions)."""
+    obs = lambda k: np.full((1, 4), k, dtype=np.uint8)  # noqa: E731
+    mask = np.ones((1, 12), dtype=bool)
+    outs = []
+    for k, (r, d) in enumerate(zip(rewards, dones)):
+        f = None if follow is None else np.array([follow[k]])
+        out = backups.push(obs(k), mask, np.array([k]), np.array([r]), obs(k + 1), mask, np.array([d]), f)
+        if out is not None:
+            outs.append(out)
+    t = Transitions.concat(outs)
+    order = np.argsort(t.actions)
+    return Transitions(*(getattr(t, f)[order] for f in ("obs", "obs_mask", "actions", "returns", "factors",
+                                                         "next_obs", "next_mask")))
 
 
 def test_nstep_returns_by_hand():
     g = 0.5
-    acc = NStepAccumulator(1, 3, g, h_max=4)
-    obs = lambda k: np.full((1, 4), k, dtype=np.uint8)  # noqa: E731
-    mask = np.ones((1, 12), dtype=bool)
-    outs = []
-    for k, (r, d) in enumerate([(1.0, False), (2.0, False), (4.0, False), (8.0, False), (16.0, True)]):
-        out = acc.push(obs(k), np.array([k]), np.array([r]), obs(k + 1), mask, np.array([d]))
-        if out is not None:
-            outs.append(out)
-    o, a, ret, nxt, _, done, disc = (np.concatenate([x[f] for x in outs]) for f in range(7))
-    assert a.tolist() == [0, 1, 2, 3, 4]
-    assert ret.tolist() == [1 + 2 * g + 4 * g * g, 2 + 4 * g + 8 * g * g, 4 + 8 * g + 16 * g * g, 8 + 16 * g, 16]
-    assert done.tolist() == [0, 0, 1, 1, 1]
-    assert disc[:2].tolist() == [g ** 3, g ** 3]
-    assert nxt[0, 0] == 3 and nxt[1, 0] == 4
+    t = _push_game(NStepBackups(1, 3, g, h_max=4), [1.0, 2.0, 4.0, 8.0, 16.0], [False] * 4 + [True])
+    assert t.actions.tolist() == [0, 1, 2, 3, 4]
+    assert t.returns.tolist() == [1 + 2 * g + 4 * g * g, 2 + 4 * g + 8 * g * g, 4 + 8 * g + 16 * g * g, 8 + 16 * g, 16]
+    assert t.factors.tolist() == [g ** 3, g ** 3, 0, 0, 0]
+    assert t.next_obs[0, 0] == 3 and t.next_obs[1, 0] == 4
+
+
+def test_negamax_backups_follow_greedy_replies_and_cut_at_exploration():
+    # Five moves; the game ends with move 4 leaving the opponent no safe move (+1 for its mover).
+    rewards, dones = [0, 0, 0, 0, 1], [False] * 4 + [True]
+    greedy = [True, True, False, True, True]   # move 2 was exploratory
+    t = _push_game(NStepBackups(1, 16, 1.0, 4, sign=-1.0), rewards, dones, greedy)
+    # (return, factor, bootstrap position) per move
+    got = list(zip(t.returns.tolist(), t.factors.tolist(), t.next_obs[:, 0].tolist()))
+    assert got[4][:2] == (1.0, 0.0)           # terminal
+    assert got[3][:2] == (-1.0, 0.0)          # the greedy reply won: the mover of move 3 lost
+    assert got[2][:2] == (1.0, 0.0)           # two plies back: the sign flips again
+    assert got[1] == (0.0, -1.0, 2)           # reply 2 was exploratory: bootstrap at position 2
+    assert got[0] == (0.0, 1.0, 2)            # reply 1 greedy: follow it, the sign flips
+    one = _push_game(NStepBackups(1, 1, 1.0, 4, sign=-1.0), rewards, dones, greedy)
+    assert list(zip(one.returns, one.factors, one.next_obs[:, 0])) == [
+        (0, -1, 1), (0, -1, 2), (0, -1, 3), (0, -1, 4), (1, 0, 5)]
+    disc = _push_game(NStepBackups(1, 16, 0.9, 4, sign=-1.0), rewards, dones, greedy)
+    assert disc.returns[3] == pytest.approx(-0.9) and disc.returns[2] == pytest.approx(0.81)
+    assert disc.factors[1] == pytest.approx(-0.9) and disc.factors[0] == pytest.approx(0.81)
+    two = _push_game(NStepBackups(1, 2, 1.0, 4, sign=-1.0), rewards, dones, [True] * 5)
+    assert (two.returns[3], two.factors[3]) == (-1.0, 0.0)                    # two plies to the end
+    assert (two.returns[2], two.factors[2], two.next_obs[2, 0]) == (0.0, 1.0, 4)  # two plies, then bootstrap
 
 
 def test_replay_buffer_evicts_oldest():
     buf = ReplayBuffer(5, h_max=4)
     for k in range(8):
-        buf.add(np.full((1, 4), k), [k], [float(k)], np.zeros((1, 4)), np.ones((1, 12), bool), [0.0], [1.0])
+        buf.add(Transitions(np.full((1, 4), k), np.ones((1, 12), bool), np.array([k]), np.array([float(k)]),
+                            np.array([1.0]), np.zeros((1, 4)), np.ones((1, 12), bool)))
     assert buf.size == 5
     assert sorted(buf.actions.tolist()) == [3, 4, 5, 6, 7]
+    assert sorted(buf.sample(64)["actions"].tolist())[0] >= 3
 
 
 def test_config_refuses_bad_values():
@@ -205,6 +247,7 @@ def test_config_refuses_bad_values():
 
 def test_epsilon_schedule():
     cfg = make_config("tuned", learning_starts=100, eps_start=0.5, eps_end=0.1, eps_decay_steps=100)
+    assert make_config("tuned", "versus").epsilon(12_800 + 83_200) == pytest.approx(0.05)
     assert cfg.epsilon(0) == 1.0 and cfg.epsilon(99) == 1.0
     assert cfg.epsilon(100) == pytest.approx(0.5)
     assert cfg.epsilon(150) == pytest.approx(0.3)
@@ -269,7 +312,7 @@ def test_best_move_is_the_highest_q_value_and_analyse_agrees():
 
 
 def test_trainer_runs_in_a_thread_and_stops_on_request(tmp_path):
-    from jenga_viz.agent.api import Trainer
+    from jenga_viz.agent.train import Trainer
 
     cfg = make_config("tuned", levels=3, total_steps=10 ** 7, eval_every=256, learning_starts=256,
                       out=str(tmp_path / "t.safetensors"))
@@ -291,3 +334,91 @@ def test_trainer_runs_in_a_thread_and_stops_on_request(tmp_path):
     assert not th.is_alive(), "the trainer did not stop when asked"
     assert len(seen) >= 2 and seen[1][1]["step"] > seen[0][1]["step"]
     assert result["steps"] < 10 ** 7
+
+
+# --- the versus network: the same QNetwork with the shared head ---------------------------
+
+def _random_towers(count: int, seed: int = 0, heights: tuple[int, int] = (6, 19)) -> list[Tower]:
+    """Standing positions with a safe move left, from games of random legal moves."""
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < count:
+        t = Tower.initial(int(rng.integers(*heights)))
+        for _ in range(int(rng.integers(0, 60))):
+            legal = t.legal_moves()
+            nxt = t.play(legal[rng.integers(len(legal))])
+            if nxt.collapsed or not nxt.has_safe_move():
+                break
+            t = nxt
+        out.append(t)
+    return out
+
+
+def test_solo_and_versus_are_one_network_with_one_trunk_and_one_heu_scaling():
+    solo, versus = QNetwork(NetConfig.for_levels(18)), QNetwork(NetConfig.for_versus(18))
+    for net in (solo, versus):
+        assert isinstance(net.conv[0], RowConv2d) and "heu_fc.0.weight" in net.state_dict()
+    assert hasattr(solo, "advantage") and not hasattr(solo, "level_head")
+    assert hasattr(versus, "level_head") and not hasattr(versus, "advantage")
+    # The Heu features of the tallest possible tower stay in [0, 1] for any board.
+    pats = np.full((1, 52), 0b101, dtype=np.uint8)
+    assert 0 < heuristic_features(pats).max() <= 1
+    pats[:] = 0b010
+    assert heuristic_features(pats)[0, 0] == 1.0
+    t = Tower.initial(5).play((1, 1))
+    pats, masks = towers_to_arrays([t], 52)
+    b = encode(pats, versus.cfg, masks)
+    assert np.array_equal(b.board[0, 1].numpy()[:, 0], direction_channel(52)[:, 0])  # the rules' Dir channel
+    takeable_rows = b.board[0, 2].numpy()[:, 0]                                      # rows of levels 0..3
+    assert takeable_rows[-4:].tolist() == [1, 1, 1, 1] and takeable_rows[:-4].sum() == 0
+
+
+def test_count_features_count_full_and_side_gap_takeable_levels():
+    # top first: unfinished top "100", then 111 (not yet takeable), 110, 011, 101, 111
+    t = Tower.from_layout("100 111 110 011 101 111")
+    pats, masks = towers_to_arrays([t], 52)
+    enc = encode(pats, NetConfig.for_versus(18), masks)
+    counts = enc.counts[0].numpy()
+    assert counts[:53].argmax() == 1            # one takeable full level (level 0)
+    assert counts[53:106].argmax() == 2         # two side-gap levels (110, 011)
+
+
+def test_removal_table_says_what_each_removal_does():
+    d_full, d_gap, topples = removal_table()
+    full, gap_01, sides, centre = 0b111, 0b011, 0b101, 0b010
+    # 111: a side removal leaves a side gap, the centre removal leaves the dead 101.
+    assert (d_full[full, 0], d_gap[full, 0], topples[full, 0]) == (-1, 1, False)
+    assert (d_full[full, 1], d_gap[full, 1], topples[full, 1]) == (-1, 0, False)
+    # layout "110" (slots 0 and 1): taking slot 0 leaves 010 (stands, dead); slot 1 topples.
+    assert (d_gap[gap_01, 0], topples[gap_01, 0]) == (-1, False)
+    assert topples[gap_01, 1]
+    assert topples[sides, 0] and topples[sides, 2] and topples[centre, 1]
+
+
+def test_untrained_versus_agent_never_picks_an_illegal_move_and_ranks_them_all():
+    torch.manual_seed(0)
+    agent = Agent(QNetwork(NetConfig.for_versus(18)), {"kind": "versus"})
+    towers = _random_towers(80, seed=2)
+    for t, move in zip(towers, agent.best_moves(towers)):
+        assert t.is_legal(move), (t.layout(), move)
+    ranked = agent.ranked_moves(towers[0])
+    assert {m for m, _ in ranked} == set(towers[0].legal_moves())
+    assert [q for _, q in ranked] == sorted((q for _, q in ranked), reverse=True)
+    assert ranked[0][0] == agent.best_move(towers[0])
+
+
+def test_masked_actions_lose_even_when_the_network_rates_them_highest():
+    torch.manual_seed(0)
+    net = QNetwork(NetConfig.for_versus(18))
+    with torch.no_grad():
+        net.level_head.out.bias.fill_(1000.0)   # every action scores huge, illegal ones included
+    agent = Agent(net, {"kind": "versus"})
+    t = Tower.from_layout("111 010 110")
+    assert agent.best_move(t) in t.legal_moves()
+
+
+def test_the_versus_agent_refuses_a_tower_that_outgrows_its_board():
+    agent = Agent(QNetwork(NetConfig.for_versus(7)), {"kind": "versus"})
+    assert agent.plays(Tower.initial(7)) is None
+    with pytest.raises(ValueError, match="19-row board"):
+        agent.best_move(Tower.initial(8))

@@ -1,4 +1,5 @@
-"""Checkpoints: round trip, refusals (mismatched, truncated, tampered, pickle), --resume, shipped agents."""
+"""Checkpoints: one format for both kinds; round trip, refusals (mismatched, truncated, tampered,
+forged with a recomputed digest, pickle), --resume, the shipped agents."""
 
 from __future__ import annotations
 
@@ -11,9 +12,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
 
 from jenga_viz.agent.api import SHIPPED_LEVELS, Agent, default_checkpoint
-from jenga_viz.agent.checkpoint import CheckpointError, load_checkpoint, read_metadata, save_checkpoint
+from jenga_viz.agent.checkpoint import (
+    MAX_CHECKPOINT_BYTES,
+    CheckpointError,
+    digest,
+    load_checkpoint,
+    read_checkpoint,
+    read_metadata,
+    save_checkpoint,
+)
 from jenga_viz.agent.network import NetConfig, QNetwork
 from jenga_viz.cli import main
 from jenga_viz.solver import max_moves
@@ -23,8 +34,20 @@ from jenga_viz.tower import Tower
 def _save(path: Path, levels: int = 4, **kw) -> tuple[QNetwork, Path]:
     torch.manual_seed(1)
     net = QNetwork(NetConfig.for_levels(levels, **kw))
-    return net, save_checkpoint(path, net, {"step": 123, "episode": 7, "epsilon": 0.25, "validation_score": 11,
+    return net, save_checkpoint(path, net, {"step": 123, "games": 7, "epsilon": 0.25, "validation_score": 11,
                                             "options": {"double": True}})
+
+
+def _save_versus(path: Path, levels: int = 7) -> tuple[QNetwork, Path]:
+    torch.manual_seed(2)
+    net = QNetwork(NetConfig.for_versus(levels))
+    target = QNetwork(net.cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    loss = net.q_patterns(np.zeros((1, net.cfg.h_max), np.uint8), np.ones((1, 3 * net.cfg.h_max), bool)).sum()
+    loss.backward()
+    opt.step()  # so the optimizer has state to save
+    return net, save_checkpoint(path, net, {"step": 64, "games": 3, "validation_score": 0.5}, kind="versus",
+                                target=target, optimizer=opt)
 
 
 def _rewrite_metadata(path: Path, change) -> None:
@@ -39,6 +62,16 @@ def _rewrite_metadata(path: Path, change) -> None:
     path.write_bytes(struct.pack("<Q", len(raw)) + raw + data[8 + n:])
 
 
+def _forge(path: Path, change) -> None:
+    """Rewrite ``path``'s tensors with ``change(tensors)`` and recompute its digest, as anyone can."""
+    data = path.read_bytes()
+    (n,) = struct.unpack("<Q", data[:8])
+    meta = json.loads(json.loads(data[8:8 + n])["__metadata__"]["jenga_viz"])
+    tensors = dict(st_load(data))
+    change(tensors)
+    meta["sha256"] = digest(tensors)
+    path.write_bytes(st_save(tensors, metadata={"jenga_viz": json.dumps(meta)}))
+
 def test_round_trip(tmp_path):
     net, path = _save(tmp_path / "a.safetensors")
     loaded, meta = load_checkpoint(path)
@@ -46,14 +79,77 @@ def test_round_trip(tmp_path):
     pats[:, :4] = 7
     pats[1, 1] = 0b101
     assert torch.allclose(loaded.q_patterns(pats), net.q_patterns(pats))
-    for key in ("format_version", "levels", "h_max", "encodings", "options", "step", "episode", "epsilon",
-                "validation_score"):
+    for key in ("format_version", "kind", "levels", "heights", "h_max", "encodings", "options", "step", "games",
+                "epsilon", "validation_score"):
         assert key in meta
-    assert meta["levels"] == 4 and meta["step"] == 123 and meta["encodings"] == {"dir": True, "heu": True}
+    assert meta["kind"] == "solo" and meta["levels"] == 4 and meta["step"] == 123
+    assert meta["encodings"] == {"dir": True, "heu": True, "takeable": False, "counts": False}
     assert read_metadata(path)["validation_score"] == 11
-    assert Agent.load(path).metadata["episode"] == 7
+    assert Agent.load(path).metadata["games"] == 7
     # written atomically: no temporary file left behind
     assert [p.name for p in tmp_path.iterdir()] == ["a.safetensors"]
+
+
+def test_versus_round_trip_keeps_the_training_state(tmp_path):
+    net, path = _save_versus(tmp_path / "v.safetensors")
+    ck = read_checkpoint(path, kind="versus")
+    t = Tower.initial(7)
+    agent = Agent(ck.net, ck.metadata)
+    assert agent.kind == "versus" and agent.q_values(t) == pytest.approx(Agent(net, {"kind": "versus"}).q_values(t))
+    assert ck.target is not None and set(ck.target) == set(net.state_dict())
+    assert ck.optimizer is not None and ck.optimizer["class"] == "Adam" and ck.optimizer["state"]
+    # The kind is checked: a versus file is no solo agent and the other way round.
+    with pytest.raises(CheckpointError, match="is a versus checkpoint, not a solo one"):
+        Agent.load(path, kind="solo")
+    _, solo = _save(tmp_path / "s.safetensors")
+    with pytest.raises(CheckpointError, match="is a solo checkpoint, not a versus one"):
+        Agent.load(solo, kind="versus")
+    # A versus agent covers every height up to its own, not above.
+    assert Agent.load(path, levels=5).levels == 7
+    with pytest.raises(CheckpointError, match="up to 7 starting levels, not 9"):
+        Agent.load(path, levels=9)
+
+
+@pytest.mark.parametrize("kind", ["solo", "versus"])
+def test_a_nan_weight_is_refused_even_with_its_digest_recomputed(tmp_path, kind):
+    _, path = (_save if kind == "solo" else _save_versus)(tmp_path / "a.safetensors")
+    _forge(path, lambda t: t["net.embed.0.weight"].view(-1).__setitem__(0, float("nan")))
+    with pytest.raises(CheckpointError, match="non-finite weights .*net.embed.0.weight") as info:
+        Agent.load(path)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("kind", ["solo", "versus"])
+def test_wrong_shapes_are_refused_even_with_the_digest_recomputed(tmp_path, kind):
+    _, path = (_save if kind == "solo" else _save_versus)(tmp_path / "a.safetensors")
+    _forge(path, lambda t: t.update({"net.embed.0.weight": torch.zeros(3, 5)}))
+    with pytest.raises(CheckpointError, match="does not fit the network .*net.embed.0.weight is \\(3, 5\\)"):
+        Agent.load(path)
+    _, path = (_save if kind == "solo" else _save_versus)(tmp_path / "b.safetensors")
+    _forge(path, lambda t: t.update({"net.extra": torch.zeros(2)}))
+    with pytest.raises(CheckpointError, match="unexpected net.extra"):
+        Agent.load(path)
+
+
+@pytest.mark.parametrize("kind", ["solo", "versus"])
+def test_a_file_over_the_size_cap_is_refused_before_it_is_read(tmp_path, kind):
+    _, path = (_save if kind == "solo" else _save_versus)(tmp_path / "a.safetensors")
+    big = MAX_CHECKPOINT_BYTES // 4 + 1   # float32s: just over the cap
+    _forge(path, lambda t: t.update({"net.padding": torch.zeros(big)}))
+    assert path.stat().st_size > MAX_CHECKPOINT_BYTES
+    with pytest.raises(CheckpointError, match="over the 64 MB"):
+        Agent.load(path)
+
+
+@pytest.mark.parametrize("kind", ["solo", "versus"])
+def test_the_cli_refuses_a_forged_checkpoint_in_one_line_exit_2(tmp_path, capsys, kind):
+    _, path = (_save if kind == "solo" else _save_versus)(tmp_path / "a.safetensors")
+    _forge(path, lambda t: t["net.embed.0.weight"].view(-1).__setitem__(3, float("inf")))
+    argv = (["eval", "--levels", "4", "--checkpoint", str(path), "--json"] if kind == "solo" else
+            ["eval", "--mode", "versus", "--levels", "6", "--games", "2", "--checkpoint", str(path), "--json"])
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "non-finite weights" in err and "Traceback" not in err
 
 
 def test_refuses_another_height(tmp_path):
@@ -129,14 +225,14 @@ def test_pickle_payload_is_refused_and_never_executed(tmp_path):
 def test_resume_continues_step_count_and_epsilon(tmp_path, capsys):
     out = tmp_path / "r.safetensors"
     args = ["train", "--levels", "3", "--out", str(out), "--eval-every", "256", "--no-progress", "--json"]
-    assert main(args + ["--steps", "512"]) == 0
+    assert main(args + ["--steps", "2304"]) == 0   # learning starts after 2,000 moves
     first = read_metadata(out)
-    assert first["step"] >= 512
-    assert main(args + ["--steps", "1024", "--resume"]) == 0
+    assert first["step"] == 2304 and first["updates"] > 0
+    assert main(args + ["--steps", "4608", "--resume"]) == 0   # the replay buffer refills first
     second = read_metadata(out)
-    assert second["step"] >= 1024 and second["step"] > first["step"]
-    assert second["episode"] > first["episode"]
-    from jenga_viz.agent.dqn import make_config
+    assert second["step"] == 4608
+    assert second["games"] > first["games"] and second["updates"] > first["updates"]
+    from jenga_viz.agent.train import make_config
 
     cfg = make_config("tuned", levels=3)
     assert second["epsilon"] == pytest.approx(cfg.epsilon(second["step"]))

@@ -54,11 +54,21 @@ def test_sarsa_solves_three_levels_and_its_table_grows_with_height():
 def test_ablation_run_and_table():
     r = run_one(3, True, True, seed=0, episodes=30, preset="seed", eval_every_episodes=10)
     assert r["curve"] and 0 <= r["max_moves"] <= r["optimum"] == 8
+    games = [c[0] for c in r["curve"]]   # validation once 10, 20, 30 games are over (8 play at once)
+    assert len(games) == 3 and all(10 * (k + 1) <= g < 10 * (k + 1) + 8 for k, g in enumerate(games))
     r["setting"] = "Dir, Heu"
-    md = table_markdown({"heights": [3], "runs": [r], "preset": "seed", "episodes": 30, "seeds": 1,
+    five = run_one(5, False, True, seed=0, episodes=10, preset="seed", eval_every_episodes=10)
+    five["setting"] = "w/o Dir, Heu"
+    md = table_markdown({"heights": [3, 5], "runs": [r, five], "preset": "seed", "episodes": 30, "seeds": 1,
                          "eval_every_episodes": 10})
-    assert "Dir, Heu" in md and "3 levels" in md
-    assert PAPER_TABLE1[5]["Dir, Heu"] == 20 and PAPER_TABLE1[10]["w/o Dir, w/o Heu"] == 18
+    rows = {line.split(" | ")[0].lstrip("| "): line.strip("| ").split(" | ") for line in md.splitlines()[2:6]}
+    # Each run lands in its setting's row and its height's columns, beside the paper's figure
+    # for that setting and height (none for 3 levels: Table 1 has 5 and 10).
+    assert rows["Dir, Heu"][1:4] == [f"{r['max_moves']:.1f} ± 0.0", f"{r['final_moves']:.1f} ± 0.0", "–"]
+    assert rows["Dir, Heu"][4:7] == ["–", "–", str(PAPER_TABLE1[5]["Dir, Heu"])]
+    assert rows["w/o Dir, Heu"][4:7] == [f"{five['max_moves']:.1f} ± 0.0", f"{five['final_moves']:.1f} ± 0.0",
+                                        str(PAPER_TABLE1[5]["w/o Dir, Heu"])]
+    assert "Optimum: 3 levels 8, 5 levels 20." in md
 
 
 @pytest.mark.slow

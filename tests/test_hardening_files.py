@@ -9,7 +9,6 @@ small file describing a gigantic network. What a user would see go wrong: code r
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import pickle
@@ -21,43 +20,30 @@ import textwrap
 from pathlib import Path
 
 import pytest
+import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-torch = pytest.importorskip("torch")
-from jenga_viz.agent import checkpoint as ckpt  # noqa: E402
-from jenga_viz.agent.network import NetConfig, QNetwork  # noqa: E402
-from jenga_viz.cli import main  # noqa: E402
+from jenga_viz.agent import checkpoint as ckpt
+from jenga_viz.agent.api import Agent
+from jenga_viz.agent.network import NetConfig, QNetwork
+from jenga_viz.app import players
+from jenga_viz.cli import main
 
 pytestmark = pytest.mark.timeout(180)
 
 REPO = Path(__file__).resolve().parents[1]
 
-
-def _has(module: str) -> bool:
-    try:
-        return importlib.util.find_spec(module) is not None
-    except ModuleNotFoundError:
-        return False
-
-
-def _loaders() -> dict[str, object]:
-    """Every public way the project reads a checkpoint file, as ``name -> callable(path)``."""
-    found: dict[str, object] = {"checkpoint.load_checkpoint": ckpt.load_checkpoint,
-                                "checkpoint.read_metadata": ckpt.read_metadata}
-    if _has("jenga_viz.agent.api"):
-        from jenga_viz.agent.api import Agent
-        found["api.Agent.load"] = Agent.load
-    if _has("jenga_viz.app.players"):
-        from jenga_viz.app import players
-        found["app.players.load_agent"] = players.load_agent
-    if _has("jenga_viz.agent.versus_checkpoint"):
-        from jenga_viz.agent import versus_checkpoint
-        found["versus_checkpoint.load_checkpoint"] = versus_checkpoint.load_checkpoint
-    return found
-
-
-LOADERS = _loaders()
+#: Every public way the project reads a checkpoint file, as ``name -> callable(path)``; the kind
+#: each expects (None: either).
+LOADERS: dict[str, tuple[object, str | None]] = {
+    "checkpoint.load_checkpoint": (ckpt.load_checkpoint, None),
+    "checkpoint.read_checkpoint": (ckpt.read_checkpoint, None),
+    "checkpoint.read_metadata": (ckpt.read_metadata, None),
+    "api.Agent.load": (Agent.load, None),
+    "api.Agent.load(kind=versus)": (lambda p: Agent.load(p, kind="versus"), "versus"),
+    "app.players.load_agent": (players.load_agent, "solo"),
+}
 
 
 class Payload:
@@ -96,21 +82,25 @@ def pickle_files(tmp: Path) -> dict[str, Path]:
     return files
 
 
-def valid_checkpoint(tmp: Path, levels: int = 4) -> Path:
-    net = QNetwork(NetConfig.for_levels(levels))
-    return ckpt.save_checkpoint(tmp / f"good_{levels}.safetensors", net,
-                                {"step": 10, "episode": 1, "epsilon": 0.5, "validation_score": 3.0, "options": {}})
+def valid_checkpoint(tmp: Path, levels: int = 4, kind: str = "solo") -> Path:
+    cfg = NetConfig.for_levels(levels) if kind == "solo" else NetConfig.for_versus(levels)
+    return ckpt.save_checkpoint(tmp / f"good_{kind}_{levels}.safetensors", QNetwork(cfg),
+                                {"step": 10, "games": 1, "epsilon": 0.5, "validation_score": 3.0, "options": {}},
+                                kind=kind)
 
 
-def test_the_valid_checkpoint_loads_through_every_loader(tmp_path: Path) -> None:
+def test_the_valid_checkpoints_load_through_every_loader(tmp_path: Path) -> None:
     """Guards the tests below: the refusals are not just a loader that refuses everything."""
-    good = valid_checkpoint(tmp_path)
-    net, meta = ckpt.load_checkpoint(good)
-    assert meta["step"] == 10 and isinstance(net, QNetwork)
-    for name, load in LOADERS.items():
-        if name.startswith("versus"):
-            continue  # versus files are another kind; their own tests cover the round trip
-        assert load(good) is not None, name
+    for kind in ("solo", "versus"):
+        good = valid_checkpoint(tmp_path, kind=kind)
+        net, meta = ckpt.load_checkpoint(good)
+        assert meta["step"] == 10 and meta["kind"] == kind and isinstance(net, QNetwork)
+        for name, (load, wants) in LOADERS.items():
+            if wants in (None, kind):
+                assert load(good) is not None, name
+            else:
+                with pytest.raises(ValueError, match=f"is a {kind} checkpoint"):
+                    load(good)
 
 
 def test_the_payloads_are_live(tmp_path: Path) -> None:
@@ -127,7 +117,7 @@ def test_the_payloads_are_live(tmp_path: Path) -> None:
 def test_pickle_payloads_run_nothing_and_are_refused(tmp_path: Path, loader: str) -> None:
     for what, path in pickle_files(tmp_path).items():
         with pytest.raises(ValueError) as info:
-            LOADERS[loader](path)
+            LOADERS[loader][0](path)
         assert not (tmp_path / "MARKER").exists(), f"{loader} ran the code in {what}"
         msg = str(info.value)
         assert msg and "\n" not in msg, (what, msg)
@@ -140,11 +130,12 @@ def test_truncated_checkpoints_are_refused(tmp_path: Path, loader: str) -> None:
     for cut in sorted({0, 1, 7, 8, 9, 16, 100, len(data) // 3, len(data) // 2, len(data) - 100, len(data) - 1}):
         bad.write_bytes(data[:cut])
         with pytest.raises(ValueError):
-            LOADERS[loader](bad)
+            LOADERS[loader][0](bad)
 
 
-def test_every_byte_flip_in_the_weights_is_caught(tmp_path: Path) -> None:
-    data = bytearray(valid_checkpoint(tmp_path).read_bytes())
+@pytest.mark.parametrize("kind", ["solo", "versus"])
+def test_every_byte_flip_in_the_weights_is_caught(tmp_path: Path, kind: str) -> None:
+    data = bytearray(valid_checkpoint(tmp_path, kind=kind).read_bytes())
     (n,) = struct.unpack("<Q", data[:8])
     bad = tmp_path / "flip.safetensors"
     for pos in range(8 + n, len(data), max(1, (len(data) - 8 - n) // 40)):
@@ -163,7 +154,7 @@ def test_every_byte_flip_in_the_weights_is_caught(tmp_path: Path) -> None:
 def test_random_bytes_are_refused_with_a_valueerror(tmp_path_factory, blob: bytes) -> None:
     path = tmp_path_factory.mktemp("rand") / "x.safetensors"
     path.write_bytes(blob)
-    for name, load in LOADERS.items():
+    for name, (load, _) in LOADERS.items():
         try:
             load(path)
         except ValueError as exc:
@@ -173,7 +164,7 @@ def test_random_bytes_are_refused_with_a_valueerror(tmp_path_factory, blob: byte
 
 
 def test_missing_file_and_folder_are_refused(tmp_path: Path) -> None:
-    for name, load in LOADERS.items():
+    for name, (load, _) in LOADERS.items():
         for path in (tmp_path / "nope.safetensors", tmp_path):
             with pytest.raises(ValueError):
                 load(path)
@@ -194,10 +185,10 @@ def test_a_tiny_file_describing_a_huge_network_is_refused_without_allocating_it(
         from jenga_viz.agent.network import NetConfig
         cfg = NetConfig.for_levels(4).to_json()
         cfg["hidden"] = 16000
-        tensors = {{"w": torch.zeros(1)}}
-        meta = {{"format_version": ckpt.FORMAT_VERSION, "levels": 4, "h_max": 10, "network": cfg,
-                 "encodings": {{"dir": True, "heu": True}}, "options": {{}}, "step": 0, "episode": 0,
-                 "epsilon": 0.0, "validation_score": 0.0, "sha256": ckpt._digest(tensors)}}
+        tensors = {{"net.w": torch.zeros(1)}}
+        meta = {{"format_version": ckpt.FORMAT_VERSION, "kind": "solo", "levels": 4, "heights": [4], "h_max": 10,
+                 "network": cfg, "encodings": {{"dir": True, "heu": True}}, "options": {{}}, "step": 0, "games": 0,
+                 "updates": 0, "epsilon": 0.0, "validation_score": 0.0, "sha256": ckpt.digest(tensors)}}
         path = {str(tmp_path / 'bomb.safetensors')!r}
         open(path, "wb").write(save(tensors, metadata={{"jenga_viz": json.dumps(meta)}}))
         before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -263,7 +254,6 @@ def _cli(capsys, argv: list[str]) -> tuple[int, str]:
     return rc, capsys.readouterr().err
 
 
-@pytest.mark.skipif(not _has("jenga_viz.commands.eval"), reason="jenga-viz eval is not built yet")
 def test_eval_with_a_bad_checkpoint_is_one_line_exit_2(tmp_path: Path, capsys) -> None:
     files = dict(pickle_files(tmp_path))
     cut = tmp_path / "cut.safetensors"
@@ -278,7 +268,6 @@ def test_eval_with_a_bad_checkpoint_is_one_line_exit_2(tmp_path: Path, capsys) -
         assert not (tmp_path / "MARKER").exists()
 
 
-@pytest.mark.skipif(not _has("jenga_viz.app.server"), reason="the web app is not built yet")
 def test_serve_with_a_pickle_checkpoint_is_one_line_exit_2(tmp_path: Path, capsys) -> None:
     for what, path in pickle_files(tmp_path).items():
         rc, err = _cli(capsys, ["serve", "--port", "1", "--checkpoint", str(path)])

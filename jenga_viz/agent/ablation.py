@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from jenga_viz.agent.dqn import Trainer, make_config
+from jenga_viz.agent.train import Trainer, make_config
 
 __all__ = ["SETTINGS", "PAPER_TABLE1", "run_ablation", "write_outputs"]
 
@@ -44,7 +44,7 @@ def run_one(levels: int, dir_: bool, heu: bool, seed: int, episodes: int, preset
     hist = trainer.history
     return {"levels": levels, "dir": dir_, "heu": heu, "seed": seed, "preset": preset,
             "max_moves": max(h["moves"] for h in hist), "final_moves": hist[-1]["moves"],
-            "curve": [(h["episode"], h["return"], h["moves"]) for h in hist], "wall_s": summary["wall_s"],
+            "curve": [(h["games"], h["return"], h["moves"]) for h in hist], "wall_s": summary["wall_s"],
             "optimum": trainer.optimum}
 
 

@@ -1,14 +1,35 @@
-"""Checkpoints: one safetensors file holding the weights and a JSON metadata record.
+"""Checkpoints: one safetensors file, one format for both kinds of agent (``solo``, ``versus``).
 
-* Written atomically: the bytes go to a temporary file in the same folder, are fsynced,
-  then ``os.replace`` puts the file in place (and the folder is fsynced), so a reader sees
-  either the old checkpoint or the new one, never half of one.
-* Loaded without executing code: safetensors is a JSON header plus raw tensor bytes; no
-  pickle is ever involved.
-* Checked on load: the format version, the metadata fields, a SHA-256 of the tensor bytes
-  (a flipped byte is caught), and every tensor's name and shape against the architecture
-  the metadata describes (a checkpoint for another height or architecture is refused).
-  Every refusal is a :class:`CheckpointError` (a ``ValueError``) saying what is wrong.
+The file holds the tensors and a JSON metadata record (under the header's ``jenga_viz``
+key):
+
+* tensors ``net.*`` (the Q-network's weights), and for resuming ``target.*`` (the target
+  network) and ``opt.<i>.<name>`` (the optimizer's state of parameter ``i``);
+* metadata: ``format_version``, ``kind``, ``levels`` (the tallest starting height the
+  network plays), ``heights`` (the starting heights it was trained on), ``h_max``,
+  ``network`` (every :class:`~jenga_viz.agent.network.NetConfig` field), ``encodings``,
+  ``options`` (the training options), ``optimizer`` (its JSON part), ``step``
+  (environment moves), ``games``, ``updates``, ``epsilon``, ``validation_score``,
+  ``validation`` (what the score measures), ``sha256`` (of the tensors) and the rest the
+  trainer records (``optimum``, ``stability``, ``trained_on``, ``created``).
+
+Written atomically by :func:`write_atomically`: a temporary file beside the target,
+fsynced, ``os.replace``\\ d, the folder fsynced; a reader sees the old file or the new
+one, never half of one.
+
+Loaded by :func:`read_checkpoint` without executing anything (safetensors is a JSON
+header plus raw bytes; nothing is unpickled), and refused -- one :class:`CheckpointError`
+(a ``ValueError``) saying what is wrong -- unless every guard passes, for both kinds:
+
+* a regular file of at most :data:`MAX_CHECKPOINT_BYTES` (no device, FIFO or folder);
+* a header that parses by hand, with offsets that cover the file exactly;
+* jenga-viz metadata of this format version, with every field, of the expected kind;
+* tensors of exactly the names, shapes and dtype the metadata's network needs (checked
+  against a network built on the ``meta`` device, so a small file describing a huge
+  network is refused without allocating it);
+* a SHA-256 that matches the tensors (a flipped byte is caught);
+* finite weights (a checksum is no signature: anyone can recompute it, so a NaN weight
+  with its digest recomputed must still be refused).
 """
 
 from __future__ import annotations
@@ -21,6 +42,8 @@ import signal
 import stat
 import struct
 import tempfile
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,48 +54,84 @@ from safetensors.torch import save as st_save
 
 from jenga_viz.agent.network import NetConfig, QNetwork
 
-__all__ = ["CheckpointError", "FORMAT_VERSION", "save_checkpoint", "load_checkpoint", "read_metadata",
-           "write_atomically", "read_file_bytes"]
+__all__ = ["CheckpointError", "Checkpoint", "FORMAT_VERSION", "KINDS", "MAX_CHECKPOINT_BYTES", "save_checkpoint",
+           "read_checkpoint", "load_checkpoint", "read_metadata", "write_atomically", "read_file_bytes", "digest"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+KINDS: tuple[str, ...] = ("solo", "versus")
 _META_KEY = "jenga_viz"
-#: Refuse headers larger than this (a safetensors header of a few tensors is a few KB).
+#: Refuse headers larger than this (a safetensors header of a few hundred tensors is a few tens of KB).
 _MAX_HEADER = 1 << 20
-#: Refuse files larger than this before reading them (shipped checkpoints are under 5 MB).
+#: Refuse files larger than this before reading them (the shipped checkpoints are under 5 MB).
 MAX_CHECKPOINT_BYTES = 64 << 20
-_REQUIRED = ("format_version", "levels", "h_max", "encodings", "options", "network", "step", "episode",
-             "epsilon", "validation_score", "sha256")
+_REQUIRED = ("format_version", "kind", "levels", "heights", "h_max", "encodings", "options", "network", "step",
+             "games", "updates", "epsilon", "validation_score", "sha256")
+_OPT_NAME = re.compile(r"^opt\.(\d+)\.([A-Za-z_]+)$")
 
 
 class CheckpointError(ValueError):
-    """A checkpoint file that cannot be used; the message says why."""
+    """A checkpoint file that cannot be used; the message says why (one line)."""
 
 
-def _digest(tensors: dict[str, torch.Tensor]) -> str:
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint: the network (eval mode), its metadata, and what resuming needs."""
+
+    net: QNetwork
+    metadata: dict[str, Any]
+    #: The target network's weights (None when the file has none).
+    target: dict[str, torch.Tensor] | None = None
+    #: The optimizer's ``state_dict`` (None when the file has none).
+    optimizer: dict[str, Any] | None = None
+
+
+def digest(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over the tensors' names, shapes, dtypes and bytes."""
     h = hashlib.sha256()
     for name in sorted(tensors):
         t = tensors[name].detach().contiguous().cpu()
-        h.update(name.encode())
-        h.update(str(tuple(t.shape)).encode())
-        h.update(t.numpy().tobytes())
+        h.update(f"{name}|{tuple(t.shape)}|{t.dtype}|".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
 
 
-def save_checkpoint(path: str | os.PathLike, net: QNetwork, metadata: dict[str, Any]) -> Path:
-    """Write ``net``'s weights and ``metadata`` (plus format version, network config, digest) atomically."""
-    path = Path(path)
-    tensors = {k: v.detach().contiguous().cpu().clone() for k, v in net.state_dict().items()}
+def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """An optimizer's state as ``opt.<param index>.<name>`` tensors plus its JSON part."""
+    sd = opt.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            t = torch.as_tensor(v, dtype=torch.float32)
+            tensors[f"opt.{pid}.{k}"] = t.detach().clone().reshape(-1) if t.dim() == 0 else t.detach().clone()
+    return tensors, {"param_groups": sd["param_groups"], "class": type(opt).__name__}
+
+
+def save_checkpoint(path: str | os.PathLike, net: QNetwork, metadata: dict[str, Any], *, kind: str = "solo",
+                    target: QNetwork | None = None, optimizer: torch.optim.Optimizer | None = None) -> Path:
+    """Write ``net`` (and, for resuming, ``target`` and ``optimizer``) with ``metadata`` atomically.
+
+    The format version, kind, network, height, encodings and digest are filled in here;
+    ``metadata`` brings the rest (step, games, validation score, options, ...).
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    tensors = {f"net.{k}": v.detach().contiguous().cpu().clone() for k, v in net.state_dict().items()}
     meta = dict(metadata)
-    meta["format_version"] = FORMAT_VERSION
-    meta["network"] = net.cfg.to_json()
-    meta["levels"] = net.cfg.levels
-    meta["h_max"] = net.cfg.h_max
-    meta["encodings"] = {"dir": net.cfg.dir, "heu": net.cfg.heu}
-    meta["sha256"] = _digest(tensors)
+    if target is not None:
+        tensors.update({f"target.{k}": v.detach().contiguous().cpu().clone() for k, v in target.state_dict().items()})
+    if optimizer is not None:
+        opt_tensors, meta["optimizer"] = _optimizer_tensors(optimizer)
+        tensors.update(opt_tensors)
+    cfg = net.cfg
+    meta.update(format_version=FORMAT_VERSION, kind=kind, network=cfg.to_json(), levels=cfg.levels, h_max=cfg.h_max,
+                encodings={"dir": cfg.dir, "heu": cfg.heu, "takeable": cfg.takeable, "counts": cfg.counts},
+                sha256=digest(tensors))
+    meta.setdefault("heights", [cfg.levels])
+    meta.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     for key in _REQUIRED:
         meta.setdefault(key, None)
     data = st_save(tensors, metadata={_META_KEY: json.dumps(meta, sort_keys=True)})
-    return write_atomically(path, data)
+    return write_atomically(Path(path), data)
 
 
 def _temp_prefix(path: Path) -> str:
@@ -186,7 +245,11 @@ def read_file_bytes(path: str | os.PathLike, error: type[ValueError] = ValueErro
 
 
 def _read(path: Path) -> bytes:
-    return read_file_bytes(path, CheckpointError)
+    data = read_file_bytes(path, CheckpointError)
+    if len(data) > MAX_CHECKPOINT_BYTES:  # it grew between the size check and the read
+        raise CheckpointError(f"checkpoint {path} is over the {MAX_CHECKPOINT_BYTES >> 20} MB a jenga-viz "
+                              f"checkpoint can be: not a jenga-viz checkpoint")
+    return data
 
 
 def _header(path: Path, data: bytes) -> dict[str, Any]:
@@ -217,13 +280,14 @@ def _header(path: Path, data: bytes) -> dict[str, Any]:
     return header
 
 
-def _metadata(path: Path, header: dict[str, Any]) -> dict[str, Any]:
-    raw = (header.get("__metadata__") or {}).get(_META_KEY)
+def _metadata(path: Path, header: dict[str, Any], kind: str | None) -> dict[str, Any]:
+    meta_block = header.get("__metadata__")
+    raw = meta_block.get(_META_KEY) if isinstance(meta_block, dict) else None
     if raw is None:
         raise CheckpointError(f"checkpoint {path} has no jenga-viz metadata: it was not written by jenga-viz train")
     try:
         meta = json.loads(raw)
-    except json.JSONDecodeError:
+    except (TypeError, json.JSONDecodeError):
         raise CheckpointError(f"checkpoint {path} has damaged metadata (not JSON)") from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"checkpoint {path} has damaged metadata")
@@ -234,69 +298,118 @@ def _metadata(path: Path, header: dict[str, Any]) -> dict[str, Any]:
     missing = [k for k in _REQUIRED if k not in meta]
     if missing:
         raise CheckpointError(f"checkpoint {path} metadata lacks {', '.join(missing)}")
+    if meta["kind"] not in KINDS:
+        raise CheckpointError(f"checkpoint {path} is of an unknown kind {meta['kind']!r}")
+    if kind is not None and meta["kind"] != kind:
+        raise CheckpointError(f"{path} is a {meta['kind']} checkpoint, not a {kind} one: pass a {kind} checkpoint "
+                              f"({'checkpoints/versus.safetensors' if kind == 'versus' else 'checkpoints/dqn-levels-NN.safetensors'})")
     return meta
 
 
-def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+def read_metadata(path: str | os.PathLike, kind: str | None = None) -> dict[str, Any]:
     """The metadata of a checkpoint, checked as far as the header allows (weights not loaded)."""
     path = Path(path)
     data = _read(path)
-    return _metadata(path, _header(path, data))
+    return _metadata(path, _header(path, data), kind)
 
 
-def load_checkpoint(path: str | os.PathLike, *, levels: int | None = None) -> tuple[QNetwork, dict[str, Any]]:
-    """Load a checkpoint as ``(network in eval mode, metadata)``.
-
-    ``levels``: refuse a checkpoint trained for another height. Raises
-    :class:`CheckpointError` for anything wrong.
-    """
-    path = Path(path)
-    data = _read(path)
-    header = _header(path, data)
-    meta = _metadata(path, header)
+def _network_config(path: Path, meta: dict[str, Any], levels: int | None) -> NetConfig:
     try:
-        cfg = NetConfig(**meta["network"])
-    except TypeError as exc:
+        cfg = NetConfig.from_json(meta["network"])
+    except ValueError as exc:
         raise CheckpointError(f"checkpoint {path} describes an unknown network ({exc})") from None
     if cfg.levels != meta["levels"] or cfg.h_max != meta["h_max"]:
         raise CheckpointError(f"checkpoint {path} metadata disagrees with itself about the height "
                               f"(levels {meta['levels']}, network for {cfg.levels})")
-    if levels is not None and cfg.levels != levels:
-        raise CheckpointError(f"checkpoint {path} was trained for {cfg.levels} levels, not {levels}: "
-                              f"use a checkpoint for {levels} levels")
-    # The shapes the metadata's network needs, from a network on the "meta" device (no memory
-    # allocated), checked against the header before anything is built: a tiny file describing
-    # a huge network is refused without allocating it.
+    if levels is not None:
+        if meta["kind"] == "solo" and cfg.levels != levels:
+            raise CheckpointError(f"checkpoint {path} was trained for {cfg.levels} levels, not {levels}: "
+                                  f"use a checkpoint for {levels} levels")
+        if meta["kind"] == "versus" and levels > cfg.levels:
+            raise CheckpointError(f"checkpoint {path} plays towers of up to {cfg.levels} starting levels, "
+                                  f"not {levels}: train a versus agent with --levels {levels}")
+    return cfg
+
+
+def _check_shapes(path: Path, header: dict[str, Any], cfg: NetConfig, meta: dict[str, Any]) -> None:
+    """Every tensor the header lists is one the metadata's network (or its training state) has, of
+    that shape, in float32; all of the network's are there. Nothing is allocated."""
     try:
         with torch.device("meta"):
-            expected = {k: tuple(v.shape) for k, v in QNetwork(cfg).state_dict().items()}
+            params = QNetwork(cfg).state_dict()
+            trainable = [tuple(p.shape) for p in QNetwork(cfg).parameters()]
     except (ValueError, RuntimeError, TypeError) as exc:
         raise CheckpointError(f"checkpoint {path} describes an impossible network: {exc}") from None
+    expected = {f"net.{k}": tuple(v.shape) for k, v in params.items()}
     try:
-        found = {k: tuple(int(d) for d in v["shape"]) for k, v in header.items() if k != "__metadata__"}
+        found = {k: (tuple(int(d) for d in v["shape"]), v["dtype"]) for k, v in header.items() if k != "__metadata__"}
     except (TypeError, KeyError, ValueError):
         raise CheckpointError(f"checkpoint {path} has a damaged header (tensor shapes)") from None
-    if expected != found:
-        extra = sorted(set(found) - set(expected))
-        lacking = sorted(set(expected) - set(found))
-        wrong = sorted(k for k in set(found) & set(expected) if found[k] != expected[k])
-        parts = []
-        if lacking:
-            parts.append(f"missing {', '.join(lacking[:3])}")
-        if extra:
-            parts.append(f"unexpected {', '.join(extra[:3])}")
-        if wrong:
-            parts.append(", ".join(f"{k} is {found[k]} not {expected[k]}" for k in wrong[:3]))
-        raise CheckpointError(f"checkpoint {path} does not fit the network its metadata describes: {'; '.join(parts)}")
+    has_target = any(k.startswith("target.") for k in found)
+    if has_target:
+        expected.update({f"target.{k}": tuple(v.shape) for k, v in params.items()})
+    problems = []
+    for name, (shape, dtype) in found.items():
+        m = _OPT_NAME.match(name)
+        if m and "optimizer" in meta:
+            pid, key = int(m.group(1)), m.group(2)
+            if pid >= len(trainable):
+                problems.append(f"unexpected {name}")
+            elif shape not in (trainable[pid], (1,)):
+                problems.append(f"{name} is {shape}, not {trainable[pid]}")
+        elif name not in expected:
+            problems.append(f"unexpected {name}")
+        elif shape != expected[name]:
+            problems.append(f"{name} is {shape} not {expected[name]}")
+        if dtype != "F32":
+            problems.append(f"{name} is {dtype}, not F32")
+    lacking = sorted(set(expected) - set(found))
+    if lacking:
+        problems.insert(0, f"missing {', '.join(lacking[:3])}")
+    if problems:
+        raise CheckpointError(f"checkpoint {path} does not fit the network its metadata describes: "
+                              f"{'; '.join(problems[:3])}")
+
+
+def read_checkpoint(path: str | os.PathLike, *, kind: str | None = None, levels: int | None = None) -> Checkpoint:
+    """Load a checkpoint of either kind (or only ``kind``), refusing it unless every guard passes.
+
+    ``levels``: a solo checkpoint must be for exactly that height, a versus one must cover it.
+    """
+    path = Path(path)
+    data = _read(path)
+    header = _header(path, data)
+    meta = _metadata(path, header, kind)
+    cfg = _network_config(path, meta, levels)
+    _check_shapes(path, header, cfg, meta)
     try:
         tensors = st_load(data)
     except (SafetensorError, Exception) as exc:  # safetensors raises several types on damage
-        raise CheckpointError(f"checkpoint {path} is damaged: {exc}") from None
-    if _digest(tensors) != meta["sha256"]:
-        raise CheckpointError(f"checkpoint {path} has been altered: its weights do not match the recorded checksum")
+        raise CheckpointError(f"checkpoint {path} is damaged: {' '.join(str(exc).split())}") from None
+    if digest(tensors) != meta["sha256"]:
+        raise CheckpointError(f"checkpoint {path} has been altered: its tensors do not match the recorded checksum")
+    bad = sorted(k for k, t in tensors.items() if not torch.isfinite(t).all())
+    if bad:
+        raise CheckpointError(f"checkpoint {path} holds non-finite weights ({', '.join(bad[:3])}): "
+                              f"it cannot be played; retrain it")
     net = QNetwork(cfg)
-    if any(not torch.isfinite(t).all() for t in tensors.values() if t.is_floating_point()):
-        raise CheckpointError(f"checkpoint {path} holds non-finite weights")
-    net.load_state_dict(tensors)
+    net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
     net.eval()
-    return net, meta
+    target = {k[7:]: v for k, v in tensors.items() if k.startswith("target.")} or None
+    optimizer = None
+    if "optimizer" in meta and isinstance(meta["optimizer"], dict):
+        state: dict[int, dict[str, torch.Tensor]] = {}
+        for name, v in tensors.items():
+            m = _OPT_NAME.match(name)
+            if m:
+                state.setdefault(int(m.group(1)), {})[m.group(2)] = v.reshape(()) if m.group(2) == "step" else v
+        optimizer = {"state": state, "param_groups": meta["optimizer"].get("param_groups"),
+                     "class": meta["optimizer"].get("class")}
+    return Checkpoint(net, meta, target, optimizer)
+
+
+def load_checkpoint(path: str | os.PathLike, *, kind: str | None = None,
+                    levels: int | None = None) -> tuple[QNetwork, dict[str, Any]]:
+    """``(network in eval mode, metadata)`` of a checkpoint: :func:`read_checkpoint` without the training state."""
+    ck = read_checkpoint(path, kind=kind, levels=levels)
+    return ck.net, ck.metadata

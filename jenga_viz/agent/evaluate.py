@@ -63,6 +63,8 @@ def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules
 
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a whole number >= 1, got {episodes!r}")
+    if agent.kind != "solo":
+        raise ValueError("this is a versus agent: evaluate it with jenga-viz eval --mode versus")
     if agent.levels != levels:
         raise ValueError(f"this agent was trained for {agent.levels} levels, not {levels}: "
                          f"pass a checkpoint for {levels} levels")

@@ -64,7 +64,7 @@ def _latency(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from jenga_viz.agent.dqn import Trainer, make_config
+    from jenga_viz.agent.train import Trainer, make_config
 
     if args.latency:
         return _latency(args)
@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
             summary = trainer.run(on_checkpoint=on_checkpoint)
             runs.append({"seed": seed, "seconds": reached_at[0] if reached_at else None,
                          "reached": bool(reached_at), "steps": summary["steps"], "updates": summary["updates"],
-                         "episodes": summary["episodes"], "greedy_moves": (summary["validation"] or {}).get("moves"),
+                         "games": summary["games"], "greedy_moves": (summary["validation"] or {}).get("moves"),
                          "optimum": summary["optimum"]})
             if not args.json:
                 r = runs[-1]

@@ -1,7 +1,13 @@
-"""``jenga-viz eval``: play an agent greedily and compare it with the solver's optimum.
+"""``jenga-viz eval``: play an agent greedily and measure it with the exact solver.
 
-Without ``--checkpoint`` the shipped checkpoint for the height is used. ``--levels`` takes
-one height, or a list/range (``3-18``) to evaluate each shipped agent in turn.
+Solo (default): the agent's greedy game against the solver's optimum; without
+``--checkpoint`` the shipped checkpoint for the height; ``--levels`` takes one height or a
+list/range (``3-18``) to evaluate each shipped agent in turn.
+
+Versus: the two-player agent against ``--opponent`` (``random``, ``random_safe``,
+``solver`` from positions it calls winning for the agent, ``dqn``): games won and the
+value kept; ``--report`` prints the per-height table of ``docs/versus.md``; with
+``--physics pybullet`` pybullet decides every fall.
 """
 
 from __future__ import annotations
@@ -12,29 +18,70 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--mode", choices=("single", "versus"), default="single",
-                        help="single-player agent vs the optimum (default) or the two-player agent vs an opponent")
+    parser.add_argument("--mode", choices=("solo", "versus"), default="solo",
+                        help="solo: the agent vs the optimum (default); versus: the two-player agent vs an opponent")
     parser.add_argument("--opponent", choices=("random", "random_safe", "solver", "dqn"), default="random",
                         help="versus: the opponent (solver games start from positions it calls winning for the agent)")
-    parser.add_argument("--games", type=int, default=100, help="versus: games to play")
-    parser.add_argument("--levels", required=True, help="tower height, or a range such as 3-18 (shipped agents)")
+    parser.add_argument("--games", type=int, default=100, help="versus: games to play (per height with --report "
+                                                                "or --physics pybullet)")
+    parser.add_argument("--start", choices=("initial", "random", "winning"), default=None,
+                        help="versus: starting positions (default: winning against the solver, random against "
+                             "dqn, else the fresh tower)")
+    parser.add_argument("--report", action="store_true",
+                        help="versus: the per-height table (value kept, games won against random and the solver)")
+    parser.add_argument("--positions", type=int, default=100, help="versus --report: positions per height")
+    parser.add_argument("--levels", required=True, help="tower height, or a range such as 3-18")
     parser.add_argument("--checkpoint", type=Path, default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules")
     parser.add_argument("--episodes", type=int, default=1,
-                        help="games to play (greedy play on the rules is deterministic; pybullet varies by seed)")
-    parser.add_argument("--seed", type=int, default=0, help="first pybullet seed")
+                        help="solo: games to play (greedy play on the rules is deterministic; pybullet varies by seed)")
+    parser.add_argument("--seed", type=int, default=0, help="first pybullet seed (solo), evaluator seed (versus)")
     parser.add_argument("--json", action="store_true", help="print JSON")
 
 
+def _versus(args: argparse.Namespace, heights: list[int]) -> int:
+    from jenga_viz.agent.api import Agent
+    from jenga_viz.agent.matches import (
+        check_levels,
+        evaluate_versus,
+        evaluate_versus_physics,
+        versus_table,
+        versus_table_markdown,
+    )
+
+    check_levels(heights)
+    if args.games < 1:
+        raise ValueError(f"--games must be >= 1, got {args.games}")
+    agent = Agent.load(args.checkpoint, kind="versus") if args.checkpoint else Agent.load(kind="versus")
+    if args.report:
+        table = versus_table(games=args.games, positions=args.positions, levels=heights, seed=args.seed, agent=agent)
+        print(json.dumps(table) if args.json else versus_table_markdown(table))
+        return 0
+    if args.physics == "pybullet":
+        res = evaluate_versus_physics(heights, args.opponent, games=args.games, seed=args.seed, agent=agent)
+        print(json.dumps(res) if args.json else
+              f"versus {args.opponent} on pybullet, levels {heights[0]}-{heights[-1]}: won {res['wins']}/{res['games']}")
+        return 0
+    res = evaluate_versus(heights, args.opponent, games=args.games, seed=args.seed, start=args.start, agent=agent)
+    if args.json:
+        print(json.dumps(res))
+    else:
+        vk = res["value_kept_rate"]
+        print(f"versus {args.opponent} ({res['start']} positions, levels {heights[0]}-{heights[-1]}): "
+              f"won {res['wins']}/{res['games']} (agent first in {res['first_player_games']}); value kept "
+              f"{'n/a' if vk is None else f'{100 * vk:.1f}%'} over {res['value_positions']} winning positions")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
-    if getattr(args, "mode", "single") == "versus":
-        from jenga_viz.agent.versus_cli import run_eval
-        return run_eval(args)
-    from jenga_viz.agent.api import Agent, default_checkpoint
-    from jenga_viz.agent.evaluate import evaluate
     from jenga_viz.commands.solve import parse_levels
 
     heights = parse_levels(args.levels)
+    if args.mode == "versus":
+        return _versus(args, heights)
+    from jenga_viz.agent.api import Agent, default_checkpoint
+    from jenga_viz.agent.evaluate import evaluate
+
     if args.checkpoint is not None and len(heights) > 1:
         raise ValueError("--checkpoint names one agent: give a single --levels with it")
     if args.episodes < 1:
@@ -42,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     results = []
     for levels in heights:
         path = args.checkpoint or default_checkpoint(levels)
-        agent = Agent.load(path, levels=levels)
+        agent = Agent.load(path, levels=levels, kind="solo")
         res = evaluate(agent, levels, episodes=args.episodes, physics=args.physics, seed=args.seed)
         res["checkpoint"] = str(path)
         results.append(res)

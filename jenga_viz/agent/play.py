@@ -1,0 +1,351 @@
+"""The games a trainer plays: many at once, their rewards, and who sits in each seat.
+
+* :class:`RulesGames` -- ``n`` games on :class:`~jenga_viz.batched.BatchedTowers` (the
+  rules, vectorised and proved equal to :class:`~jenga_viz.tower.Tower`);
+  :class:`PhysicsGames` -- ``n`` pybullet towers (the rules decide what is legal, pybullet
+  whether the tower stood). Both present :class:`Games`: ``observe``, ``random_actions``,
+  ``step`` and ``moves``, so the trainer does not care which it plays.
+* Rewards: solo play scores each move by the seed's reward (section 5.3,
+  :func:`seed_rewards`, equal to :func:`jenga_viz.tower.reward`); the two-player game by
+  its outcome from the mover's view (:func:`versus_rewards`: -1 for toppling the tower,
+  +1 for leaving the opponent only toppling moves, 0 otherwise -- the vectorised
+  :func:`jenga_viz.tower.versus_outcome`).
+* :class:`Seats` -- who chooses each move. Solo: the learner, epsilon-greedy. Versus: the
+  learner holds one seat (drawn per game); the other is, drawn per game, the learner
+  itself, the random player, or one of the last few frozen snapshots of the network
+  (the opponent pool), so the learner does not overfit to its own play.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Protocol, Sequence
+
+import numpy as np
+import torch
+
+from jenga_viz.agent.encoding import encode
+from jenga_viz.agent.targets import greedy_actions
+from jenga_viz.batched import BatchedTowers
+from jenga_viz.tower import (
+    PATTERN_CENTRE_ONLY,
+    PATTERN_SIDES_ONLY,
+    Tower,
+    move_from_action,
+    reward,
+    reward_config,
+    versus_outcome,
+)
+
+__all__ = ["GAMES", "EnvStep", "Games", "RulesGames", "PhysicsGames", "Seats", "seed_rewards", "versus_rewards",
+           "q_values"]
+
+#: What a game is scored by: the seed's solo reward, or the two-player outcome.
+GAMES: tuple[str, ...] = ("solo", "versus")
+
+
+def seed_rewards(patterns: np.ndarray, moves: np.ndarray, fell: np.ndarray, goal: np.ndarray,
+                 preset: str = "local") -> np.ndarray:
+    """The section 5.3 reward, vectorised: equal to :func:`jenga_viz.tower.reward` per tower."""
+    cfg = reward_config(preset)
+    centre = (patterns == PATTERN_CENTRE_ONLY).sum(axis=1)
+    sides = (patterns == PATTERN_SIDES_ONLY).sum(axis=1)
+    r = moves + cfg.pattern_weight * (centre - sides)
+    return np.where(fell, cfg.fell, np.where(goal, cfg.goal, r)).astype(np.float32)
+
+
+def versus_rewards(fell: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """The two-player outcome from the mover's view: -1 toppled, +1 the opponent has no safe move, else 0."""
+    return np.where(fell, -1.0, np.where(goal, 1.0, 0.0)).astype(np.float32)
+
+
+@torch.no_grad()
+def q_values(net: torch.nn.Module, patterns: np.ndarray, masks: np.ndarray) -> torch.Tensor:
+    """A network's Q-values for positions given as patterns and the rules' masks."""
+    cfg = net.cfg  # type: ignore[attr-defined]
+    return net(encode(patterns, cfg, masks if cfg.needs_masks else None))
+
+
+@dataclass
+class EnvStep:
+    """One batched step: next positions *before* any reset (for the buffer), rewards, dones."""
+
+    next_patterns: np.ndarray
+    next_masks: np.ndarray
+    rewards: np.ndarray
+    dones: np.ndarray
+    #: (moves the tower stood, return, collapsed) of each game that ended this step, with its index.
+    finished: list[tuple[int, int, float, bool]] = field(default_factory=list)
+
+
+class Games(Protocol):
+    """What a trainer plays: ``n`` games of boards with ``h_max`` rows."""
+
+    n: int
+    h_max: int
+
+    @property
+    def moves(self) -> np.ndarray: ...
+    def observe(self) -> tuple[np.ndarray, np.ndarray]: ...
+    def random_actions(self) -> np.ndarray: ...
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> EnvStep:
+        """Play one move in every game (``active``: only in those games)."""
+    def close(self) -> None: ...
+
+
+class RulesGames:
+    """``n`` games on :class:`BatchedTowers`; a game ends when the tower falls or no safe move is left.
+
+    A new game starts from a fresh tower of a height drawn uniformly from ``levels`` or,
+    with probability ``p_random_start`` (exploring starts), after a random number of
+    random safe moves, so positions late in the game are met at every height.
+    """
+
+    def __init__(self, n: int, levels: Sequence[int], h_max: int, stability: str = "zwick", game: str = "solo",
+                 reward_preset: str = "local", p_random_start: float = 0.0, seed: int = 0) -> None:
+        if game not in GAMES:
+            raise ValueError(f"game must be one of {', '.join(GAMES)}, got {game!r}")
+        self.levels = [int(v) for v in levels]
+        self.towers = BatchedTowers(n, max(self.levels), stability, h_max=h_max)
+        self.n, self.h_max, self.game = n, self.towers.h_max, game
+        self.stability = stability
+        self.preset = reward_preset
+        self.p_random_start = p_random_start
+        self.rng = np.random.default_rng(seed)
+        self.returns = np.zeros(n, dtype=np.float64)
+        # One height and no exploring starts: BatchedTowers.reset is the whole story (fast).
+        self._plain = len(set(self.levels)) == 1 and p_random_start == 0
+        if not self._plain:
+            for i in range(n):
+                self._new_game(i)
+
+    @property
+    def moves(self) -> np.ndarray:
+        return self.towers.moves
+
+    def _new_game(self, i: int) -> None:
+        rng = self.rng
+        tower = Tower.initial(int(rng.choice(self.levels)), self.stability)
+        if rng.random() < self.p_random_start:
+            for _ in range(int(rng.integers(0, 4 * tower.height + 1))):
+                safe = tower.safe_moves()
+                nxt = tower.play(safe[rng.integers(len(safe))]) if safe else tower
+                if not nxt.has_safe_move():
+                    break
+                tower = nxt
+        self.towers.set_tower(i, tower)
+
+    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.towers.patterns.copy(), self.towers.action_masks()
+
+    def random_actions(self) -> np.ndarray:
+        return self.towers.sample_actions(self.rng)
+
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> EnvStep:
+        res = self.towers.step(np.asarray(actions, dtype=np.int64), active)
+        if res.illegal.any():  # the agent masks; reaching this is a bug, not a lesson
+            raise RuntimeError(f"illegal action chosen for towers {np.flatnonzero(res.illegal)[:5]}")
+        pats = self.towers.patterns.copy()
+        masks = self.towers.action_masks()
+        if self.game == "solo":
+            r = seed_rewards(pats, self.towers.moves, res.collapsed, res.goal, self.preset)
+        else:
+            r = versus_rewards(res.collapsed, res.goal)
+        done = res.collapsed | res.goal
+        self.returns += r
+        # "moves" reported = moves the tower survived (a toppling move does not count).
+        finished = [(int(i), int(self.towers.moves[i] - res.collapsed[i]), float(self.returns[i]),
+                     bool(res.collapsed[i])) for i in np.flatnonzero(done)]
+        if done.any():
+            if self._plain:
+                self.towers.reset(done)
+            else:
+                for i in np.flatnonzero(done):
+                    self._new_game(int(i))
+            self.returns[done] = 0.0
+        return EnvStep(pats, masks, r, done, finished)
+
+    def close(self) -> None:
+        pass
+
+
+class PhysicsGames:
+    """``n`` pybullet towers (slow: for fine-tuning and evaluation). The rules decide what is legal,
+    pybullet whether the tower stood; the game also ends when the rules see no safe move."""
+
+    def __init__(self, n: int, levels: Sequence[int], h_max: int, stability: str = "zwick", game: str = "solo",
+                 reward_preset: str = "local", p_random_start: float = 0.0, seed: int = 0) -> None:
+        from jenga_viz.physics import PhysicsTower  # lazy: pybullet only when asked for
+
+        if game not in GAMES:
+            raise ValueError(f"game must be one of {', '.join(GAMES)}, got {game!r}")
+        self._cls = PhysicsTower
+        self.n, self.levels, self.stability, self.game = n, [int(v) for v in levels], stability, game
+        self.h_max = h_max
+        self.preset = reward_preset
+        self.rng = np.random.default_rng(seed)
+        self._seed = seed
+        self.games = 0
+        self._moves = np.zeros(n, dtype=np.int64)
+        self.returns = np.zeros(n, dtype=np.float64)
+        self.towers = [self._fresh() for _ in range(n)]
+
+    @property
+    def moves(self) -> np.ndarray:
+        return self._moves
+
+    def _fresh(self):
+        self.games += 1
+        levels = int(self.rng.choice(self.levels))
+        return self._cls.from_tower(Tower.initial(levels, self.stability), seed=self._seed * 100_003 + self.games)
+
+    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+        pats = np.zeros((self.n, self.h_max), dtype=np.uint8)
+        masks = np.zeros((self.n, 3 * self.h_max), dtype=bool)
+        for i, sim in enumerate(self.towers):
+            t = sim.tower
+            pats[i, : t.height] = t.levels[: self.h_max]
+            masks[i] = t.action_mask(self.h_max)
+        return pats, masks
+
+    def random_actions(self) -> np.ndarray:
+        out = np.full(self.n, -1, dtype=np.int64)
+        for i, sim in enumerate(self.towers):
+            legal = np.flatnonzero(sim.tower.action_mask(self.h_max))
+            if legal.size:
+                out[i] = self.rng.choice(legal)
+        return out
+
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> EnvStep:
+        rewards = np.zeros(self.n, dtype=np.float32)
+        done = np.zeros(self.n, dtype=bool)
+        for i, a in enumerate(actions):
+            if active is not None and not active[i]:
+                continue
+            result = self.towers[i].extract(move_from_action(int(a), self.h_max))
+            self._moves[i] += 1
+            after = self.towers[i].tower
+            verdict = versus_outcome(after, fell=result.collapsed)  # the physics decides the fall
+            if self.game == "solo":
+                rewards[i] = reward(after, int(self._moves[i]), verdict.over and not verdict.mover_lost, self.preset)
+            else:
+                rewards[i] = -1.0 if verdict.mover_lost else (1.0 if verdict.over else 0.0)
+            done[i] = verdict.over
+        pats, masks = self.observe()
+        self.returns += rewards
+        finished = []
+        for i in np.flatnonzero(done):
+            fell = bool(self.towers[i].tower.collapsed)
+            finished.append((int(i), int(self._moves[i]) - fell, float(self.returns[i]), fell))
+            self.towers[i].close()
+            self.towers[i] = self._fresh()
+            self._moves[i] = 0
+            self.returns[i] = 0.0
+        return EnvStep(pats, masks, rewards, done, finished)
+
+    def close(self) -> None:
+        for t in self.towers:
+            t.close()
+
+
+class Seats:
+    """Who chooses the move in each of ``n`` games, and with which network.
+
+    Solo (``two_player=False``): the learner, always. Versus: ``learner_seat[i]`` (0 or 1:
+    whether the learner moves on even or odd moves of game ``i``) and ``opponent[i]``:
+    :data:`SELF` (the learner's own network), :data:`RANDOM` (uniform legal moves) or
+    ``2 + k`` (snapshot ``k`` of the pool, greedy, exploring ``snapshot_explore`` of its moves).
+    """
+
+    SELF, RANDOM = 0, 1
+
+    def __init__(self, n: int, two_player: bool, rng: np.random.Generator, p_self: float = 0.5,
+                 p_random: float = 0.2, pool_size: int = 6, snapshot_explore: float = 0.05) -> None:
+        self.n, self.two_player, self.rng = n, two_player, rng
+        self.p_self, self.p_random, self.pool_size = p_self, p_random, pool_size
+        self.snapshot_explore = snapshot_explore
+        self.learner_seat = np.zeros(n, np.int64)
+        self.opponent = np.zeros(n, np.int64)
+        self.pool: list[torch.nn.Module] = []
+        #: Per opponent kind (RANDOM, or 2 for the pool): 1/0 for the learner's recent wins.
+        self.results: dict[int, list[int]] = {self.RANDOM: [], 2: []}
+        if two_player:
+            self.new_games(np.arange(n))
+
+    def snapshot(self, net: torch.nn.Module) -> None:
+        """Freeze a copy of ``net`` into the opponent pool (the oldest leaves when it is full)."""
+        if not self.two_player:
+            return
+        snap = copy.deepcopy(net).eval()
+        self.pool.append(snap)
+        if len(self.pool) > self.pool_size:
+            self.pool.pop(0)
+            older = self.opponent >= 2
+            self.opponent[older] = np.maximum(self.opponent[older] - 1, 2)
+
+    def new_games(self, games: np.ndarray) -> None:
+        """Draw the seats of the games that just (re)started."""
+        if not self.two_player:
+            return
+        for i in np.asarray(games, dtype=np.int64):
+            self.learner_seat[i] = self.rng.integers(2)
+            u = self.rng.random()
+            if u < self.p_self or (not self.pool and u >= self.p_self + self.p_random):
+                self.opponent[i] = self.SELF
+            elif u < self.p_self + self.p_random:
+                self.opponent[i] = self.RANDOM
+            else:
+                self.opponent[i] = 2 + self.rng.integers(len(self.pool))
+
+    def learner_moves(self, moves: np.ndarray) -> np.ndarray:
+        """``(n,)`` bool: the learner makes the next move of each game (``moves`` made so far)."""
+        if not self.two_player:
+            return np.ones(self.n, dtype=bool)
+        return (np.asarray(moves) % 2) == self.learner_seat
+
+    def act(self, net: torch.nn.Module, obs: np.ndarray, masks: np.ndarray, random_actions: np.ndarray,
+            moves: np.ndarray, epsilon: float) -> tuple[np.ndarray, np.ndarray]:
+        """The moves of every game and whether each was the current network's greedy choice.
+
+        With probability ``epsilon`` a seat of the learner's network plays ``random_actions``;
+        the random player always does; a snapshot seat plays its own greedy move, or a
+        random one ``snapshot_explore`` of the time. Returns ``(actions, greedy)``.
+        """
+        if epsilon >= 1.0:
+            return random_actions, np.zeros(self.n, dtype=bool)
+        greedy = greedy_actions(q_values(net, obs, masks), masks)
+        explore = self.rng.random(self.n) < epsilon
+        actions = greedy
+        if self.two_player:
+            learner = self.learner_moves(moves)
+            theirs = ~learner
+            for k in np.unique(self.opponent[theirs]):
+                if k >= 2:
+                    sel = np.flatnonzero(theirs & (self.opponent == k))
+                    snap = self.pool[int(k) - 2]
+                    actions[sel] = greedy_actions(q_values(snap, obs[sel], masks[sel]), masks[sel])
+            explore |= theirs & (self.opponent == self.RANDOM)
+            explore |= theirs & (self.opponent >= 2) & (self.rng.random(self.n) < self.snapshot_explore)
+            on_policy = ~explore & (learner | (self.opponent == self.SELF))
+        else:
+            on_policy = ~explore
+        return np.where(explore, random_actions, actions), on_policy
+
+    def record(self, finished: list[tuple[int, int, float, bool]], rewards: np.ndarray,
+               learner_moved: np.ndarray) -> None:
+        """Note who won each game that ended (versus: per opponent kind, the last 500)."""
+        if not self.two_player:
+            return
+        for i, *_ in finished:
+            won = (rewards[i] > 0) == bool(learner_moved[i])
+            kind = int(self.opponent[i])
+            if kind >= self.RANDOM:
+                results = self.results[self.RANDOM if kind == self.RANDOM else 2]
+                results.append(int(won))
+                del results[:-500]
+
+    def win_rate(self, kind: int) -> float:
+        """The learner's recent win rate against the random player (``RANDOM``) or the pool (``2``)."""
+        r = self.results[kind]
+        return float(np.mean(r)) if r else float("nan")

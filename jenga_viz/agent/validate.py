@@ -1,0 +1,148 @@
+"""How a trainer scores its network while it learns (the score a checkpoint records).
+
+* :class:`GreedyGame` (solo): one greedy game on the rules engine from a fresh tower;
+  the score is the moves it made before the tower fell or no safe move was left, out
+  of the solver's optimum.
+* :class:`ValueKept` (versus): a fixed set of positions from random games at every
+  height that the solver calls winning for the player to move; the score is the share
+  where the network's greedy move keeps the win. The solver only scores; it never
+  provides a training label.
+
+Both take the network as it is (``validate(net) -> dict``, with ``"score"``) and know
+their ``optimum`` (the best score there is), so a trainer can stop at it.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+import torch
+
+from jenga_viz.agent.encoding import towers_to_arrays
+from jenga_viz.agent.play import q_values, seed_rewards
+from jenga_viz.agent.targets import greedy_actions
+from jenga_viz.batched import BatchedTowers
+from jenga_viz.tower import Move, Tower, move_from_action
+
+__all__ = ["Validator", "GreedyGame", "ValueKept", "play_greedy", "validation_positions"]
+
+
+class Validator(Protocol):
+    """Scores a network; ``optimum`` is the best score there is (None: unknown)."""
+
+    optimum: float | None
+    #: One line: what the score measures (stored in the checkpoint).
+    description: str
+    #: The metrics log's name for the score.
+    metric: str
+
+    def validate(self, net: torch.nn.Module) -> dict[str, Any]: ...
+
+
+@torch.no_grad()
+def play_greedy(net: torch.nn.Module, levels: int, stability: str = "zwick",
+                reward_preset: str = "local") -> dict[str, Any]:
+    """One greedy game on the rules engine from a fresh tower: moves (that left it standing), return, collapsed."""
+    towers = BatchedTowers(1, levels, stability, h_max=net.cfg.h_max)  # type: ignore[attr-defined]
+    total = 0.0
+    while True:
+        masks = towers.action_masks()
+        a = greedy_actions(q_values(net, towers.patterns, masks), masks)
+        if a[0] < 0:
+            return {"moves": int(towers.moves[0]), "return": total, "collapsed": bool(towers.collapsed[0])}
+        res = towers.step(a)
+        total += float(seed_rewards(towers.patterns, towers.moves, res.collapsed, res.goal, reward_preset)[0])
+        if res.collapsed[0] or res.goal[0]:
+            fell = bool(res.collapsed[0])
+            return {"moves": int(towers.moves[0]) - fell, "return": total, "collapsed": fell}
+
+
+class GreedyGame:
+    """Solo: one greedy game from a fresh tower; score = moves made (the optimum: the solver's)."""
+
+    metric = "eval/greedy_moves"
+
+    def __init__(self, levels: int, stability: str = "zwick", reward_preset: str = "local") -> None:
+        from jenga_viz.solver import max_moves
+
+        self.levels, self.stability, self.reward_preset = levels, stability, reward_preset
+        self.optimum = max_moves(Tower.initial(levels, stability)) if stability == "zwick" else None
+        self.description = f"moves of one greedy game from a fresh {levels}-level tower on the rules engine"
+
+    def validate(self, net: torch.nn.Module) -> dict[str, Any]:
+        was_training = net.training
+        net.eval()
+        try:
+            game = play_greedy(net, self.levels, self.stability, self.reward_preset)
+        finally:
+            net.train(was_training)
+        return {"score": game["moves"], "eval/greedy_moves": game["moves"], "eval/greedy_return": game["return"],
+                **game}
+
+
+def _random_game_positions(levels: int, rng: np.random.Generator, count: int,
+                           safe_only: bool = False) -> list[Tower]:
+    """Positions (standing, a safe move left) met in games of uniformly random legal moves
+    (``safe_only``: random safe moves, so games run to the end and late positions are met too)."""
+    out: list[Tower] = []
+    while len(out) < count:
+        t = Tower.initial(levels)
+        game: list[Tower] = []
+        while not t.collapsed and t.has_safe_move():
+            game.append(t)
+            moves = t.safe_moves() if safe_only else t.legal_moves()
+            t = t.play(moves[rng.integers(len(moves))])
+        # Spread over the game rather than only its early plies.
+        take = rng.permutation(len(game))[: max(1, len(game) // 4)]
+        out.extend(game[i] for i in sorted(take))
+    return out[:count]
+
+
+def validation_positions(levels: Sequence[int], per_height: int, seed: int,
+                         safe_only: bool = False) -> tuple[list[Tower], list[set[Move]]]:
+    """Winning positions (for the player to move) from random games at every height, with their
+    winning moves (solver)."""
+    from jenga_viz import solver
+
+    rng = np.random.default_rng(seed)
+    towers, winning = [], []
+    for n in levels:
+        got = 0
+        for tower in _random_game_positions(n, rng, max(4 * per_height, 40), safe_only):
+            a = solver.analyse(tower)
+            if a.mover_wins:
+                towers.append(tower)
+                winning.append(set(a.winning_moves))
+                got += 1
+                if got >= per_height:
+                    break
+    return towers, winning
+
+
+class ValueKept:
+    """Versus: the share of fixed winning positions where the greedy move keeps the win (optimum 1)."""
+
+    metric = "eval/value_kept"
+    optimum = 1.0
+
+    def __init__(self, levels: Sequence[int], per_height: int = 30, seed: int = 12345) -> None:
+        self.levels = list(levels)
+        self.towers, self.winning = validation_positions(self.levels, per_height, seed)
+        self.description = (f"value kept on {per_height} winning positions per height {self.levels[0]}-"
+                            f"{self.levels[-1]} from random games (solver verdicts)")
+
+    @torch.no_grad()
+    def validate(self, net: torch.nn.Module) -> dict[str, Any]:
+        if not self.towers:
+            return {"score": float("nan"), "eval/value_kept": float("nan")}
+        h = net.cfg.h_max  # type: ignore[attr-defined]
+        patterns, masks = towers_to_arrays(self.towers, h)
+        was_training = net.training
+        net.eval()
+        try:
+            best = greedy_actions(q_values(net, patterns, masks), masks)
+        finally:
+            net.train(was_training)
+        kept = float(np.mean([move_from_action(int(a), h) in w for a, w in zip(best, self.winning)]))
+        return {"score": kept, "eval/value_kept": kept, "positions": len(self.towers)}
