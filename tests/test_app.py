@@ -431,12 +431,20 @@ def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
     p, session = connect(app)
     with p:
         assert app.trainer.wait_for_checkpoints(2, 60), app.trainer.text()
-        p.wait_until(lambda: any("DQN from trainer" in t for t in p.markdown()), 10)
-        info = app.agents.get()
-        assert not info.is_fallback and info.metadata["levels"] == 4
+        # The page keeps playing the best agent (the shipped 14-of-14 one: a trainer checkpoint
+        # replaces it only by validating better) and shows the trainer's latest beside it.
+        p.wait_until(lambda: any("Latest trainer checkpoint: step" in t for t in p.markdown()), 10)
+        best, latest = app.agents.get(), app.agents.latest()
+        assert "shipped" in best.label and best.metadata["validation_score"] == 14
+        assert latest is not None and "trainer" in latest.label and latest.metadata["levels"] == 4
+        assert session.agent_info() is best
         p.wait_until(lambda: any("Training" in t and "checkpoints" in t for t in p.markdown()), 10)
         # (The probe does not decode the plot's binary arrays: read what the tab's plot holds.)
         p.wait_until(lambda: len(session.panels.plot.data[0]) >= 1, 10)  # the validation plot got data
+        # The person can choose the latest checkpoint instead.
+        p.set_value("GuiDropdownMessage", "Play with", "latest")
+        p.wait_until(lambda: any("(playing it)" in t for t in p.markdown()), 10)
+        assert "trainer" in session.agent_info().label
         p.press("Agent move")
         p.wait_until(lambda: "Moves: 1" in p.status(), 10)
         assert session.moves[0][1] == "the agent (DQN)"
@@ -447,13 +455,46 @@ def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
         assert app.trainer.wait_for_checkpoints(n + 1, 60)
         # The resumed run started where the pause left the checkpoint: nothing trained meanwhile.
         assert f"resumed at step {paused_at})" in app.trainer.text(), (paused_at, app.trainer.text())
-        # A damaged file where the trainer writes: the page keeps the agent it has.
+        # A damaged file where the trainer writes: the page keeps the agents it has.
         p.press("Pause training")
         p.wait_until(lambda: app.trainer.paused and not app.trainer.running, 20)
-        before = app.agents.get()
+        before, before_latest = app.agents.get(), app.agents.latest()
         app.trainer.out.write_bytes(b"damaged")
         app.new_checkpoint(app.trainer.out, {})
-        assert app.agents.get() is before
+        assert app.agents.get() is before and app.agents.latest() is before_latest
+
+
+def test_the_page_keeps_the_best_validated_agent(tmp_path):
+    """AgentSlot.offer with real checkpoint files: a trainer checkpoint is always the latest,
+    and the best only when it validates strictly better than the best so far."""
+    from jenga_viz.agent.checkpoint import save_checkpoint
+    from jenga_viz.agent.network import NetConfig, QNetwork
+    from jenga_viz.app.players import AgentSlot
+
+    def checkpoint(name: str, score: int):
+        return save_checkpoint(tmp_path / name, QNetwork(NetConfig.for_levels(4)), {"validation_score": score})
+
+    from jenga_viz.agent.api import default_checkpoint
+
+    slot = AgentSlot()
+    shipped = slot.load(default_checkpoint(4), "shipped", levels=4)   # what the server does at start
+    assert shipped.metadata["validation_score"] == 14 and slot.latest() is None
+    worse = checkpoint("worse.safetensors", 9)
+    latest, became_best = slot.offer(worse, "trainer")
+    assert not became_best and slot.get() is shipped and slot.latest() is latest
+    assert slot.for_levels(4) is shipped and slot.for_levels(4, "latest") is latest
+    assert slot.for_levels(5, "latest").metadata["levels"] == 5   # the latest is for 4 levels only
+    latest, became_best = slot.offer(checkpoint("tie.safetensors", 14), "trainer")
+    assert not became_best and slot.get() is shipped      # a tie keeps the incumbent
+
+    empty = AgentSlot(use_shipped=False)
+    first, became_best = empty.offer(worse, "trainer")    # no agent yet: the first checkpoint is the best
+    assert became_best and empty.get().metadata["validation_score"] == 9
+    _, became_best = empty.offer(checkpoint("better.safetensors", 12), "trainer")
+    assert became_best and empty.get().metadata["validation_score"] == 12
+    with pytest.raises(ValueError):
+        empty.offer(tmp_path / "missing.safetensors", "trainer")
+    assert empty.get().metadata["validation_score"] == 12
 
 
 def test_a_checkpoint_write_that_fails_is_a_warning_and_training_goes_on(make_app, tmp_path):

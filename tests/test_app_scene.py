@@ -69,7 +69,6 @@ def test_a_toppling_move_in_the_rules_view_animates_a_fall():
 
 
 def test_physics_bodies_match_the_rules_view_at_rest():
-    pytest.importorskip("pybullet")
     from jenga_viz.app.backends import PhysicsBackend
 
     phys = PhysicsBackend(Tower.initial(3))

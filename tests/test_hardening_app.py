@@ -23,7 +23,6 @@ from pathlib import Path
 import msgspec
 import pytest
 
-pytest.importorskip("viser")
 from jenga_viz.app.probe import Probe  # noqa: E402
 from jenga_viz.benchmarks.load import ServerProcess  # noqa: E402
 
@@ -331,7 +330,6 @@ def _running(pids: list[int]) -> list[int]:
 def test_a_stopped_server_leaves_no_physics_process_behind(how: str) -> None:
     """Each pybullet game is a child process (a forkserver's child): however the server
     ends, none of them may keep running and eat the machine."""
-    pytest.importorskip("pybullet")
     import signal
 
     from jenga_viz.benchmarks.procfs import descendants

@@ -17,7 +17,6 @@ import time
 
 import pytest
 
-pytest.importorskip("viser")
 from jenga_viz.app.physics_process import live_games  # noqa: E402
 from jenga_viz.app.probe import Probe  # noqa: E402
 from jenga_viz.app.server import JengaApp  # noqa: E402
@@ -65,7 +64,6 @@ def agent_move_fails_and_is_rebuilt(p: Probe, session, backend) -> dict:
 
 
 def test_an_exploding_simulation_is_caught_rebuilt_and_never_streamed(app_factory) -> None:
-    pytest.importorskip("pybullet")
     app = app_factory(physics="pybullet", levels=4)
     p, session = connect(app)
     try:
@@ -92,7 +90,6 @@ def test_an_exploding_simulation_is_caught_rebuilt_and_never_streamed(app_factor
 def test_a_killed_physics_process_is_reported_and_the_game_rebuilt(app_factory) -> None:
     """A pybullet game is its own process: if it dies (OOM killer, segfault), the tab says so,
     rebuilds the world from the rules state and plays on; the dead process is reaped."""
-    pytest.importorskip("pybullet")
     app = app_factory(physics="pybullet", levels=4)
     p, session = connect(app)
     try:
@@ -117,7 +114,8 @@ def _training_text(p: Probe) -> str:
 
 @pytest.fixture
 def failing_trainer(monkeypatch):
-    api = pytest.importorskip("jenga_viz.agent.api")
+    from jenga_viz.agent import train as api
+
     calls = {"n": 0}
     real_run = api.Trainer.run
 
@@ -168,7 +166,6 @@ def _settled(app, timeout: float = 20.0) -> bool:
 def test_a_tab_closed_while_its_game_is_built_leaves_nothing_behind(app_factory) -> None:
     """viser runs connect and disconnect as separate jobs: a tab that goes away while its
     physics game is still starting must not keep a session, a physics slot or a process."""
-    pytest.importorskip("pybullet")
     app = app_factory(physics="pybullet", levels=4, physics_cap=1)
     for delay in (0.05, 0.15, 0.3, 0.5, 0.8):
         p = Probe("127.0.0.1", app.config.port)
@@ -185,7 +182,6 @@ def test_a_tab_closed_while_its_game_is_built_leaves_nothing_behind(app_factory)
 def test_callbacks_that_arrive_after_the_tab_closed_start_nothing(app_factory) -> None:
     """A click or New game viser queued before the tab went away may still run: it must not
     build a game (a physics process nobody owns) or touch the closed one."""
-    pytest.importorskip("pybullet")
     app = app_factory(physics="pybullet", levels=4)
     p, session = connect(app)
     p.close()
@@ -198,7 +194,6 @@ def test_callbacks_that_arrive_after_the_tab_closed_start_nothing(app_factory) -
 
 
 def test_a_physics_process_that_stops_answering_is_killed_and_the_game_rebuilt(app_factory, monkeypatch) -> None:
-    pytest.importorskip("pybullet")
     from jenga_viz.app import physics_process
 
     monkeypatch.setattr(physics_process, "REPLY_TIMEOUT_S", 2.0)  # the real limit is 30 s

@@ -13,7 +13,6 @@ import sys
 
 import pytest
 
-pytest.importorskip("viser")
 pytestmark = pytest.mark.timeout(240)
 
 

@@ -19,7 +19,6 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-pytest.importorskip("viser")
 from jenga_viz.app.panels import MAX_LEVELS, MIN_LEVELS, MODES  # noqa: E402
 from jenga_viz.app.players import STRENGTHS  # noqa: E402
 from jenga_viz.app.probe import Probe  # noqa: E402

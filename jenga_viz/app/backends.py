@@ -251,24 +251,3 @@ class PhysicsBackend:
 
     def close(self) -> None:
         self._sim.close()
-
-
-def physics_available() -> str | None:
-    """``None`` when pybullet games can be made, else why not."""
-    try:
-        import jenga_viz.physics  # noqa: F401
-    except ImportError as exc:
-        return f"the physics module is not available ({exc})"
-    return None
-
-
-def make_backend(kind: str, tower: Tower, extract_mode: str = "teleport", seed: int = 0) -> Backend:
-    """A backend of ``kind`` (``"pybullet"`` or ``"rules"``) mirroring ``tower``."""
-    if kind == PHYSICS:
-        # In a child process: pybullet holds the GIL while it steps (see physics_process).
-        from jenga_viz.app.physics_process import ProcessPhysicsBackend
-
-        return ProcessPhysicsBackend(tower, extract_mode, seed)
-    if kind == RULES:
-        return RulesBackend(tower)
-    raise ValueError(f"unknown physics {kind!r}: choose pybullet or rules")

@@ -1,24 +1,20 @@
 """One browser tab's control panel (viser GUI): status, buttons, overlays, training.
 
-Only layout and wiring live here; every decision is the session's. Every input is a
+Only layout lives here: :class:`Panels` builds the handles and shows what it is given;
+the session wires the handles' callbacks and makes every decision. Every input is a
 button, a choice from a fixed list, a bounded number, or layout text that the
 rules engine validates; nothing typed in the page names a file or runs code.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES
+from jenga_viz.app.config import AGENT_CHOICES, MAX_LEVELS, MIN_LEVELS, MODES
 from jenga_viz.app.players import STRENGTHS
 
-if TYPE_CHECKING:  # pragma: no cover
-    from jenga_viz.app.session import GameSession
-
-MODES = ("Solo", "Versus", "Watch")
-MIN_LEVELS, MAX_LEVELS = 3, 18
+__all__ = ["Panels", "q_colour", "legend_html", "MODES", "MIN_LEVELS", "MAX_LEVELS"]
 
 
 def q_colour(t: float) -> tuple[int, int, int]:
@@ -43,12 +39,10 @@ def legend_html(lo: float, hi: float) -> str:
 
 
 class Panels:
-    """The GUI handles of one tab, wired to ``session``."""
+    """The GUI handles of one tab (the session wires their callbacks)."""
 
-    def __init__(self, gui, session: "GameSession", *, levels: int, physics: str, extract: str,
-                 training: bool) -> None:
+    def __init__(self, gui, *, levels: int, physics: str, extract: str, training: bool) -> None:
         self.gui = gui
-        s = session
         gui.set_panel_label("jenga-viz")
         with gui.add_folder("Game"):
             self.status = gui.add_markdown("Loading the tower…")
@@ -81,34 +75,19 @@ class Panels:
         with gui.add_folder("Agent"):
             self.agent_info = gui.add_markdown("")
             self.plot = None
-            self.pause = self.resume = None
+            self.pause = self.resume = self.agent_choice = None
             if training:
+                self.agent_choice = gui.add_dropdown(
+                    "Play with", AGENT_CHOICES, initial_value="best",
+                    hint="best: the best validated agent so far (shipped or trained); latest: the trainer's "
+                         "newest checkpoint")
                 self.train_info = gui.add_markdown("Training: starting…")
                 self.plot = gui.add_uplot(
                     (np.zeros(0), np.zeros(0)),
-                    ({"label": "episodes"}, {"label": "validation moves", "stroke": "#b5651d", "width": 2}),
-                    title="Validation moves vs episodes", aspect=1.6)
+                    ({"label": "games"}, {"label": "validation moves", "stroke": "#b5651d", "width": 2}),
+                    title="Validation moves vs games", aspect=1.6)
                 self.pause = gui.add_button("Pause training")
                 self.resume = gui.add_button("Resume training", disabled=True)
-
-        self.agent_move.on_click(lambda _e: s.agent_move())
-        self.hint.on_click(lambda _e: s.show_hint())
-        self.undo.on_click(lambda _e: s.undo())
-        self.q_toggle.on_update(lambda _e: s.set_q_overlay(self.q_toggle.value is True))
-        self.mode.on_update(lambda e: e.client is not None and s.set_mode(self.mode.value))
-        self.strength.on_update(lambda e: e.client is not None and s.set_strength(self.strength.value))
-        self.speed.on_update(lambda e: e.client is not None and s.set_speed(self.speed.value))
-        self.levels.on_update(lambda e: e.client is not None and s.set_levels(self.levels.value))
-        # The session checks every value: a hand-made message can put anything in a control.
-        self.new_game.on_click(lambda _e: s.new_game(self.levels.value, self.physics.value, self.extract.value))
-        # Only the person's changes count: a value the session sets itself fires on_update too.
-        self.physics.on_update(lambda e: e.client is not None and s.set_engine(self.physics.value))
-        self.extract.on_update(lambda e: e.client is not None and s.set_extract(self.extract.value))
-        self.export.on_click(lambda _e: s.export_layout())
-        self.import_.on_click(lambda _e: s.import_layout(self.layout.value))
-        if self.pause is not None:
-            self.pause.on_click(lambda _e: s.pause_training(True))
-            self.resume.on_click(lambda _e: s.pause_training(False))
 
     def show_q(self, legend: str | None, top: str) -> None:
         if legend is None:
@@ -127,11 +106,11 @@ class Panels:
         self.hint_text.content = text
         self.hint_text.visible = bool(text)
 
-    def set_training(self, text: str, episodes: list[float], scores: list[float], paused: bool) -> None:
+    def set_training(self, text: str, games: list[float], scores: list[float], paused: bool) -> None:
         if self.plot is None:
             return
         self.train_info.content = text
-        if len(episodes) >= 1:
-            self.plot.data = (np.asarray(episodes, dtype=float), np.asarray(scores, dtype=float))
+        if len(games) >= 1:
+            self.plot.data = (np.asarray(games, dtype=float), np.asarray(scores, dtype=float))
         self.pause.disabled = paused
         self.resume.disabled = not paused

@@ -1,9 +1,13 @@
-"""Who chooses moves besides the person: the DQN agent, a random player, the solver.
+"""Who chooses moves besides the person: the DQN agents, a random player, the solver.
 
-The app knows nothing of how the agent was trained: it loads checkpoints through
-``jenga_viz.agent.api`` and asks for Q-values and greedy moves. When no trained
-agent is available, the "agent" is a random legal-move player and every label in
-the page says so; it never shows Q-values it does not have.
+The app knows nothing of how the agents were trained: it loads checkpoints through
+``jenga_viz.agent.api.Agent`` (both kinds: solo and versus) and asks for Q-values and
+greedy moves. When no trained agent is available, the "agent" is a random legal-move
+player and every label in the page says so; it never shows Q-values it does not have.
+
+With the background trainer the page keeps the *best* validated agent so far (shipped
+or trained: a trainer checkpoint replaces it only when its validation score is higher)
+and shows the trainer's *latest* checkpoint beside it; a tab can choose to play the latest.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ STRENGTHS = ("random", "DQN", "perfect")
 
 @dataclass(frozen=True)
 class AgentInfo:
-    """The agent the page uses now, and how to describe it."""
+    """An agent the page uses, and how to describe it."""
 
     agent: Any | None           #: a ``jenga_viz.agent.api.Agent``, or None for the random fallback
     label: str                  #: one line for the page
@@ -32,13 +36,19 @@ class AgentInfo:
     def is_fallback(self) -> bool:
         return self.agent is None
 
+    @property
+    def score(self) -> float | None:
+        """The validation score its checkpoint records (None: none recorded)."""
+        v = self.metadata.get("validation_score")
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
 
-def load_agent(path: str | Path, levels: int | None = None) -> Any:
+
+def load_agent(path: str | Path, levels: int | None = None, kind: str | None = "solo") -> Any:
     """Load a checkpoint (for ``levels`` levels, if given); ``ValueError`` (the agent
     module's ``CheckpointError``) saying what is wrong. Loading runs no code (safetensors)."""
     from jenga_viz.agent.api import Agent  # torch is imported only when an agent is needed
 
-    return Agent.load(Path(path), levels=levels)
+    return Agent.load(Path(path), levels=levels, kind=kind)
 
 
 def describe(agent: Any, source: str) -> str:
@@ -51,13 +61,19 @@ def describe(agent: Any, source: str) -> str:
     return ", ".join(parts)
 
 
+def _info(agent: Any, source: str, version: int) -> AgentInfo:
+    return AgentInfo(agent, describe(agent, source), dict(getattr(agent, "metadata", {}) or {}), version)
+
+
 class AgentSlot:
     """The agents all tabs share; swapped whole, under a lock, when a checkpoint lands.
 
-    The *primary* agent comes from ``--checkpoint``, the background trainer, or the
-    shipped checkpoint for ``--levels``. A game of another height uses the shipped
-    agent for that height when there is one (loaded once, on first use), else the
-    primary one.
+    * the *best* solo agent (:meth:`get`): ``--checkpoint``, else the shipped one for
+      ``--levels``, replaced by a trainer checkpoint only when it validates better;
+    * the trainer's *latest* checkpoint (:meth:`latest`), shown beside it and played by
+      tabs that choose "latest";
+    * per other height, the shipped solo agent (loaded on first use);
+    * the versus agent (:meth:`versus`, the shipped ``versus.safetensors``, loaded on first use).
     """
 
     FALLBACK_LABEL = "No trained agent loaded: the agent plays random legal moves (fallback)"
@@ -65,16 +81,26 @@ class AgentSlot:
     def __init__(self, use_shipped: bool = True) -> None:
         self._lock = threading.Lock()
         self._info = AgentInfo(None, self.FALLBACK_LABEL)
+        self._latest: AgentInfo | None = None
         self._shipped: dict[int, AgentInfo | None] = {}
         self._use_shipped = use_shipped
+        self._versus: tuple[AgentInfo | None, str] | None = None
 
     def get(self) -> AgentInfo:
-        """The primary agent."""
+        """The best agent."""
         with self._lock:
             return self._info
 
-    def for_levels(self, levels: int) -> AgentInfo:
-        """The agent for a game that started with ``levels`` levels."""
+    def latest(self) -> AgentInfo | None:
+        """The trainer's latest checkpoint (None before the first)."""
+        with self._lock:
+            return self._latest
+
+    def for_levels(self, levels: int, choice: str = "best") -> AgentInfo:
+        """The agent for a game that started with ``levels`` levels (``choice``: best or latest)."""
+        latest = self.latest()
+        if choice == "latest" and latest is not None and latest.metadata.get("levels") == levels:
+            return latest
         primary = self.get()
         if primary.agent is not None and primary.metadata.get("levels") == levels:
             return primary
@@ -84,51 +110,52 @@ class AgentSlot:
                 path = default_checkpoint(levels) if self._use_shipped else None
                 if path is not None:
                     try:
-                        agent = load_agent(path, levels)
-                        self._shipped[levels] = AgentInfo(agent, describe(agent, f"shipped {path.name}"),
-                                                          dict(getattr(agent, "metadata", {}) or {}))
+                        self._shipped[levels] = _info(load_agent(path, levels), f"shipped {path.name}", 0)
                     except ValueError:
                         pass  # a damaged shipped file: fall back to the primary agent
             shipped = self._shipped[levels]
         return shipped if shipped is not None else primary
 
     def swap(self, agent: Any, source: str) -> AgentInfo:
+        """Put ``agent`` in place as the best one."""
         with self._lock:
-            self._info = AgentInfo(agent, describe(agent, source), dict(getattr(agent, "metadata", {}) or {}),
-                                   self._info.version + 1)
+            self._info = _info(agent, source, self._info.version + 1)
             return self._info
 
     def load(self, path: str | Path, source: str | None = None, levels: int | None = None) -> AgentInfo:
-        """Load and swap in ``path``; on failure keep the current agent and raise ``ValueError``."""
+        """Load and swap in ``path`` as the best agent; on failure keep the current one and raise ``ValueError``."""
         agent = load_agent(path, levels)
         return self.swap(agent, source or Path(path).name)
 
-
-class VersusSlot:
-    """The two-player agent (self-play DQN, ``checkpoints/versus.safetensors``) all tabs
-    share, loaded once on first use; if it cannot be loaded, why not."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._agent: Any | None = None
-        self._why = ""
-        self._tried = False
-
-    def get(self) -> tuple[Any | None, str]:
+    def offer(self, path: str | Path, source: str, levels: int | None = None) -> tuple[AgentInfo, bool]:
+        """A trainer checkpoint: it becomes the latest, and the best too when it validates better
+        than the best so far (or there is none). Returns ``(latest, became_best)``; on failure
+        nothing changes and ``ValueError`` says why."""
+        agent = load_agent(path, levels)
         with self._lock:
-            if not self._tried:
-                self._tried = True
-                from jenga_viz.agent.versus import VersusAgent
+            version = max(self._info.version, self._latest.version if self._latest else 0) + 1
+            self._latest = _info(agent, source, version)
+            best = self._info
+            better = best.agent is None or (self._latest.score is not None
+                                            and (best.score is None or self._latest.score > best.score))
+            if better:
+                self._info = _info(agent, source, version)
+            return self._latest, better
 
+    def versus(self) -> tuple[AgentInfo | None, str]:
+        """The two-player agent, or None and why it could not be loaded."""
+        with self._lock:
+            if self._versus is None:
                 try:
-                    self._agent = VersusAgent.load()
+                    agent = load_agent(versus_checkpoint(), kind="versus")
+                    self._versus = (_info(agent, "shipped versus.safetensors", 0), "")
                 except (ValueError, OSError) as exc:
-                    self._why = f"no versus agent could be loaded ({exc})"
-            return self._agent, self._why
+                    self._versus = (None, f"no versus agent could be loaded ({exc})")
+            return self._versus
 
 
 def default_checkpoint(levels: int) -> Path | None:
-    """The shipped checkpoint for ``levels``, if the agent module has one on disk."""
+    """The shipped solo checkpoint for ``levels``, if the agent module has one on disk."""
     from jenga_viz.agent.api import default_checkpoint as dc
 
     try:
@@ -136,6 +163,13 @@ def default_checkpoint(levels: int) -> Path | None:
     except (ValueError, OSError):
         return None
     return path if path.exists() else None
+
+
+def versus_checkpoint() -> Path:
+    """The shipped versus checkpoint's path."""
+    from jenga_viz.agent.api import default_checkpoint as dc
+
+    return Path(dc(kind="versus"))
 
 
 def q_values(info: AgentInfo, tower: Tower) -> tuple[dict[Move, float] | None, str]:
@@ -192,22 +226,22 @@ def perfect_move(tower: Tower, rng: random.Random) -> tuple[Move | None, str]:
     return random_move(tower, rng), "perfect (solver: only toppling moves are left)"
 
 
-def versus_dqn_move(versus: VersusSlot, info: AgentInfo, tower: Tower,
+def versus_dqn_move(versus: tuple[AgentInfo | None, str], info: AgentInfo, tower: Tower,
                     rng: random.Random) -> tuple[Move | None, str]:
-    """The self-play versus agent's greedy move; the single-player agent where it cannot play."""
-    agent, why = versus.get()
-    if agent is not None:
-        try:
-            move = agent.best_move(tower)
-            return (int(move[0]), int(move[1])), "versus DQN"
-        except ValueError as exc:
-            why = str(exc)
+    """The self-play versus agent's greedy move (``versus``: :meth:`AgentSlot.versus`); the
+    single-player agent where it cannot play."""
+    agent_info, why = versus
+    if agent_info is not None:
+        move, who = agent_move(agent_info, tower, rng)
+        if who == "DQN":
+            return move, "versus DQN"
+        why = who
     move, who = agent_move(info, tower, rng)
     return move, f"{who}; {why}"
 
 
 def opponent_move(strength: str, info: AgentInfo, tower: Tower, rng: random.Random,
-                  versus: VersusSlot | None = None) -> tuple[Move | None, str]:
+                  versus: tuple[AgentInfo | None, str] | None = None) -> tuple[Move | None, str]:
     """A Versus opponent's move at ``strength`` (``random``, ``DQN`` or ``perfect``).
 
     ``DQN`` is the self-play versus agent when ``versus`` is given, else the single-player one."""

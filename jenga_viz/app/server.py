@@ -11,48 +11,17 @@ from __future__ import annotations
 import errno
 import socket
 import threading
-from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Any
 
 from jenga_viz.app import players
-from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES, physics_available
-from jenga_viz.app.panels import MAX_LEVELS, MIN_LEVELS
+from jenga_viz.app.backends import PHYSICS
+from jenga_viz.app.config import AppConfig
+from jenga_viz.app.engine import physics_available
+from jenga_viz.app.session import GameSession
+from jenga_viz.app.training import TrainerService, TrainingState
 
-if TYPE_CHECKING:  # pragma: no cover
-    from jenga_viz.app.session import GameSession
-    from jenga_viz.app.training import TrainerService
-
-
-@dataclass(frozen=True)
-class AppConfig:
-    """Everything ``jenga-viz serve`` can be told."""
-
-    levels: int = 18
-    host: str = "127.0.0.1"
-    port: int = 8080
-    checkpoint: Path | None = None
-    train: bool = False
-    physics: str = PHYSICS
-    extract: str = "teleport"
-    #: Most tabs running a pybullet game at once (each costs a core while a move plays out).
-    physics_cap: int = 4
-    #: Trainer options for tests and benchmarks (e.g. a short ``eval_every``); not on the command line.
-    train_options: tuple[tuple[str, object], ...] = ()
-    #: Where the background trainer writes its checkpoint (default: a folder under the temp dir).
-    train_dir: Path | None = None
-
-    def validate(self) -> None:
-        if not MIN_LEVELS <= self.levels <= MAX_LEVELS:
-            raise ValueError(f"--levels {self.levels} is out of range: choose {MIN_LEVELS} to {MAX_LEVELS}")
-        if not 0 < self.port < 65536:
-            raise ValueError(f"--port {self.port} is out of range: choose 1 to 65535")
-        if self.physics not in (PHYSICS, RULES):
-            raise ValueError(f"--physics {self.physics!r}: choose pybullet or rules")
-        if self.extract not in EXTRACT_MODES:
-            raise ValueError(f"--extract {self.extract!r}: choose one of {', '.join(EXTRACT_MODES)}")
-        if self.physics_cap < 0:
-            raise ValueError("the physics cap must be >= 0")
+__all__ = ["AppConfig", "JengaApp", "free_port", "check_port_free"]
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -86,8 +55,7 @@ class JengaApp:
     def __init__(self, config: AppConfig) -> None:
         config.validate()
         self.config = config
-        self.agents = players.AgentSlot()
-        self.versus = players.VersusSlot()  # the two-player agent, loaded on first Versus move
+        self.agents = players.AgentSlot()  # the solo agents (best and latest) and the versus one
         self.trainer: TrainerService | None = None
         self.server = None
         self.sessions: dict[int, GameSession] = {}
@@ -116,25 +84,47 @@ class JengaApp:
                       "the agent plays random legal moves")
 
     def new_checkpoint(self, path: Path, metadata: dict | None = None) -> None:
-        """A checkpoint appeared (from the trainer): swap it in, or keep the old agent and say why."""
+        """A checkpoint appeared (from the trainer): it becomes the latest, and the agent the page
+        plays if it validates better than the best so far; a damaged one is refused with a reason."""
         try:
-            info = self.agents.load(path, source=f"trainer ({Path(path).name})", levels=self.config.levels)
+            self.agents.offer(path, source=f"trainer ({Path(path).name})", levels=self.config.levels)
             why = ""
         except Exception as exc:  # a damaged file must never take the app down
-            info = self.agents.get()
-            why = f"{Path(path).name} could not be loaded ({exc}); keeping {info.label}."
+            why = f"{Path(path).name} could not be loaded ({exc}); keeping {self.agents.get().label}."
+        self._each_session(lambda s: s.agent_changed(why))
+
+    def _each_session(self, call) -> None:
         for s in self.live_sessions():
             try:
-                s.agent_changed(why)
+                call(s)
             except Exception:  # one dead tab must not stop the others hearing of it
                 pass
 
+    # the trainer's listener, and what sessions ask of it ----------------------------------
+    def training_changed(self, state: TrainingState) -> None:
+        self._each_session(lambda s: s.show_training(state))
+
+    def training_checkpoint(self, path: Path, metadata: dict[str, Any]) -> None:
+        self.new_checkpoint(path, metadata)
+
+    def training_warning(self, message: str) -> None:
+        """A write failed (full disk, read-only folder): training goes on; every tab is told."""
+        self._each_session(lambda s: s.notify("Training: a write failed", f"{message[0].upper()}{message[1:]}.",
+                                              "yellow", 10))
+
+    def training_state(self) -> TrainingState | None:
+        return None if self.trainer is None else self.trainer.state()
+
+    def set_training_paused(self, paused: bool) -> None:
+        if self.trainer is not None:
+            self.trainer.set_paused(paused)
+
     # sessions -----------------------------------------------------------------------
-    def live_sessions(self) -> list["GameSession"]:
+    def live_sessions(self) -> list[GameSession]:
         with self._lock:
             return list(self.sessions.values())
 
-    def acquire_physics(self, session: "GameSession") -> str | None:
+    def acquire_physics(self, session: GameSession) -> str | None:
         """Take a physics slot for ``session``; ``None`` on success, else why not."""
         if self._physics_missing is not None:
             return f"Pybullet games are not available: {self._physics_missing}."
@@ -148,7 +138,7 @@ class JengaApp:
             self._physics_holders.add(cid)
             return None
 
-    def release_physics(self, session: "GameSession") -> None:
+    def release_physics(self, session: GameSession) -> None:
         self.release_physics_id(session.client.client_id)
 
     def release_physics_id(self, client_id: int) -> None:
@@ -161,8 +151,6 @@ class JengaApp:
             return len(self._physics_holders)
 
     def _on_connect(self, client) -> None:
-        from jenga_viz.app.session import GameSession
-
         cid = client.client_id
         try:
             session = GameSession(client, self)
@@ -204,9 +192,9 @@ class JengaApp:
 
         check_port_free(self.config.host, self.config.port)
         if self.config.train:
-            from jenga_viz.app.training import TrainerService
-
-            self.trainer = TrainerService(self, self.config.train_dir, **dict(self.config.train_options))
+            self.trainer = TrainerService(self.config.levels, self.config.train_dir, self.config.checkpoint,
+                                          **dict(self.config.train_options))
+            self.trainer.add_listener(self)
         from jenga_viz.app import client_errors
 
         client_errors.install()  # a hostile page must not fill the log with viser's tracebacks

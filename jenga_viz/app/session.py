@@ -14,18 +14,18 @@ import random
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable, TypeGuard
+from typing import Callable, Protocol, TypeGuard
 
 import numpy as np
 
 from jenga_viz.app import players
-from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES, Backend, MoveOutcome, make_backend
-from jenga_viz.app.panels import MAX_LEVELS, MIN_LEVELS, MODES, Panels, legend_html, q_colour
+from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES, Backend, MoveOutcome
+from jenga_viz.app.config import AGENT_CHOICES, MAX_LEVELS, MIN_LEVELS, MODES, AppConfig
+from jenga_viz.app.engine import make_backend
+from jenga_viz.app.panels import Panels, legend_html, q_colour
 from jenga_viz.app.scene import GREY, TowerScene
-from jenga_viz.tower import Move, Tower
-
-if TYPE_CHECKING:  # pragma: no cover
-    from jenga_viz.app.server import JengaApp
+from jenga_viz.app.training import TrainingState
+from jenga_viz.tower import Move, Tower, versus_outcome
 
 DISPLAY_FPS = 30.0
 SPEED_MIN, SPEED_MAX = 0.25, 4.0
@@ -67,10 +67,24 @@ def fmt_move(move: Move) -> str:
     return f"level {move[0]}, slot {move[1]}"
 
 
+class SessionHost(Protocol):
+    """What a session needs of the server that hosts it (and nothing more)."""
+
+    config: AppConfig
+    agents: players.AgentSlot
+
+    def acquire_physics(self, session: "GameSession") -> str | None:
+        """Take a physics slot for ``session``; ``None`` on success, else why not."""
+    def release_physics(self, session: "GameSession") -> None: ...
+    def training_state(self) -> TrainingState | None:
+        """The background trainer's state, or None when the server does not train."""
+    def set_training_paused(self, paused: bool) -> None: ...
+
+
 class GameSession:
     """The game in one tab. Created on connect, closed on disconnect."""
 
-    def __init__(self, client, app: "JengaApp") -> None:
+    def __init__(self, client, app: SessionHost) -> None:
         self.client = client
         self.app = app
         cfg = app.config
@@ -93,20 +107,46 @@ class GameSession:
         self._watch_stop = threading.Event()
         self._watch_thread: threading.Thread | None = None
         self._agent_version = -1
+        self.agent_choice = "best"
         self.backend: Backend | None = None
         self.scene = TowerScene(client, self._on_block_click)
-        self.panels = Panels(client.gui, self, levels=cfg.levels, physics=cfg.physics, extract=cfg.extract,
-                             training=app.trainer is not None)
+        training = app.training_state()
+        self.panels = Panels(client.gui, levels=cfg.levels, physics=cfg.physics, extract=cfg.extract,
+                             training=training is not None)
+        self._wire(self.panels)
         kind = self._claim_engine(cfg.physics, announce=True)
         self._start(Tower.initial(cfg.levels), kind)
         try:
             self.scene.frame_camera(cfg.levels)
             self.agent_changed("")
-            if app.trainer is not None:
-                app.trainer.refresh_session(self)
+            if training is not None:
+                self.show_training(training)
         except BaseException:
             self.close()  # the game's physics process and slot must not outlive a failed start
             raise
+
+    def _wire(self, pn: Panels) -> None:
+        """The panel's controls call the session; only the person's changes count (a value the
+        session sets itself fires ``on_update`` too), and the session checks every value."""
+        pn.agent_move.on_click(lambda _e: self.agent_move())
+        pn.hint.on_click(lambda _e: self.show_hint())
+        pn.undo.on_click(lambda _e: self.undo())
+        pn.q_toggle.on_update(lambda _e: self.set_q_overlay(pn.q_toggle.value is True))
+        pn.mode.on_update(lambda e: e.client is not None and self.set_mode(pn.mode.value))
+        pn.strength.on_update(lambda e: e.client is not None and self.set_strength(pn.strength.value))
+        pn.speed.on_update(lambda e: e.client is not None and self.set_speed(pn.speed.value))
+        pn.levels.on_update(lambda e: e.client is not None and self.set_levels(pn.levels.value))
+        pn.new_game.on_click(lambda _e: self.new_game(pn.levels.value, pn.physics.value, pn.extract.value))
+        pn.physics.on_update(lambda e: e.client is not None and self.set_engine(pn.physics.value))
+        pn.extract.on_update(lambda e: e.client is not None and self.set_extract(pn.extract.value))
+        pn.export.on_click(lambda _e: self.export_layout())
+        pn.import_.on_click(lambda _e: self.import_layout(pn.layout.value))
+        if pn.pause is not None and pn.resume is not None:
+            pn.pause.on_click(lambda _e: self.pause_training(True))
+            pn.resume.on_click(lambda _e: self.pause_training(False))
+        if pn.agent_choice is not None:
+            choice = pn.agent_choice
+            choice.on_update(lambda e: e.client is not None and self.set_agent_choice(choice.value))
 
     # helpers --------------------------------------------------------------------
     @property
@@ -193,11 +233,12 @@ class GameSession:
 
     # agent updates (from the server) -----------------------------------------------
     def agent_info(self) -> players.AgentInfo:
-        """The agent for this game's height."""
-        return self.app.agents.for_levels(self.start_levels)
+        """The agent for this game's height (the best one, or the trainer's latest if chosen)."""
+        return self.app.agents.for_levels(self.start_levels, self.agent_choice)
 
     def agent_changed(self, why: str) -> None:
-        """A checkpoint arrived (or failed to): show which agent plays here, and why not the new one."""
+        """A checkpoint arrived (or failed to): show which agent plays here, the trainer's latest
+        beside it, and why not the new one."""
         info = self.agent_info()
         self._agent_version = info.version
         text = f"**Agent:** {info.label}"
@@ -205,6 +246,15 @@ class GameSession:
             md = info.metadata
             text += f"\n\nversion {info.version} · levels {md.get('levels', '?')} · step {md.get('step', '?')}" \
                     f" · validation score {md.get('validation_score', '?')}"
+        latest = self.app.agents.latest()
+        if self.panels.agent_choice is not None:
+            if latest is None:
+                text += "\n\nLatest trainer checkpoint: none yet"
+            else:
+                md = latest.metadata
+                text += (f"\n\nLatest trainer checkpoint: step {md.get('step', '?')} · validation score "
+                         f"{md.get('validation_score', '?')}"
+                         + (" (playing it)" if info is latest else " (not playing: the agent above plays)"))
         self.panels.agent_info.content = text
         if why:
             self.notify("Checkpoint not loaded", why, "red", 15)
@@ -257,18 +307,23 @@ class GameSession:
         self.history.append(before)
         self.moves.append((move, who))
         self.note = out.note
-        if out.collapsed:
+        if self.mode == "Versus":
+            # The two-player rule, decided by the rules (the physics says whether it fell).
+            verdict = versus_outcome(out.tower, fell=out.collapsed)
+            if verdict.over:
+                you = who == "you"
+                if verdict.mover_lost:
+                    why = f" ({out.tower.failure})" if out.tower.failure else ""
+                    self.game_over = ("You toppled the tower: the agent wins" if you
+                                      else "The agent toppled the tower: you win") + why
+                else:
+                    left = "no legal move" if not out.tower.legal_moves() else "only toppling moves"
+                    self.game_over = (f"The agent is left with {left}: you win" if you
+                                      else f"You are left with {left}: the agent wins")
+        elif out.collapsed:
             why = f" ({out.tower.failure})" if out.tower.failure else ""
-            if self.mode == "Versus":
-                self.game_over = ("You toppled the tower: the agent wins" if who == "you"
-                                  else "The agent toppled the tower: you win") + why
-            else:
-                best = "" if self.start_optimum is None else f" (optimum {self.start_optimum})"
-                self.game_over = f"The tower fell after {len(self.moves)} moves{best}{why}"
-        elif self.mode == "Versus" and not self.tower.has_safe_move():
-            # Whoever is left with only toppling moves loses (the two-player rule).
-            self.game_over = ("The agent is left with only toppling moves: you win" if who == "you"
-                              else "You are left with only toppling moves: the agent wins")
+            best = "" if self.start_optimum is None else f" (optimum {self.start_optimum})"
+            self.game_over = f"The tower fell after {len(self.moves)} moves{best}{why}"
         elif not self.tower.legal_moves():
             self.game_over = "No legal move is left"
         self._refresh()
@@ -331,7 +386,8 @@ class GameSession:
     def _opponent_turn(self) -> None:
         """The agent's turn in Versus; the status then says whether it kept a winning position."""
         before = self.tower
-        move, who = players.opponent_move(self.strength, self.agent_info(), before, self.rng, self.app.versus)
+        move, who = players.opponent_move(self.strength, self.agent_info(), before, self.rng,
+                                          self.app.agents.versus())
         if move is None:
             self.game_over = "The agent has no legal move: you win"
             self._refresh()
@@ -347,7 +403,7 @@ class GameSession:
         try:
             if self.mode == "Versus":
                 move, who = players.opponent_move(self.strength, self.agent_info(), self.tower, self.rng,
-                                                  self.app.versus)
+                                                  self.app.agents.versus())
             else:
                 move, who = players.agent_move(self.agent_info(), self.tower, self.rng)
             if move is None:
@@ -598,8 +654,22 @@ class GameSession:
             self.busy.release()
 
     def pause_training(self, pause: bool) -> None:
-        if self.app.trainer is not None:
-            self.app.trainer.set_paused(pause)
+        self.app.set_training_paused(pause)
+
+    def show_training(self, state: TrainingState) -> None:
+        """The trainer's state changed: the training line, the plot and the buttons."""
+        if not self.closed:
+            self.panels.set_training(state.text, state.games, state.scores, state.paused)
+
+    def set_agent_choice(self, choice: object) -> None:
+        """The "Play with" control: the best validated agent, or the trainer's latest checkpoint."""
+        control = self.panels.agent_choice
+        if not is_choice(choice, AGENT_CHOICES):
+            self._refuse_setting("Play with", choice, f"one of {', '.join(AGENT_CHOICES)}", control,
+                                 self.agent_choice)
+            return
+        self.agent_choice = choice
+        self.agent_changed("")
 
     def close(self) -> None:
         """The tab went away: stop watching, free the physics slot."""
