@@ -58,9 +58,10 @@ class NStepBackups:
         self.obs_mask = np.zeros((n_envs, n, 3 * h_max), dtype=bool)
         self.act = np.zeros((n_envs, n), dtype=np.int64)
         self.ret = np.zeros((n_envs, n), dtype=np.float64)
-        self.pow = np.zeros((n_envs, n), dtype=np.float64)
+        self.length = np.zeros((n_envs, n), dtype=np.int64)   # moves collected by each pending backup
         self.count = np.zeros(n_envs, dtype=np.int64)
         self._slots = np.arange(n)
+        self._pows = self.per_ply ** np.arange(n + 1)          # (sign * gamma) ** k
 
     def _flush(self, envs: np.ndarray, bootstrap: bool, boot_obs: np.ndarray, boot_mask: np.ndarray) -> Transitions:
         """Every pending transition of ``envs`` leaves: bootstrapping at ``boot_*[env]`` with
@@ -69,7 +70,7 @@ class NStepBackups:
         live = (self._slots[:, None] < self.count[None, envs])
         slot, which = np.nonzero(live)
         e = envs[which]
-        pow_ = self.pow[e, slot]
+        pow_ = self._pows[self.length[e, slot]]
         return Transitions(self.obs[e, slot], self.obs_mask[e, slot], self.act[e, slot], self.ret[e, slot],
                            pow_ if bootstrap else np.zeros_like(pow_), boot_obs[e], boot_mask[e])
 
@@ -87,16 +88,17 @@ class NStepBackups:
         e = np.arange(len(actions))
         c = self.count
         self.obs[e, c], self.obs_mask[e, c], self.act[e, c] = obs, obs_mask, actions
-        self.ret[e, c], self.pow[e, c] = 0.0, 1.0
+        self.ret[e, c], self.length[e, c] = 0.0, 0
         c += 1
         live = self._slots[None, :] < c[:, None]
-        self.ret += np.where(live, self.pow * np.asarray(rewards, dtype=np.float64)[:, None], 0.0)
-        self.pow = np.where(live, self.pow * self.per_ply, self.pow)
+        self.ret += np.where(live, self._pows[self.length] * np.asarray(rewards, dtype=np.float64)[:, None], 0.0)
+        self.length += live
         full = np.flatnonzero(~dones & (c == self.n))
         if full.size:  # the oldest move of these games has its n rewards: it leaves
             out.append(Transitions(self.obs[full, 0], self.obs_mask[full, 0], self.act[full, 0],
-                                   self.ret[full, 0], self.pow[full, 0], next_obs[full], next_mask[full]))
-            for arr in (self.obs, self.obs_mask, self.act, self.ret, self.pow):
+                                   self.ret[full, 0], self._pows[self.length[full, 0]], next_obs[full],
+                                   next_mask[full]))
+            for arr in (self.obs, self.obs_mask, self.act, self.ret, self.length):
                 arr[full, :-1] = arr[full, 1:]
             c[full] -= 1
         ended = np.flatnonzero(dones)
