@@ -32,3 +32,28 @@ def app_factory():
     yield make
     for a in apps:
         a.stop()
+
+
+@pytest.fixture(scope="session")
+def random_positions():
+    """``make(count, seed, heights=(6, 19))``: standing positions with a safe move left, from
+    games of random legal moves at starting heights drawn from ``range(*heights)``."""
+    import numpy as np
+
+    from jenga_viz.tower import Tower
+
+    def make(count: int, seed: int = 0, heights: tuple[int, int] = (6, 19)) -> list[Tower]:
+        rng = np.random.default_rng(seed)
+        out = []
+        while len(out) < count:
+            t = Tower.initial(int(rng.integers(*heights)))
+            for _ in range(int(rng.integers(0, 60))):
+                legal = t.legal_moves()
+                nxt = t.play(legal[rng.integers(len(legal))])
+                if nxt.collapsed or not nxt.has_safe_move():
+                    break
+                t = nxt
+            out.append(t)
+        return out
+
+    return make

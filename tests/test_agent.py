@@ -338,22 +338,6 @@ def test_trainer_runs_in_a_thread_and_stops_on_request(tmp_path):
 
 # --- the versus network: the same QNetwork with the shared head ---------------------------
 
-def _random_towers(count: int, seed: int = 0, heights: tuple[int, int] = (6, 19)) -> list[Tower]:
-    """Standing positions with a safe move left, from games of random legal moves."""
-    rng = np.random.default_rng(seed)
-    out = []
-    while len(out) < count:
-        t = Tower.initial(int(rng.integers(*heights)))
-        for _ in range(int(rng.integers(0, 60))):
-            legal = t.legal_moves()
-            nxt = t.play(legal[rng.integers(len(legal))])
-            if nxt.collapsed or not nxt.has_safe_move():
-                break
-            t = nxt
-        out.append(t)
-    return out
-
-
 def test_solo_and_versus_are_one_network_with_one_trunk_and_one_heu_scaling():
     solo, versus = QNetwork(NetConfig.for_levels(18)), QNetwork(NetConfig.for_versus(18))
     for net in (solo, versus):
@@ -395,10 +379,10 @@ def test_removal_table_says_what_each_removal_does():
     assert topples[sides, 0] and topples[sides, 2] and topples[centre, 1]
 
 
-def test_untrained_versus_agent_never_picks_an_illegal_move_and_ranks_them_all():
+def test_untrained_versus_agent_never_picks_an_illegal_move_and_ranks_them_all(random_positions):
     torch.manual_seed(0)
     agent = Agent(QNetwork(NetConfig.for_versus(18)), {"kind": "versus"})
-    towers = _random_towers(80, seed=2)
+    towers = random_positions(80, seed=2)
     for t, move in zip(towers, agent.best_moves(towers)):
         assert t.is_legal(move), (t.layout(), move)
     ranked = agent.ranked_moves(towers[0])

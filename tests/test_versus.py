@@ -15,22 +15,6 @@ from jenga_viz.agent.network import NetConfig, QNetwork
 from jenga_viz.tower import Tower
 
 
-def _random_towers(count: int, seed: int = 0) -> list[Tower]:
-    """Standing positions from games of random legal moves at heights 6..18."""
-    rng = np.random.default_rng(seed)
-    out = []
-    while len(out) < count:
-        t = Tower.initial(int(rng.integers(6, 19)))
-        for _ in range(int(rng.integers(0, 60))):
-            legal = t.legal_moves()
-            nxt = t.play(legal[rng.integers(len(legal))])
-            if nxt.collapsed or not nxt.has_safe_move():
-                break
-            t = nxt
-        out.append(t)
-    return out
-
-
 # --- the evaluator's counting ----------------------------------------------------------------
 
 class _Scripted(Agent):
@@ -110,14 +94,14 @@ def test_evaluator_refuses_bad_input():
 
 # --- the shipped checkpoint -----------------------------------------------------------------
 
-def test_shipped_versus_checkpoint_loads_small_and_plays_legal_moves():
+def test_shipped_versus_checkpoint_loads_small_and_plays_legal_moves(random_positions):
     path = default_checkpoint(kind="versus")
     assert path.stat().st_size < 5 * 1024 * 1024
     agent = Agent.load(kind="versus")
     assert agent.kind == "versus" and agent.metadata["heights"] == list(range(6, 19))
     assert agent.metadata["step"] > 0 and agent.metadata["validation_score"] >= 0.99
     assert agent.net.cfg == NetConfig.for_versus(18)   # the one QNetwork, the versus head
-    for t in _random_towers(30, seed=5):
+    for t in random_positions(30, seed=5):
         assert t.is_legal(agent.best_move(t))
 
 

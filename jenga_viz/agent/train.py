@@ -345,19 +345,20 @@ class MetricsLog:
         if self._tb is not None:
             self._tb.add_scalar(name, value, step)
 
-    def flush(self) -> None:
+    def _file_op(self, op: Callable[[Any], None]) -> None:
+        """``op(file)``, dropping the file (with one warning) if the write fails."""
         if self._f is not None:
             try:
-                self._f.flush()
+                op(self._f)
             except OSError as exc:
                 self._drop(exc)
 
+    def flush(self) -> None:
+        self._file_op(lambda f: f.flush())
+
     def close(self) -> None:
-        if self._f is not None:
-            try:
-                self._f.close()
-            except OSError as exc:
-                self._drop(exc)
+        self._file_op(lambda f: f.close())
+        self._f = None
         if self._tb is not None:
             self._tb.close()
 
