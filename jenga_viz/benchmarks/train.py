@@ -4,7 +4,8 @@ only checkpoints after at least ``min_updates`` (1,000) gradient updates -- the 
 own stopping rule, since an untrained network can play one perfect game by luck.
 
 The clock starts before the network is built and stops when that checkpoint is on disk.
-Several repeats (different seeds) give a median.
+Several repeats (different seeds) give a median. Wall seconds move with the machine's load;
+the process's CPU seconds over the same span (``cpu_seconds``) do not, much.
 """
 
 from __future__ import annotations
@@ -75,31 +76,37 @@ def run(args: argparse.Namespace) -> int:
         for seed in range(args.repeats):
             out = Path(tmp) / f"bench-{seed}.safetensors"
             reached_at: list[float] = []
-            start = time.perf_counter()
+            cpu_at: list[float] = []
+            start, cpu_start = time.perf_counter(), time.process_time()
             cfg = make_config("tuned", levels=args.levels, seed=seed, total_steps=args.max_steps,
                               stop_at_optimum=True, out=str(out), threads=args.threads)
             trainer = Trainer(cfg)
 
-            def on_checkpoint(path: Path, meta: dict, trainer=trainer, start=start, cfg=cfg) -> None:
+            def on_checkpoint(path: Path, meta: dict, trainer=trainer, start=start, cfg=cfg,
+                              cpu_start=cpu_start) -> None:
                 # A checkpoint counts once it is learnt (>= min_updates), as the trainer's stop rule:
                 # an untrained network can play one perfect game by luck.
                 if (not reached_at and meta["validation_score"] == trainer.optimum
                         and meta["updates"] >= cfg.min_updates):
                     reached_at.append(time.perf_counter() - start)
+                    cpu_at.append(time.process_time() - cpu_start)
 
             summary = trainer.run(on_checkpoint=on_checkpoint)
             runs.append({"seed": seed, "seconds": reached_at[0] if reached_at else None,
+                         "cpu_seconds": cpu_at[0] if cpu_at else None,
                          "reached": bool(reached_at), "steps": summary["steps"], "updates": summary["updates"],
                          "games": summary["games"], "greedy_moves": (summary["validation"] or {}).get("moves"),
                          "optimum": summary["optimum"]})
             if not args.json:
                 r = runs[-1]
-                print(f"seed {seed}: {'%.1f s' % r['seconds'] if r['reached'] else 'not reached'} "
+                print(f"seed {seed}: {'%.1f s (%.1f s CPU)' % (r['seconds'], r['cpu_seconds']) if r['reached'] else 'not reached'} "
                       f"({r['steps']} steps, {r['updates']} updates, greedy {r['greedy_moves']}/{r['optimum']})")
     done = [r["seconds"] for r in runs if r["reached"]]
     result = {
         "target": "train", "levels": args.levels, "preset": "tuned", "repeats": args.repeats,
         "median_seconds": statistics.median(done) if len(done) == len(runs) else None,
+        "median_cpu_seconds": (statistics.median(r["cpu_seconds"] for r in runs)
+                               if len(done) == len(runs) else None),
         "reached": len(done), "runs": runs,
         "machine": {"cpus": os.cpu_count(), "torch_threads": args.threads, "load_avg": os.getloadavg(),
                     "processor": platform.processor() or platform.machine(), "torch": torch.__version__},
