@@ -78,11 +78,15 @@ def test_steps_are_environment_moves_in_both_modes(tmp_path, capsys, mode):
 
 @pytest.mark.parametrize("mode", ["solo", "versus"])
 def test_preset_eval_every_and_threads_are_honoured(tmp_path, capsys, mode):
+    saved = torch.get_num_threads()
     torch.set_num_threads(2)
     out = tmp_path / "c.safetensors"
-    assert main(["train", "--mode", mode, "--levels", "6", "--steps", "1024", "--eval-every", "256",
-                 "--preset", "seed", "--threads", "1", "--out", str(out), "--no-progress", "--json"]) == 0
-    assert torch.get_num_threads() == 2, "the trainer did not restore torch's thread count"
+    try:
+        assert main(["train", "--mode", mode, "--levels", "6", "--steps", "1024", "--eval-every", "256",
+                     "--preset", "seed", "--threads", "1", "--out", str(out), "--no-progress", "--json"]) == 0
+        assert torch.get_num_threads() == 2, "the trainer did not restore torch's thread count"
+    finally:
+        torch.set_num_threads(saved)
     options = read_metadata(out)["options"]
     assert (options["optimizer"], options["n_step"], options["double"], options["huber"]) == ("rmsprop", 1, False,
                                                                                               False)

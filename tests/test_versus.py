@@ -160,3 +160,14 @@ def test_cli_versus_refuses_an_unknown_height_in_one_line(capsys):
     assert main(["eval", "--mode", "versus", "--levels", "19", "--games", "2"]) == 2
     err = capsys.readouterr().err
     assert "outside what the versus model covers" in err and "Traceback" not in err and len(err.splitlines()) == 1
+
+
+def test_the_evaluator_leaves_torchs_thread_count_as_it_found_it():
+    saved = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        evaluate_versus(6, "random", games=2, agent=_Scripted(lambda t: t.legal_moves()[0]))
+        value_kept_on_random_positions(6, 4, agent=_Scripted(lambda t: t.legal_moves()[0]))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(saved)

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Iterable, Sequence
+from contextlib import contextmanager
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -37,6 +38,17 @@ OPPONENTS: tuple[str, ...] = ("random", "random_safe", "solver", "dqn")
 STARTS: tuple[str, ...] = ("initial", "random", "winning")
 #: The starting heights the shipped model was trained on.
 TRAINED_LEVELS: tuple[int, ...] = tuple(range(6, 19))
+
+
+@contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    """One torch thread while the games are played (small batches; a shared machine), then as before."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def check_levels(levels: int | Iterable[int]) -> list[int]:
@@ -121,8 +133,6 @@ def evaluate_versus(levels: int | Iterable[int], opponent: str = "random", games
     "value_positions", "per_height", ...}``; the rate is ``None`` when the agent never faced
     a winning position. ``wins`` counts the games whose last move the verdict gave to the agent.
     """
-    from jenga_viz import solver
-
     heights = check_levels(levels)
     if opponent not in OPPONENTS:
         raise ValueError(f"unknown opponent {opponent!r}: choose one of {', '.join(OPPONENTS)}")
@@ -131,8 +141,15 @@ def evaluate_versus(levels: int | Iterable[int], opponent: str = "random", games
     start = start or {"solver": "winning", "dqn": "random"}.get(opponent, "initial")
     if start not in STARTS:
         raise ValueError(f"unknown start {start!r}: choose one of {', '.join(STARTS)}")
-    torch.set_num_threads(1)
-    agent = _load(agent, checkpoint)
+    with _one_torch_thread():
+        return _evaluate_versus(heights, opponent, games, _load(agent, checkpoint), seed, start,
+                                opponent_checkpoint, positions)
+
+
+def _evaluate_versus(heights: list[int], opponent: str, games: int, agent: Agent, seed: int, start: str,
+                     opponent_checkpoint: str | os.PathLike | None, positions: Sequence[Tower] | None) -> dict:
+    from jenga_viz import solver
+
     opp_agent = None
     if opponent == "dqn":
         opp_agent = agent if opponent_checkpoint is None else Agent.load(opponent_checkpoint, kind="versus")
@@ -209,13 +226,13 @@ def value_kept_on_random_positions(levels: int | Iterable[int] = TRAINED_LEVELS,
     Returns ``{"value_kept_rate", "positions", "per_height": {n: {"positions", "kept", "rate"}}}``.
     """
     heights = check_levels(levels)
-    torch.set_num_threads(1)
     agent = _load(agent, checkpoint)
     per: dict[str, dict] = {}
     total_kept = total = 0
     for n in heights:
         towers, winning = validation_positions([n], positions, seed=seed + n, safe_only=safe_only)
-        moves = agent.best_moves(towers)
+        with _one_torch_thread():
+            moves = agent.best_moves(towers)
         k = sum(m in w for m, w in zip(moves, winning))
         per[str(n)] = {"positions": len(towers), "kept": k, "rate": k / len(towers) if towers else None}
         total_kept += k
