@@ -7,11 +7,13 @@
 #  2. if it did not get there, --resume that run at a lower learning rate (2e-4) up to
 #     400,000 moves, same stopping rule (this is how 16, 17 and 18 levels were finished);
 #  3. if still not, the next seed, and so on.
-#  They were trained in checkpoint format 1 and rewritten in format 2 (the same weights, new
-#  metadata) by scripts/convert_checkpoints_v1.py; the unified trainer reproduces the
-#  from-scratch runs move for move (e.g. 10 levels, seed 0: 36,000 moves, 1,061 updates). A
-#  --resume now also restores the optimizer state when the checkpoint holds one (format 1
-#  files held none, so step 2 restarted Adam's moments).
+#  They were trained in checkpoint format 1 by the earlier trainer and rewritten in format 2
+#  (the same weights, new metadata) by scripts/convert_checkpoints_v1.py. The unified trainer
+#  made those from-scratch runs move for move (e.g. 10 levels, seed 0: 36,000 moves, 1,061
+#  updates) until its update stopped back-propagating through the next positions and Adam
+#  ran fused (the same algorithm in another floating-point order), so a rerun now takes
+#  other paths to the optimum. A --resume also restores the optimizer state when the
+#  checkpoint holds one (format 1 files held none, so step 2 restarted Adam's moments).
 #
 # Versus (checkpoints/versus.safetensors, metrics checkpoints/versus.csv): one model for every
 #  height 6..18, tuned preset, seed 0, 896,000 moves (the preset's default; 14,000 batched

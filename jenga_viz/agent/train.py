@@ -424,8 +424,10 @@ class Trainer:
         self.net = QNetwork(config.net_config())
         self.target = QNetwork(self.net.cfg)
         params = list(self.net.parameters())
-        self.opt: torch.optim.Optimizer = (torch.optim.Adam(params, lr=config.lr) if config.optimizer == "adam"
-                                           else torch.optim.RMSprop(params, lr=config.lr))
+        # fused (Adam) / foreach (RMSprop): the same update rule in fewer, larger CPU kernels.
+        self.opt: torch.optim.Optimizer = (torch.optim.Adam(params, lr=config.lr, fused=True)
+                                           if config.optimizer == "adam"
+                                           else torch.optim.RMSprop(params, lr=config.lr, foreach=True))
         start = resume if resume is not None else init
         restored_target = False
         if start is not None:
@@ -491,13 +493,15 @@ class Trainer:
         n = len(batch["actions"])
         masks = np.concatenate([batch["obs_mask"], batch["next_mask"]]) if ncfg.needs_masks else None
         enc = encode(np.concatenate([obs, nxt]), ncfg, masks)
-        q_all = self.net(enc)
-        q = q_all[:n].gather(1, torch.from_numpy(batch["actions"])[:, None]).squeeze(1)
+        # Gradients flow through the positions moved from only: the next positions' values
+        # (the target network's, and the online network's choice for Double DQN) are constants.
+        q = self.net(enc.take(slice(None, n))).gather(1, torch.from_numpy(batch["actions"])[:, None]).squeeze(1)
         with torch.no_grad():
-            next_q_target = self.target(enc.take(slice(n, None)))
+            nxt_enc = enc.take(slice(n, None))
+            next_q_target = self.target(nxt_enc)
             y = td_targets(torch.from_numpy(batch["returns"]), torch.from_numpy(batch["factors"]),
                            torch.from_numpy(batch["next_mask"]), next_q_target,
-                           q_all[n:].detach() if cfg.double else None, cfg.target_clip or None)
+                           self.net(nxt_enc) if cfg.double else None, cfg.target_clip or None)
         loss = F.smooth_l1_loss(q, y) if cfg.huber else 0.5 * F.mse_loss(q, y)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
