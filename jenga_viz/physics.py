@@ -44,6 +44,7 @@ from typing import Callable, Literal
 import numpy as np
 import pybullet as p
 
+from .physics_preview import MovePreview, preview_moves
 from .tower import Move, Tower, place_on_top
 
 # --- block statistics (real units) ----------------------------------------------
@@ -503,7 +504,7 @@ class PhysicsTower:
                early_stop: bool = True) -> SettleResult:
         """Simulate until every block is at rest, a collapse is seen, or ``max_seconds`` pass.
 
-        At rest: every block slower than 5 mm/s and 0.05 rad/s for 0.05 s (checked after at
+        At rest: every block slower than 10 mm/s and 0.2 rad/s for 0.05 s (checked after at
         least 0.1 s). Collapse: a block tilts more than 15 degrees, drops more than half a
         block height below its rest pose (the pose at the end of the last settle that
         stood), or touches the table while not on level 0. ``max_drift_mm`` is the largest
@@ -760,7 +761,7 @@ class PhysicsTower:
     # preview ----------------------------------------------------------------------
     def preview(self, moves: list[Move] | None = None, mode: Literal["teleport", "push"] = "teleport",
                 careful: bool = False, workers: int | None = None,
-                on_result: Callable[[Move, "MovePreview"], None] | None = None) -> dict[Move, "MovePreview"]:
+                on_result: Callable[[Move, MovePreview], None] | None = None) -> dict[Move, MovePreview]:
         """What each move would do, played from the current state in a copy of the world.
 
         ``moves=None`` previews every legal move (the toppling ones included). Each move is
@@ -771,8 +772,6 @@ class PhysicsTower:
         preview)`` is called as each arrives. An illegal move, or a collapsed or closed
         tower, raises ``ValueError`` and changes nothing. See :mod:`jenga_viz.physics_preview`.
         """
-        from .physics_preview import preview_moves
-
         if mode not in ("teleport", "push"):
             raise ValueError(f"unknown extract mode {mode!r}: choose 'teleport' or 'push'")
         if careful and mode != "push":
@@ -818,29 +817,6 @@ class PhysicsTower:
             self.close()
         except Exception:
             pass
-
-
-@dataclass(frozen=True)
-class MovePreview:
-    """What one previewed move would do (see :meth:`PhysicsTower.preview`).
-
-    ``collapsed``, ``reason``, ``max_drift_mm`` and ``peak_force_n`` are those of the
-    :class:`ExtractResult` the move would get; ``abandoned`` says a careful push would stop.
-    ``error`` is set (and the rest is empty) when the preview of this move failed.
-    """
-
-    collapsed: bool
-    max_drift_mm: float
-    peak_force_n: float
-    reason: str | None
-    abandoned: bool = False
-    max_displacement_mm: float = 0.0
-    error: str | None = None
-
-    @classmethod
-    def of(cls, result: ExtractResult) -> "MovePreview":
-        return cls(result.collapsed, result.max_drift_mm, result.peak_force_n, result.reason, result.abandoned,
-                   result.max_displacement_mm)
 
 
 def _check_fps(fps: float) -> None:

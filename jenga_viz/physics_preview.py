@@ -15,34 +15,65 @@ reported in :data:`FAILURES` and the log. Needs ``fork`` (Linux, macOS); elsewhe
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import multiprocessing
 import os
-import json
 import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from typing import TYPE_CHECKING, Callable
-
-if TYPE_CHECKING:
-    from .physics import MovePreview, PhysicsTower
-    from .tower import Move
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
 
 log = logging.getLogger(__name__)
+Move = tuple[int, int]
+
+
+class Previewable(Protocol):
+    """A tower that can play a move (a :class:`~jenga_viz.physics.PhysicsTower`); its ``_lock`` guards it."""
+
+    _lock: Any
+
+    def extract(self, move: Move, mode: Any = ..., *, careful: bool = ...) -> Any: ...
+
+
+@dataclass(frozen=True)
+class MovePreview:
+    """What one previewed move would do (see :meth:`PhysicsTower.preview`).
+
+    ``collapsed``, ``reason``, ``max_drift_mm`` and ``peak_force_n`` are those of the
+    :class:`ExtractResult` the move would get; ``abandoned`` says a careful push would stop.
+    ``error`` is set (and the rest is empty) when the preview of this move failed.
+    """
+
+    collapsed: bool
+    max_drift_mm: float
+    peak_force_n: float
+    reason: str | None
+    abandoned: bool = False
+    max_displacement_mm: float = 0.0
+    error: str | None = None
+
+    @classmethod
+    def of(cls, result: Any) -> "MovePreview":
+        """From the :class:`~jenga_viz.physics.ExtractResult` of the move."""
+        return cls(result.collapsed, result.max_drift_mm, result.peak_force_n, result.reason, result.abandoned,
+                   result.max_displacement_mm)
+
+
+
 
 #: Pools rebuilt because a worker died (for the tests and the page's status line).
 FAILURES = {"pools_rebuilt": 0, "moves_failed": 0}
 #: How many times the moves of a dead pool are tried again before they are reported failed.
 RETRIES = 2
 #: The tower the forked workers copy (set by the caller just before the pool forks).
-_TOWER: "PhysicsTower | None" = None
+_TOWER: Previewable | None = None
 
 
-def preview_moves(tower: "PhysicsTower", moves: list["Move"], mode: str, careful: bool, workers: int | None,
-                  on_result: Callable[["Move", "MovePreview"], None] | None = None) -> dict["Move", "MovePreview"]:
+def preview_moves(tower: Previewable, moves: list[Move], mode: str, careful: bool, workers: int | None,
+                  on_result: Callable[[Move, "MovePreview"], None] | None = None) -> dict[Move, "MovePreview"]:
     """Preview ``moves`` of ``tower`` (locked by the caller) in forked copies; see the module docstring."""
-    from .physics import MovePreview
-
     if "fork" not in multiprocessing.get_all_start_methods():
         raise RuntimeError("previews need the fork start method (Linux or macOS)")
     if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
@@ -81,7 +112,7 @@ def preview_moves(tower: "PhysicsTower", moves: list["Move"], mode: str, careful
     return {m: out[m] for m in moves}
 
 
-def _preview_in_copy(move: "Move", mode: str, careful: bool) -> "MovePreview":
+def _preview_in_copy(move: Move, mode: str, careful: bool) -> "MovePreview":
     """In a pool worker: play ``move`` in a fork of this worker's copy of the tower, so the copy stays untouched."""
     read, write = os.pipe()
     pid = os.fork()
@@ -105,18 +136,14 @@ def _preview_in_copy(move: "Move", mode: str, careful: bool) -> "MovePreview":
     kind, payload = json.loads(data)  # plain data: a preview never carries code
     if kind == "error":
         raise RuntimeError(f"the preview of move {move} failed: {payload}")
-    from .physics import MovePreview
-
     return MovePreview(**payload)
 
 
-def _play(move: "Move", mode: str, careful: bool) -> "MovePreview":
-    from .physics import MovePreview
-
+def _play(move: Move, mode: str, careful: bool) -> "MovePreview":
     tower = _TOWER
     assert tower is not None, "no tower to preview: preview_moves sets it before forking"
     tower._lock = threading.RLock()  # the caller's thread holds the copied lock; this process has one thread
-    return MovePreview.of(tower.extract(move, mode=mode, careful=careful))  # type: ignore[arg-type]
+    return MovePreview.of(tower.extract(move, mode=mode, careful=careful))
 
 
 def _status_text(status: int) -> str:

@@ -135,7 +135,7 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 #: Circles known and owned elsewhere, each to be removed here once it is gone (the test says so).
 #: physics.py and physics_preview.py (the move preview, issue 12) import each other lazily and
 #: under TYPE_CHECKING: MovePreview lives in physics.py, preview_moves in physics_preview.py.
-KNOWN_CYCLES: list[list[str]] = [["jenga_viz.physics", "jenga_viz.physics_preview"]]
+KNOWN_CYCLES: list[list[str]] = []
 
 
 def test_the_package_imports_without_circles() -> None:
