@@ -72,8 +72,13 @@ _TOWER: Previewable | None = None
 
 
 def preview_moves(tower: Previewable, moves: list[Move], mode: str, careful: bool, workers: int | None,
-                  on_result: Callable[[Move, "MovePreview"], None] | None = None) -> dict[Move, "MovePreview"]:
-    """Preview ``moves`` of ``tower`` (locked by the caller) in forked copies; see the module docstring."""
+                  on_result: Callable[[Move, "MovePreview"], None] | None = None,
+                  cancelled: Callable[[], bool] | None = None) -> dict[Move, "MovePreview"]:
+    """Preview ``moves`` of ``tower`` (locked by the caller) in forked copies; see the module docstring.
+
+    ``cancelled()`` is asked after every answer: when it says True the moves not yet
+    started are dropped, the ones playing finish, and the previews so far are returned.
+    """
     if "fork" not in multiprocessing.get_all_start_methods():
         raise RuntimeError("previews need the fork start method (Linux or macOS)")
     if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
@@ -95,6 +100,9 @@ def preview_moves(tower: Previewable, moves: list[Move], mode: str, careful: boo
                         pending.remove(move)
                         if on_result is not None:
                             on_result(move, out[move])
+                        if cancelled is not None and cancelled():
+                            pool.shutdown(wait=True, cancel_futures=True)
+                            return {m: out[m] for m in moves if m in out}
             except BrokenProcessPool as exc:
                 attempt += 1
                 FAILURES["pools_rebuilt"] += 1

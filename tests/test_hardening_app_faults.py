@@ -203,7 +203,8 @@ def test_a_physics_process_that_stops_answering_is_killed_and_the_game_rebuilt(a
         backend = session.backend
         os.kill(backend.pid, signal.SIGSTOP)  # alive, but never answers
         note = agent_move_fails_and_is_rebuilt(p, session, backend)
-        assert "did not play the move within 2 s" in note["body"], note
+        # The agent's physics check (a preview of its first choices) is what meets the silence first.
+        assert re.search(r"did not (play|preview) (the|a) move within 2 s; it was stopped", note["body"]), note
         assert backend._proc.exitcode is not None  # killed and reaped
         assert moves(p) == 0
         p.press("Agent move")

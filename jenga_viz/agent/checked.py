@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal, Protocol
 
 if TYPE_CHECKING:
-    from ..physics import MovePreview, PhysicsTower
+    from ..physics import PhysicsTower
+    from ..physics_preview import MovePreview
     from ..tower import Move, Tower
 
 #: How many of the network's choices are previewed at a time (one round per core pair).
@@ -24,6 +25,31 @@ class RatesMoves(Protocol):
     """Anything that gives the Q-value of every legal move of a tower (an :class:`~jenga_viz.agent.api.Agent`)."""
 
     def q_values(self, tower: "Tower") -> dict["Move", float]: ...
+
+
+class Previews(Protocol):
+    """A game whose moves can be previewed (the page's physics backend, or :func:`previewer`)."""
+
+    @property
+    def tower(self) -> "Tower": ...
+
+    def preview(self, moves: list["Move"]) -> dict["Move", "MovePreview"]: ...
+
+
+@dataclass(frozen=True)
+class TowerPreviews:
+    """:class:`Previews` for a :class:`~jenga_viz.physics.PhysicsTower`, moves played as ``mode`` (and ``careful``)."""
+
+    physics: "PhysicsTower"
+    mode: Literal["teleport", "push"] = "teleport"
+    careful: bool = False
+
+    @property
+    def tower(self) -> "Tower":
+        return self.physics.tower
+
+    def preview(self, moves: list["Move"]) -> dict["Move", "MovePreview"]:
+        return self.physics.preview(moves, mode=self.mode, careful=self.careful)
 
 
 @dataclass(frozen=True)
@@ -39,11 +65,12 @@ class CheckedChoice:
     def status(self) -> str:
         """One line for the page: what the check did."""
         if not self.overruled:
-            return f"The physics check agreed with the network's first choice {self.move}."
+            return ""
         why = self.previews[self.first_choice]
-        what = "would be abandoned (tight block)" if why.abandoned and not why.collapsed else "would topple the tower"
+        what = "would be abandoned (a tight block)" if why.abandoned and not why.collapsed else \
+            "would topple the tower"
         return (f"The physics check overruled the network: its first choice {self.first_choice} {what}; "
-                f"playing its choice no. {self.rank + 1}, {self.move}.")
+                f"it played its choice no. {self.rank + 1}, {self.move}.")
 
 
 def fails(preview: "MovePreview") -> bool:
@@ -51,23 +78,23 @@ def fails(preview: "MovePreview") -> bool:
     return preview.collapsed or preview.abandoned or preview.error is not None
 
 
-def checked_move(agent: RatesMoves, tower: "PhysicsTower", mode: Literal["teleport", "push"] = "teleport",
-                 careful: bool = False, top: int = TOP, exclude: frozenset["Move"] = frozenset()) -> CheckedChoice:
+def checked_move(agent: RatesMoves, game: Previews, top: int = TOP,
+                 exclude: frozenset["Move"] | set["Move"] = frozenset()) -> CheckedChoice:
     """The highest-ranked legal move (not in ``exclude``) whose preview stands; see the module docstring.
 
     The network's choices are previewed ``top`` at a time, best first. When every legal
     move fails its preview the network's first choice is played (nothing better exists).
-    Raises ``ValueError`` when the tower has no legal move or is collapsed.
+    Raises ``ValueError`` when no legal move is left to choose from.
     """
-    q = agent.q_values(tower.tower)
+    q = agent.q_values(game.tower)
     ranked = [m for m, _ in sorted(q.items(), key=lambda kv: -kv[1]) if m not in exclude]
     if not ranked:
-        raise ValueError("no legal move to check: the game is over")
+        raise ValueError("no legal move is left to check")
     previews: dict[Move, MovePreview] = {}
     for start in range(0, len(ranked), top):
         batch = ranked[start:start + top]
-        previews.update(tower.preview(batch, mode=mode, careful=careful))
-        for rank, move in enumerate(ranked[:start + len(batch)]):
-            if not fails(previews[move]):
-                return CheckedChoice(move, ranked[0], rank > 0, previews, rank)
+        previews.update(game.preview(batch))
+        for rank in range(start, start + len(batch)):
+            if not fails(previews[ranked[rank]]):
+                return CheckedChoice(ranked[rank], ranked[0], rank > 0, previews, rank)
     return CheckedChoice(ranked[0], ranked[0], False, previews, 0)

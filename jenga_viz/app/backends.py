@@ -21,9 +21,14 @@ from typing import Callable, Protocol
 import numpy as np
 
 from jenga_viz.app import geometry as geo
+from jenga_viz.physics_preview import MovePreview
 from jenga_viz.tower import Move, Tower, place_on_top
 
 FrameSink = Callable[[np.ndarray, np.ndarray], None]
+#: ``push_sink(position, wxyz, force_n)``: the push fingertip's pose and the force, as it pushes.
+PushSink = Callable[[np.ndarray, np.ndarray, float], None]
+#: ``on_result(move, preview)``: one previewed move's :class:`~jenga_viz.physics_preview.MovePreview`.
+PreviewSink = Callable[[Move, MovePreview], None]
 PHYSICS = "pybullet"
 RULES = "rules"
 EXTRACT_MODES = ("teleport", "push")
@@ -43,6 +48,8 @@ class MoveOutcome:
     collapsed: bool       #: the tower fell (in the simulation, or by the rules in the rules view)
     frames: int           #: frames handed to ``on_frame``
     note: str = ""        #: e.g. where the simulation and the rules model disagreed
+    peak_force_n: float = 0.0  #: a push's peak force (0 for a teleport or the rules view)
+    abandoned: str = ""   #: a careful push that stopped: why (the block stays, the rules state is unchanged)
 
 
 class Backend(Protocol):
@@ -52,7 +59,9 @@ class Backend(Protocol):
     def block_dimensions(self) -> np.ndarray: ...
     def block_slots(self) -> list[tuple[int, int]]: ...
     def poses(self) -> tuple[np.ndarray, np.ndarray]: ...
-    def play(self, move: Move, on_frame: FrameSink, fps: float) -> MoveOutcome: ...
+    def play(self, move: Move, on_frame: FrameSink, fps: float, on_push: PushSink | None = None) -> MoveOutcome: ...
+    def preview(self, moves: list[Move] | None, on_result: PreviewSink | None = None,
+                background: bool = False) -> dict[Move, MovePreview]: ...
     def close(self) -> None: ...
 
 
@@ -91,7 +100,20 @@ class RulesBackend:
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
         return self._pos.copy(), self._quat.copy()
 
-    def play(self, move: Move, on_frame: FrameSink, fps: float) -> MoveOutcome:
+    def preview(self, moves: list[Move] | None, on_result: PreviewSink | None = None,
+                background: bool = False) -> dict[Move, MovePreview]:
+        """The rules' verdict on each move (there is no simulation to ask in the rules view)."""
+        moves = self.tower.legal_moves() if moves is None else moves
+        out = {}
+        for move in moves:
+            require_legal(self.tower, move)
+            after = self.tower.play(move)
+            out[move] = MovePreview(after.collapsed, 0.0, 0.0, after.failure)
+            if on_result is not None:
+                on_result(move, out[move])
+        return out
+
+    def play(self, move: Move, on_frame: FrameSink, fps: float, on_push: PushSink | None = None) -> MoveOutcome:
         require_legal(self.tower, move)
         before = self.tower
         after = before.play(move)
@@ -172,12 +194,14 @@ class PhysicsBackend:
 
     name = PHYSICS
 
-    def __init__(self, tower: Tower, extract_mode: str = "teleport", seed: int = 0) -> None:
+    def __init__(self, tower: Tower, extract_mode: str = "teleport", seed: int = 0, careful: bool = True) -> None:
         from jenga_viz.physics import PhysicsTower  # imported late: pybullet is heavy
 
         if extract_mode not in EXTRACT_MODES:
             raise ValueError(f"unknown extraction mode {extract_mode!r}: choose one of {', '.join(EXTRACT_MODES)}")
         self.extract_mode = extract_mode
+        #: Pushes stop when the tower answers (the page's default); see PhysicsTower.extract.
+        self.careful = careful
         self._sim = PhysicsTower.from_tower(tower, seed=seed)
 
     @property
@@ -195,7 +219,18 @@ class PhysicsBackend:
         pos, quat = self._sim.poses()
         return np.asarray(pos, dtype=float), np.asarray(quat, dtype=float)
 
-    def play(self, move: Move, on_frame: FrameSink, fps: float) -> MoveOutcome:
+    @property
+    def careful_push(self) -> bool:
+        """Whether a move now is a careful push."""
+        return self.extract_mode == "push" and self.careful
+
+    def preview(self, moves: list[Move] | None, on_result: PreviewSink | None = None,
+                background: bool = False, cancelled: Callable[[], bool] | None = None) -> dict[Move, MovePreview]:
+        """Each move played in a copy of the world, the way :meth:`play` would play it now."""
+        return self._sim.preview(moves, mode=self.extract_mode, careful=self.careful_push, on_result=on_result,
+                                 cancelled=cancelled)
+
+    def play(self, move: Move, on_frame: FrameSink, fps: float, on_push: PushSink | None = None) -> MoveOutcome:
         require_legal(self._sim.tower, move)
         frames = 0
 
@@ -206,10 +241,13 @@ class PhysicsBackend:
 
         if self.extract_mode == "teleport":
             self._show_hand(move, sink, fps)
-        result = self._sim.extract(move, mode=self.extract_mode, on_frame=sink, fps=fps)
+        result = self._sim.extract(move, mode=self.extract_mode, on_frame=sink, fps=fps, careful=self.careful_push,
+                                   on_push=on_push)
         after = self._sim.tower
-        rules_fell = bool(getattr(result, "rules_collapsed", False))
+        rules_fell = bool(result.rules_collapsed)
         note = ""
+        if result.abandoned and not result.collapsed:
+            return MoveOutcome(after, False, frames, "", result.peak_force_n, result.reason or "the tower answered")
         if result.collapsed and not rules_fell:
             note = "the simulation toppled where the rules model says the tower stands"
         elif rules_fell and not result.collapsed:
@@ -217,7 +255,7 @@ class PhysicsBackend:
         if result.collapsed:
             frames += self._fall(on_frame, fps)
         # The physics decides whether the tower stood.
-        return MoveOutcome(after, bool(result.collapsed), frames, note)
+        return MoveOutcome(after, bool(result.collapsed), frames, note, result.peak_force_n)
 
     def _show_hand(self, move: Move, sink: FrameSink, fps: float, seconds: float = HAND_SECONDS) -> None:
         """Teleport takes the block out of the simulation at once (the seed's method: nothing

@@ -22,13 +22,15 @@ def physics_available() -> str | None:
     return None
 
 
-def make_backend(kind: str, tower: Tower, extract_mode: str = "teleport", seed: int = 0) -> Backend:
-    """A backend of ``kind`` (``"pybullet"`` or ``"rules"``) mirroring ``tower``."""
+def make_backend(kind: str, tower: Tower, extract_mode: str = "teleport", seed: int = 0,
+                 careful: bool = True) -> Backend:
+    """A backend of ``kind`` (``"pybullet"`` or ``"rules"``) mirroring ``tower``; ``careful``: pushes stop
+    when the tower answers."""
     if kind == PHYSICS:
         # In a child process: pybullet holds the GIL while it steps (see physics_process).
         from jenga_viz.app.physics_process import ProcessPhysicsBackend
 
-        return ProcessPhysicsBackend(tower, extract_mode, seed)
+        return ProcessPhysicsBackend(tower, extract_mode, seed, careful)
     if kind == RULES:
         return RulesBackend(tower)
     raise ValueError(f"unknown physics {kind!r}: choose pybullet or rules")

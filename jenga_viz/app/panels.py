@@ -14,7 +14,8 @@ from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES
 from jenga_viz.app.config import AGENT_CHOICES, MAX_LEVELS, MIN_LEVELS, MODES
 from jenga_viz.app.players import STRENGTHS
 
-__all__ = ["Panels", "q_colour", "legend_html", "MODES", "MIN_LEVELS", "MAX_LEVELS"]
+__all__ = ["Panels", "q_colour", "legend_html", "risk_colour", "risk_legend_html", "MODES", "MIN_LEVELS",
+           "MAX_LEVELS"]
 
 
 def q_colour(t: float) -> tuple[int, int, int]:
@@ -38,6 +39,39 @@ def legend_html(lo: float, hi: float) -> str:
     )
 
 
+#: Risk overlay colours: stands (green, to yellow as the tower moves more), abandoned, falls, waiting.
+RISK_STANDS, RISK_SHAKEN, RISK_ABANDONED, RISK_FALLS, RISK_PENDING = (
+    (45, 170, 70), (240, 205, 60), (230, 140, 40), (205, 45, 40), (175, 190, 210))
+#: A move that shifts the tower this far (mm) or more is painted fully yellow.
+RISK_SHAKEN_MM = 3.0
+
+
+def risk_colour(collapsed: bool, abandoned: bool, drift_mm: float) -> tuple[int, int, int]:
+    """A previewed move's colour: red falls, orange abandoned, green to yellow by how far the tower moved."""
+    if collapsed:
+        return RISK_FALLS
+    if abandoned:
+        return RISK_ABANDONED
+    t = min(1.0, max(0.0, drift_mm / RISK_SHAKEN_MM))
+    return tuple(int(round(a + (b - a) * t)) for a, b in zip(RISK_STANDS, RISK_SHAKEN))
+
+
+def risk_legend_html(push: bool) -> str:
+    def swatch(colour: tuple[int, int, int], text: str) -> str:
+        return (f"<div><span style='display:inline-block;width:10px;height:10px;background:rgb{colour}'></span>"
+                f" {text}</div>")
+
+    shade = ", ".join(f"rgb{c}" for c in (RISK_STANDS, RISK_SHAKEN))
+    return ("<div style='font-size:0.8em'>"
+            f"<div style='height:10px;border-radius:3px;background:linear-gradient(to right, {shade})'></div>"
+            f"<div style='display:flex;justify-content:space-between'><span>stands, tower still</span>"
+            f"<span>moved {RISK_SHAKEN_MM:.0f} mm</span></div>"
+            + swatch(RISK_FALLS, "topples the tower")
+            + (swatch(RISK_ABANDONED, "a careful push would stop (tight block)") if push else "")
+            + swatch(RISK_PENDING, "being previewed")
+            + swatch((128, 128, 128), "forbidden") + "</div>")
+
+
 class Panels:
     """The GUI handles of one tab (the session wires their callbacks)."""
 
@@ -52,6 +86,12 @@ class Panels:
             self.q_toggle = gui.add_checkbox("Q-values", False, hint="Paint every legal block by the agent's Q-value")
             self.q_legend = gui.add_html("", visible=False)
             self.q_top = gui.add_markdown("", visible=False)
+            self.risk_toggle = gui.add_checkbox(
+                "Risk", False, hint="Paint every legal block by what pulling it would do: each move is played "
+                                    "first in a copy of the simulated tower")
+            self.risk_legend = gui.add_html("", visible=False)
+            self.risk_line = gui.add_markdown("", visible=False)
+            self.force = gui.add_markdown("", visible=False)
             self.hint_text = gui.add_markdown("", visible=False)
         with gui.add_folder("Mode"):
             self.mode = gui.add_dropdown("Mode", MODES, initial_value="Solo",
@@ -67,6 +107,9 @@ class Panels:
                                                  "Switching keeps the position (the tower is rebuilt)")
             self.extract = gui.add_dropdown("Extraction", EXTRACT_MODES, initial_value=extract,
                                             hint="teleport: the block leaves at once; push: a pusher slides it out")
+            self.careful = gui.add_checkbox("Careful push", True,
+                                            hint="A push stops as soon as the tower answers (another block moves "
+                                                 "or the force climbs), as a careful player does")
             self.new_game = gui.add_button("New game")
         with gui.add_folder("Position", expand_by_default=False):
             self.layout = gui.add_text("Layout", "", hint="Layout notation: groups of three 0/1 digits, top level first")
@@ -101,6 +144,20 @@ class Panels:
     def hide_q(self) -> None:
         self.q_legend.visible = False
         self.q_top.visible = False
+
+    def show_risk(self, legend: str | None, line: str) -> None:
+        self.risk_legend.content = legend or ""
+        self.risk_legend.visible = legend is not None
+        self.risk_line.content = line
+        self.risk_line.visible = bool(line)
+
+    def hide_risk(self) -> None:
+        self.risk_legend.visible = False
+        self.risk_line.visible = False
+
+    def show_force(self, text: str) -> None:
+        self.force.content = text
+        self.force.visible = bool(text)
 
     def show_hint(self, text: str) -> None:
         self.hint_text.content = text

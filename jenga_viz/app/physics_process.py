@@ -21,15 +21,27 @@ data from a page or a file), so multiprocessing's pickling is safe here.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import signal
 import threading
+from collections.abc import Iterator
 from multiprocessing.connection import Connection
 from typing import Any
 
 import numpy as np
 
-from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, FrameSink, MoveOutcome, PhysicsBackend, require_legal
+from jenga_viz.app.backends import (
+    EXTRACT_MODES,
+    PHYSICS,
+    FrameSink,
+    MoveOutcome,
+    PhysicsBackend,
+    PreviewSink,
+    PushSink,
+    require_legal,
+)
+from jenga_viz.physics_preview import MovePreview
 from jenga_viz.physics import PhysicsError
 from jenga_viz.tower import Move, Tower
 
@@ -92,12 +104,21 @@ def _set_body_pose(backend: PhysicsBackend, body: int, position: Any, xyzw: Any)
                                           physicsClientId=sim._client)
 
 
-def _serve(conn: Connection, tower: Tower, extract_mode: str, seed: int) -> None:
-    """The child: one PhysicsBackend, driven by messages until the pipe closes."""
+def _serve(conn: Connection, tower: Tower, extract_mode: str, seed: int, careful: bool = True) -> None:
+    """The child: one PhysicsBackend, driven by messages until the pipe closes.
+
+    A preview answers move by move (``preview_result``) and ends with ``preview_done``;
+    any message that arrives meanwhile (the server sends ``cancel`` before a move) ends
+    it early, so a click waits for at most the previews already playing.
+    """
     # Ctrl-C in a terminal reaches the whole process group: the server shuts us down itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Previews fork worker processes, which multiprocessing refuses to a daemonic process.
+    # Only this copy of the flag changes: the server's record of this process stays daemonic,
+    # so the server still stops it when it exits.
+    multiprocessing.current_process().daemon = False
     try:
-        backend = PhysicsBackend(tower, extract_mode, seed)
+        backend = PhysicsBackend(tower, extract_mode, seed, careful)
     except Exception as exc:
         conn.send(_error(exc))
         return
@@ -112,14 +133,27 @@ def _serve(conn: Connection, tower: Tower, extract_mode: str, seed: int) -> None
             if op == "close":
                 return
             if op == "play":
-                _, move, fps, mode = msg
-                backend.extract_mode = mode
+                _, move, fps, mode, careful = msg
+                backend.extract_mode, backend.careful = mode, careful
                 try:
-                    out = backend.play(move, lambda pos, quat: conn.send(("frame", pos, quat)), fps)
+                    out = backend.play(move, lambda pos, quat: conn.send(("frame", pos, quat)), fps,
+                                       on_push=lambda at, q, force: conn.send(("push", at, q, force)))
                 except Exception as exc:
                     conn.send(_error(exc))
                     continue
                 conn.send(("done", out, backend.block_slots(), backend.poses()))
+            elif op == "preview":
+                _, moves, mode, careful = msg
+                backend.extract_mode, backend.careful = mode, careful
+                try:
+                    got = backend.preview(moves, lambda m, p: conn.send(("preview_result", m, p)),
+                                          cancelled=conn.poll)
+                except Exception as exc:
+                    conn.send(_error(exc))
+                    continue
+                conn.send(("preview_done", len(got)))
+            elif op == "cancel":
+                pass  # it came after the preview it meant to stop had ended
             elif op == "set_body_pose":
                 _set_body_pose(backend, *msg[1:])
                 conn.send(("ok",))
@@ -141,17 +175,20 @@ class ProcessPhysicsBackend:
 
     name = PHYSICS
 
-    def __init__(self, tower: Tower, extract_mode: str = "teleport", seed: int = 0) -> None:
+    def __init__(self, tower: Tower, extract_mode: str = "teleport", seed: int = 0, careful: bool = True) -> None:
         if extract_mode not in EXTRACT_MODES:
             raise ValueError(f"unknown extraction mode {extract_mode!r}: choose one of {', '.join(EXTRACT_MODES)}")
         if not isinstance(tower, Tower):
             raise ValueError(f"a physics game needs a Tower, got {type(tower).__name__}")
         self.extract_mode = extract_mode
+        self.careful = careful
         self.tower = tower
         self._lock = threading.Lock()
+        #: Set by a move (or a foreground preview) that wants the pipe: a background preview stops.
+        self._wanted = threading.Event()
         ctx = _mp_context()
         self._conn, child_end = ctx.Pipe(duplex=True)
-        self._proc = ctx.Process(target=_serve, args=(child_end, tower, extract_mode, int(seed)),
+        self._proc = ctx.Process(target=_serve, args=(child_end, tower, extract_mode, int(seed), bool(careful)),
                                  name=PROCESS_NAME, daemon=True)
         try:
             self._proc.start()
@@ -184,15 +221,18 @@ class ProcessPhysicsBackend:
     def poses(self) -> tuple[np.ndarray, np.ndarray]:
         return self._pos.copy(), self._quat.copy()
 
-    def play(self, move: Move, on_frame: FrameSink, fps: float) -> MoveOutcome:
+    def play(self, move: Move, on_frame: FrameSink, fps: float, on_push: PushSink | None = None) -> MoveOutcome:
         require_legal(self.tower, move)
-        with self._lock:
-            self._send(("play", (int(move[0]), int(move[1])), float(fps), self.extract_mode))
+        with self._pipe(foreground=True):
+            self._send(("play", (int(move[0]), int(move[1])), float(fps), self.extract_mode, self.careful))
             while True:
                 reply = self._receive(REPLY_TIMEOUT_S, "play the move")
-                if reply[0] == "frame":
+                if reply[0] in ("frame", "push"):
                     try:
-                        on_frame(reply[1], reply[2])
+                        if reply[0] == "frame":
+                            on_frame(reply[1], reply[2])
+                        elif on_push is not None:
+                            on_push(reply[1], reply[2], reply[3])
                     except BaseException:
                         # The rest of this move's frames are still in the pipe: the next reply
                         # would be read as the next move's. This game is over; stop the child.
@@ -205,6 +245,49 @@ class ProcessPhysicsBackend:
                     return out
                 else:
                     raise self._failure(reply)
+
+    def preview(self, moves: list[Move] | None, on_result: PreviewSink | None = None,
+                background: bool = False) -> dict[Move, MovePreview]:
+        """Each move (``None``: every legal one) played in a copy of the game's world, by the child.
+
+        A ``background`` preview (the Risk overlay) gives the pipe up to a move or a
+        foreground preview: it stops early and returns what it has so far.
+        """
+        if moves is not None:
+            for move in moves:
+                require_legal(self.tower, move)
+            moves = [(int(m[0]), int(m[1])) for m in moves]
+        out: dict[Move, MovePreview] = {}
+        with self._pipe(foreground=not background):
+            self._send(("preview", moves, self.extract_mode, self.careful))
+            cancelled = False
+            while True:
+                if background and not cancelled and self._wanted.is_set():
+                    self._send(("cancel",))
+                    cancelled = True
+                reply = self._receive(REPLY_TIMEOUT_S, "preview a move")
+                if reply[0] == "preview_result":
+                    out[tuple(reply[1])] = reply[2]
+                    if on_result is not None:
+                        on_result(tuple(reply[1]), reply[2])
+                elif reply[0] == "preview_done":
+                    return out
+                else:
+                    raise self._failure(reply)
+
+    @contextlib.contextmanager
+    def _pipe(self, foreground: bool) -> Iterator[None]:
+        """Hold the pipe; a foreground caller first asks a running background preview to stop."""
+        if foreground:
+            self._wanted.set()
+        try:
+            with self._lock:
+                if foreground:
+                    self._wanted.clear()
+                yield
+        finally:
+            if foreground:
+                self._wanted.clear()
 
     def set_body_pose(self, body: int, position: Any, xyzw: Any) -> None:
         """Fault injection (hardening tests): move one simulated body, NaN allowed."""

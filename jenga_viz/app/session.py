@@ -22,12 +22,16 @@ from jenga_viz.app import players
 from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES, Backend, MoveOutcome
 from jenga_viz.app.config import AGENT_CHOICES, MAX_LEVELS, MIN_LEVELS, MODES, AppConfig
 from jenga_viz.app.engine import make_backend
-from jenga_viz.app.panels import Panels, legend_html, q_colour
+from jenga_viz.agent.checked import checked_move
+from jenga_viz.app.panels import RISK_PENDING, Panels, legend_html, q_colour, risk_colour, risk_legend_html
+from jenga_viz.physics_preview import MovePreview
 from jenga_viz.app.scene import GREY, TowerScene
 from jenga_viz.app.training import TrainingState
 from jenga_viz.tower import Move, Tower, versus_outcome
 
 DISPLAY_FPS = 30.0
+#: An agent whose careful push stopped tries its next choice, this many moves at most.
+MAX_AGENT_TRIES = 6
 SPEED_MIN, SPEED_MAX = 0.25, 4.0
 
 
@@ -95,6 +99,15 @@ class GameSession:
         self.speed = 1.0
         self.extract = cfg.extract
         self.q_overlay = False
+        self.careful = True  #: pushes stop when the tower answers (the page's default)
+        self.risk = False
+        #: Bumped on every new position: a preview answer for an older one is dropped, never shown.
+        self._position = 0
+        self._risk: dict[Move, MovePreview] = {}
+        self._risk_moves: list[Move] = []
+        #: Moves whose careful push stopped in this position (the agent tries its next choice).
+        self._abandoned: set[Move] = set()
+        self._push: tuple[np.ndarray, np.ndarray, float] | None = None
         self.closed = False
         self.timing = MoveTiming()
         self.history: list[Tower] = []
@@ -132,6 +145,8 @@ class GameSession:
         pn.hint.on_click(lambda _e: self.show_hint())
         pn.undo.on_click(lambda _e: self.undo())
         pn.q_toggle.on_update(lambda _e: self.set_q_overlay(pn.q_toggle.value is True))
+        pn.risk_toggle.on_update(lambda _e: self.set_risk(pn.risk_toggle.value is True))
+        pn.careful.on_update(lambda e: e.client is not None and self.set_careful(pn.careful.value))
         pn.mode.on_update(lambda e: e.client is not None and self.set_mode(pn.mode.value))
         pn.strength.on_update(lambda e: e.client is not None and self.set_strength(pn.strength.value))
         pn.speed.on_update(lambda e: e.client is not None and self.set_speed(pn.speed.value))
@@ -181,7 +196,7 @@ class GameSession:
         """Make a fresh backend for ``tower`` (closing the old one) and show it."""
         old = self.backend
         try:
-            self.backend = make_backend(kind, tower, self.extract, seed=len(history or []))
+            self.backend = make_backend(kind, tower, self.extract, seed=len(history or []), careful=self.careful)
         except Exception as exc:  # a broken physics start must not take the tab down
             if kind == PHYSICS:
                 self.app.release_physics(self)
@@ -199,7 +214,10 @@ class GameSession:
         self.game_over = None
         self.note = ""
         self.panels.show_hint("")
+        self.panels.show_force("")
+        self._abandoned = set()
         self.scene.build(self.backend.block_dimensions(), *self.backend.poses())
+        self._new_position()
         self._refresh()
 
     def _refresh(self) -> None:
@@ -228,8 +246,11 @@ class GameSession:
         self.panels.status.content = "\n\n".join(lines)
         self.panels.layout.value = t.layout()
         self.panels.undo.disabled = not self.history
+        self.scene.follow_tower(t.height)
         if self.q_overlay:
             self._paint_q()
+        if self.risk:
+            self._paint_risk()
 
     # agent updates (from the server) -----------------------------------------------
     def agent_info(self) -> players.AgentInfo:
@@ -275,6 +296,11 @@ class GameSession:
             if due > now:
                 time.sleep(due - now)
             self.scene.set_poses(pos, quat)
+            if self._push is not None:
+                at, q, force = self._push
+                self.scene.show_pusher(at, q)
+                if k % 3 == 0:
+                    self.panels.show_force(f"Push force: {force:.2f} N")
             now = time.perf_counter()
             if self.timing.first_frame is None:
                 self.timing.first_frame = now
@@ -291,19 +317,30 @@ class GameSession:
         self.timing.first_frame = None
         self.timing.frame_times = []
         self.panels.show_hint("")
+        self._push = None
         try:
-            out = self.backend.play(move, self._frame_sink(t0), fps=DISPLAY_FPS / self.speed)
+            out = self.backend.play(move, self._frame_sink(t0), fps=DISPLAY_FPS / self.speed,
+                                    on_push=self._push_sink)
+            self.scene.hide_pusher()
             self.scene.set_poses(*self.backend.poses())  # the settled end state
         except Exception as exc:  # a failed simulation must not take the tab down
-            if self.closed:
-                return None  # the tab went away mid-move: nothing to rebuild for
-            self.notify("The simulation failed", f"{type(exc).__name__}: {exc}. The tower was rebuilt "
-                        "from the rules state before the move.", "red", 12)
-            self._start(before, self.backend.name, self.history, self.moves)
+            self._simulation_failed(exc, before)
             return None
+        finally:
+            self._push = None
         self.timing.finished = time.perf_counter()
         self.timing.cpu_seconds = time.process_time() - cpu0
         self.timing.collapsed = out.collapsed
+        if self._push_move():
+            self.panels.show_force(f"Peak force: {out.peak_force_n:.2f} N")
+        if out.abandoned:
+            # The tower answered: no move was made (the rules state is unchanged), the block is nudged.
+            self._abandoned.add(move)
+            self.note = f"Tight block {fmt_move(move)}: {out.abandoned}. Try another."
+            self._new_position()
+            self._refresh()
+            return out
+        self._abandoned = set()
         self.history.append(before)
         self.moves.append((move, who))
         self.note = out.note
@@ -326,8 +363,31 @@ class GameSession:
             self.game_over = f"The tower fell after {len(self.moves)} moves{best}{why}"
         elif not self.tower.legal_moves():
             self.game_over = "No legal move is left"
+        self._new_position()
         self._refresh()
         return out
+
+    def _simulation_failed(self, exc: Exception, before: Tower) -> None:
+        """The simulation (a move, or a preview of one) failed: rebuild the game from ``before``."""
+        if self.closed:
+            return  # the tab went away mid-move: nothing to rebuild for
+        self.notify("The simulation failed", f"{type(exc).__name__}: {exc}. The tower was rebuilt "
+                    "from the rules state before the move.", "red", 12)
+        self._start(before, self.backend.name, self.history, self.moves)
+
+    def _push_sink(self, at: np.ndarray, q: np.ndarray, force: float) -> None:
+        self._push = (at, q, force)
+
+    def _push_move(self) -> bool:
+        return self.backend.name == PHYSICS and self.extract == "push"
+
+    def _new_position(self) -> None:
+        """The position changed (a move, a nudge, a new game): older previews are void."""
+        self._position += 1
+        self._risk = {}
+        self._risk_moves = []
+        if self.risk and not self.closed:
+            self._start_risk_preview()
 
     def _refuse_if_busy(self) -> bool:
         """Take ``busy`` and return False; or return True: a move is playing, or the tab has closed.
@@ -386,14 +446,13 @@ class GameSession:
     def _opponent_turn(self) -> None:
         """The agent's turn in Versus; the status then says whether it kept a winning position."""
         before = self.tower
-        move, who = players.opponent_move(self.strength, self.agent_info(), before, self.rng,
-                                          self.app.agents.versus())
-        if move is None:
+        out, checked = self._agent_plays(versus=True)
+        if out is None and checked == "no move":
             self.game_over = "The agent has no legal move: you win"
             self._refresh()
             return
-        if self._play(move, f"the agent ({who})") is not None:
-            self.note = " ".join(filter(None, [self.note, players.value_kept_note(before, self.tower)]))
+        if out is not None and not out.abandoned:
+            self.note = " ".join(filter(None, [self.note, checked, players.value_kept_note(before, self.tower)]))
             self._refresh()
 
     def agent_move(self) -> None:
@@ -401,20 +460,62 @@ class GameSession:
         if not self._begin_move("The agent is already playing on its own."):
             return
         try:
-            if self.mode == "Versus":
-                move, who = players.opponent_move(self.strength, self.agent_info(), self.tower, self.rng,
-                                                  self.app.agents.versus())
-            else:
-                move, who = players.agent_move(self.agent_info(), self.tower, self.rng)
-            if move is None:
+            out, checked = self._agent_plays(versus=self.mode == "Versus")
+            if out is None and checked == "no move":
                 self.notify("No move", "There is no legal move left.")
                 return
-            self._play(move, f"the agent ({who})")
-            if self.mode == "Versus" and not self.game_over:
+            if out is not None and checked:
+                self.note = " ".join(filter(None, [self.note, checked]))
+                self._refresh()
+            if self.mode == "Versus" and not self.game_over and out is not None and not out.abandoned:
                 # The agent moved for you; now it is its own turn.
                 self._opponent_turn()
         finally:
             self.busy.release()
+
+    def _network(self, versus: bool, strength: str) -> object | None:
+        """The network that chooses this agent move, or None (random, the solver, the fallback)."""
+        if strength != "DQN":
+            return None
+        if versus:
+            info, _ = self.app.agents.versus()
+            if info is not None and info.agent is not None:
+                return info.agent
+        return self.agent_info().agent
+
+    def _agent_plays(self, versus: bool, strength: str | None = None) -> tuple[MoveOutcome | None, str]:
+        """The agent's move, played; caller holds ``busy``. Returns the outcome and what the physics check did.
+
+        In pybullet games the network's best move that the preview says stands is played
+        (its top few are previewed in copies of the world); when a careful push is
+        abandoned all the same, it tries its next choice. Elsewhere: the greedy move (or
+        the random player / the solver, by ``strength``). ``(None, "no move")``: none legal.
+        """
+        strength = strength or (self.strength if versus else "DQN")
+        network = self._network(versus, strength)
+        for _ in range(MAX_AGENT_TRIES):
+            if network is not None and self.backend.name == PHYSICS:
+                try:
+                    choice = checked_move(network, self.backend, exclude=self._abandoned)
+                except ValueError:
+                    return None, "no move"
+                except Exception as exc:  # noqa: BLE001 - the world could not be previewed: it is broken
+                    self._simulation_failed(exc, self.tower)
+                    return None, "rebuilt"
+                move, who, checked = choice.move, "DQN, physics-checked", choice.status()
+            elif versus or strength != "DQN":
+                move, who = players.opponent_move(strength, self.agent_info(), self.tower, self.rng,
+                                                  self.app.agents.versus() if versus else None)
+                checked = ""
+            else:
+                move, who = players.agent_move(self.agent_info(), self.tower, self.rng)
+                checked = ""
+            if move is None:
+                return None, "no move"
+            out = self._play(move, f"the agent ({who})")
+            if out is None or not out.abandoned:
+                return out, checked
+        return out, "The agent's careful pushes all stopped: no block would come out cleanly."
 
     # overlays ---------------------------------------------------------------------
     def set_q_overlay(self, on: bool) -> None:
@@ -422,10 +523,81 @@ class GameSession:
         if self.closed:
             return
         if on:
+            if self.risk:  # one overlay at a time: they paint the same blocks
+                self.panels.risk_toggle.value = False
+                self.risk = False
+                self.panels.hide_risk()
             self._paint_q()
         else:
             self.scene.set_colours([None] * self.scene.block_count)
             self.panels.hide_q()
+
+    def set_risk(self, on: bool) -> None:
+        """The Risk overlay: every legal block painted by what the physics says pulling it does."""
+        self.risk = on
+        if self.closed:
+            return
+        if on:
+            if self.q_overlay:
+                self.panels.q_toggle.value = False
+                self.q_overlay = False
+                self.panels.hide_q()
+            self._start_risk_preview()
+            self._paint_risk()
+        else:
+            self._position += 1  # an answer still on its way is for an overlay that is off
+            self.scene.set_colours([None] * self.scene.block_count)
+            self.panels.hide_risk()
+
+    def _start_risk_preview(self) -> None:
+        """Preview this position's legal moves in the background; answers are painted as they come."""
+        backend, position = self.backend, self._position
+        if backend is None or self.game_over or self.tower.collapsed:
+            return
+        self._risk_moves = self.tower.legal_moves()
+
+        def answer(move: Move, preview: MovePreview) -> None:
+            if position == self._position and not self.closed:
+                self._risk[move] = preview
+                self._paint_risk()
+
+        def run() -> None:
+            try:
+                backend.preview(None, on_result=answer, background=True)
+            except Exception as exc:  # noqa: BLE001 - a preview must never take the tab down
+                if position == self._position and not self.closed and self.risk:
+                    self.panels.show_risk(None, f"Preview failed ({type(exc).__name__}: {exc}); it is tried "
+                                                "again after the next move.")
+
+        threading.Thread(target=run, name=f"risk-{self.client.client_id}", daemon=True).start()
+
+    def _paint_risk(self) -> None:
+        if self.closed or not self.risk or self.backend is None:
+            return
+        previews, legal = dict(self._risk), set(self._risk_moves)
+        colours = []
+        for slot in self.backend.block_slots():
+            move = (int(slot[0]), int(slot[1]))
+            got = previews.get(move)
+            if got is not None and got.error is None:
+                colours.append(risk_colour(got.collapsed, got.abandoned, got.max_drift_mm))
+            else:
+                colours.append(RISK_PENDING if move in legal and got is None else GREY)
+        self.scene.set_colours(colours)
+        push = self._push_move() and self.careful
+        if self.game_over:
+            line = "Preview: the game is over."
+        else:
+            n = len(legal)
+            topple = sum(p.collapsed for p in previews.values())
+            line = f"Preview: {topple} of {n} moves topple"
+            if push:
+                line += f", {sum(p.abandoned and not p.collapsed for p in previews.values())} would stop (tight)"
+            if len(previews) < n:
+                line += f" (previewed {len(previews)} of {n}…)"
+            if self.backend.name != PHYSICS:
+                line += " (by the rules: the rules view has no simulation)"
+        self.panels.show_risk(risk_legend_html(push), line)
 
     def _paint_q(self) -> None:
         t = self.tower
@@ -541,12 +713,13 @@ class GameSession:
                 if self.game_over:
                     pass
                 else:
-                    move, who = players.opponent_move(self.strength, self.agent_info(), self.tower, self.rng)
-                    if move is None:
+                    out, checked = self._agent_plays(versus=False, strength=self.strength)
+                    if out is None and checked == "no move":
                         self.game_over = "No legal move is left"
                         self._refresh()
-                    else:
-                        self._play(move, f"the agent ({who})")
+                    elif out is not None and checked:
+                        self.note = " ".join(filter(None, [self.note, checked]))
+                        self._refresh()
             finally:
                 self.busy.release()
             if stop.wait(0.6 / self.speed):
@@ -622,6 +795,19 @@ class GameSession:
         with self.busy:  # the backend is not touched mid-move
             if hasattr(self.backend, "extract_mode"):
                 self.backend.extract_mode = mode
+        self._new_position()  # a push previews differently from a teleport
+        self._refresh()
+
+    def set_careful(self, careful: object) -> None:
+        """The Careful push checkbox: pushes stop when the tower answers (the default), or push through."""
+        if not isinstance(careful, bool):
+            self._refuse_setting("Careful push", careful, "on or off", self.panels.careful, self.careful)
+            return
+        self.careful = careful
+        with self.busy:  # the backend is not touched mid-move
+            if hasattr(self.backend, "careful"):
+                self.backend.careful = careful
+        self._new_position()
         self._refresh()
 
     def export_layout(self) -> None:

@@ -1,0 +1,101 @@
+"""The page's physical game (issues 11 and 12), seen from a tab over viser's websocket protocol.
+
+What a user would see go wrong: the Risk overlay paints nothing, or paints the position
+before the last move; a click waits behind a preview; a push drags the tower with no word
+about the force; a tight block is pushed through; the agent plays the move the physics
+says topples; the tower grows out of the picture.
+"""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from jenga_viz.app.panels import RISK_FALLS, RISK_PENDING, RISK_STANDS
+from test_app import block_name, connect, idle
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def risk_line(p) -> str:
+    return next((t for t in p.markdown() if t.startswith("Preview:")), "")
+
+
+def test_risk_paints_every_legal_block_by_its_preview(app_factory):
+    app = app_factory(physics="pybullet", levels=6)
+    p, session = connect(app)
+    with p:
+        p.click_node(block_name(session, (2, 1)))  # level 2 is now 101: pulling a side topples
+        p.wait_until(lambda: "Moves: 1" in p.status(), 20)
+        idle(p, session)
+        p.set_value("GuiCheckboxMessage", "Risk", True)
+        p.wait_until(lambda: re.fullmatch(r"Preview: \d+ of \d+ moves topple", risk_line(p)) is not None, 60)
+        legal = session.tower.legal_moves()
+        falls = {m for m in legal if session.tower.play(m).collapsed}
+        assert risk_line(p) == f"Preview: {len(falls)} of {len(legal)} moves topple"
+        assert falls == {(2, 0), (2, 2)}
+        for i, slot in enumerate(session.backend.block_slots()):
+            colour = session.scene.colour_of(i)
+            if slot in falls:
+                assert colour == RISK_FALLS, slot
+            elif slot in legal:
+                assert colour not in (RISK_FALLS, RISK_PENDING), slot
+                assert colour[1] > colour[0]  # green to yellow: stands
+        assert "topples the tower" in session.panels.risk_legend.content and session.panels.risk_legend.visible
+
+
+def test_clicks_during_a_preview_still_play_and_no_stale_preview_is_shown(app_factory):
+    app = app_factory(physics="pybullet", levels=12)
+    p, session = connect(app)
+    with p:
+        p.set_value("GuiCheckboxMessage", "Risk", True)
+        p.wait_until(lambda: "previewed" in risk_line(p), 30)  # the preview of 33 moves is under way
+        mark = p.mark()
+        p.click_node(block_name(session, (1, 0)))
+        p.wait_until(lambda: "Moves: 1" in p.status(), 20)
+        assert not any(r.message["type"] == "NotificationShowMessage" and "wait" in r.message["props"]["title"].lower()
+                       for r in p.received[mark:])
+        idle(p, session)
+        legal = session.tower.legal_moves()
+        falls = sum(session.tower.play(m).collapsed for m in legal)  # (1, 1) now leaves level 1 on one block
+        p.wait_until(lambda: risk_line(p) == f"Preview: {falls} of {len(legal)} moves topple", 90)
+        # Every painted block belongs to the new position: the pulled block's level now has two.
+        assert session.tower.levels[1] == 0b110
+        painted = {slot for i, slot in enumerate(session.backend.block_slots())
+                   if session.scene.colour_of(i) == RISK_STANDS or slot in legal}
+        assert set(legal) <= painted
+
+
+def test_a_push_shows_the_force_and_a_tight_block_is_stopped(app_factory):
+    # 12 levels, seed 0 (a fresh game): block (6, 0) is tight; a plain push drags the tower.
+    app = app_factory(physics="pybullet", levels=12, extract="push")
+    p, session = connect(app)
+    with p:
+        assert session.careful
+        p.click_node(block_name(session, (6, 0)))
+        p.wait_until(lambda: "Tight block" in p.status(), 30)
+        idle(p, session)
+        assert "Moves: 0" in p.status()
+        assert re.search(r"stopped after \d+ mm at \d+\.\d N", p.status())
+        assert any(re.fullmatch(r"Peak force: \d+\.\d\d N", t) for t in p.markdown())
+        assert session.tower.levels[6] == 0b111  # the rules state is unchanged
+        p.click_node(block_name(session, (6, 2)))
+        p.wait_until(lambda: "Moves: 1" in p.status() or "Tight block level 6, slot 2" in p.status(), 30)
+        idle(p, session)
+        assert any(re.fullmatch(r"Peak force: \d+\.\d\d N", t) for t in p.markdown())
+
+
+def test_the_agent_skips_a_move_the_physics_check_rejects(app_factory):
+    # The shipped 12-level agent's first choice is (6, 0): tight in this tower (seed 0).
+    app = app_factory(physics="pybullet", levels=12, extract="push")
+    p, session = connect(app)
+    with p:
+        first = max(session.agent_info().agent.q_values(session.tower).items(), key=lambda kv: kv[1])[0]
+        assert first == (6, 0)
+        p.press("Agent move")
+        p.wait_until(lambda: "Moves: 1" in p.status(), 120)
+        idle(p, session)
+        assert "overruled the network" in p.status() and "(6, 0)" in p.status()
+        assert session.moves[-1][0] != (6, 0) and "physics-checked" in session.moves[-1][1]
+        assert session.tower.levels[6] == 0b111
