@@ -281,3 +281,27 @@ def test_eval_refuses_a_checkpoint_for_another_height(tmp_path, capsys):
     _, path = _save(tmp_path / "a.safetensors", levels=4)
     assert main(["eval", "--levels", "5", "--checkpoint", str(path), "--json"]) == 2
     assert "trained for 4 levels" in capsys.readouterr().err
+
+
+def test_eval_checked_on_pybullet_gives_the_same_keys_and_plays_the_optimum(capsys):
+    assert main(["eval", "--physics", "pybullet", "--levels", "4", "--episodes", "1", "--checked", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert set(res) >= {"levels", "episodes", "mean_moves", "max_moves", "min_moves", "optimum", "collapse_rate",
+                        "optimal_move_rate"}
+    assert res["checked"] is True and res["extract"] == "teleport" and res["seeds"] == [0]
+    assert res["mean_moves"] == res["optimum"] == 14 and res["collapse_rate"] == 0.0
+    assert 0.0 <= res["max_displacement_mm"] < 2.0
+
+
+def test_eval_careful_push_on_pybullet_counts_abandoned_pushes(capsys):
+    assert main(["eval", "--physics", "pybullet", "--levels", "3", "--episodes", "1", "--extract", "push",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["extract"] == "push" and res["careful"] is True and res["checked"] is False
+    assert res["abandoned"] >= 0.0 and res["mean_moves"] + res["collapse_rate"] + res["stuck_rate"] > 0
+
+
+def test_eval_checked_needs_pybullet(capsys):
+    assert main(["eval", "--levels", "4", "--checked"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--physics pybullet" in err

@@ -11,37 +11,69 @@ __all__ = ["evaluate", "play_game"]
 
 
 def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
-              stability: str = "zwick") -> dict:
+              stability: str = "zwick", extract: str = "teleport", careful: bool | None = None,
+              checked: bool = False) -> dict:
     """One greedy game from a fresh tower.
 
     Returns ``moves`` (moves after which the tower still stood), ``collapsed`` and
     ``optimal`` (how many of the agent's moves kept the solver's maximum: after the move
     ``max_moves`` is exactly one less than before). On pybullet the rules pick the legal
     moves and the solver judges them on the rules state; pybullet decides whether it fell.
+
+    On pybullet, ``extract`` is ``teleport`` or ``push``; pushes are careful unless
+    ``careful=False`` (the page's default): when one stops, the agent tries its next
+    choice, and a position where every legal push stops ends the game (``stuck``).
+    ``checked``: the agent plays its best move that the physics preview says stands
+    (:func:`jenga_viz.agent.checked.checked_move`). Also returned on pybullet:
+    ``abandoned`` pushes, ``overruled`` first choices and ``max_displacement_mm``, the
+    largest displacement of a block other than the pulled one by any move.
     """
     from jenga_viz.solver import max_moves
 
+    if extract not in ("teleport", "push"):
+        raise ValueError(f"extract must be 'teleport' or 'push', got {extract!r}")
+    careful = extract == "push" if careful is None else bool(careful) and extract == "push"
     tower = Tower.initial(levels, stability)
     physical = None
     if physics == "pybullet":
+        from jenga_viz.agent.checked import TowerPreviews, checked_move
         from jenga_viz.physics import PhysicsTower
 
         physical = PhysicsTower.from_tower(tower, seed=seed)
+        previews = TowerPreviews(physical, extract, careful)  # type: ignore[arg-type]
     elif physics != "rules":
         raise ValueError(f"physics must be 'rules' or 'pybullet', got {physics!r}")
-    moves = optimal = 0
-    collapsed = False
+    elif checked or extract != "teleport":
+        raise ValueError("--checked and --extract push need --physics pybullet")
+    moves = optimal = abandoned = overruled = 0
+    collapsed = stuck = False
+    displaced = 0.0
+    tried: set[tuple[int, int]] = set()  # pushes that stopped in this position
     try:
         best = max_moves(tower)
         while tower.has_safe_move():
-            move = agent.best_move(tower)
             if physical is None:
-                after = tower.play(move)
+                after = tower.play(agent.best_move(tower))
                 fell = after.collapsed
             else:
-                fell = physical.extract(move).collapsed
+                ranked = [m for m, _ in sorted(agent.q_values(tower).items(), key=lambda kv: -kv[1])
+                          if m not in tried]
+                if not ranked:
+                    stuck = True
+                    break
+                move = ranked[0]
+                if checked:
+                    choice = checked_move(agent, previews, exclude=tried)
+                    move, overruled = choice.move, overruled + choice.overruled
+                result = physical.extract(move, mode=extract, careful=careful)
+                displaced = max(displaced, result.max_displacement_mm)
+                if result.abandoned and not result.collapsed:
+                    abandoned += 1
+                    tried.add(move)
+                    continue
+                tried = set()
                 after = physical.tower
-                fell = fell or after.collapsed
+                fell = result.collapsed or after.collapsed
             if fell:
                 collapsed = True
                 break
@@ -53,12 +85,18 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     finally:
         if physical is not None:
             physical.close()
-    return {"moves": moves, "collapsed": collapsed, "optimal": optimal}
+    out = {"moves": moves, "collapsed": collapsed, "optimal": optimal}
+    if physical is not None:
+        out.update(abandoned=abandoned, overruled=overruled, stuck=stuck, max_displacement_mm=displaced)
+    return out
 
 
-def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules", seed: int = 0) -> dict:
+def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules", seed: int = 0,
+             extract: str = "teleport", careful: bool | None = None, checked: bool = False) -> dict:
     """``{"levels", "episodes", "mean_moves", "max_moves", "min_moves", "optimum", "collapse_rate",
-    "optimal_move_rate"}`` over ``episodes`` greedy games (seeds ``seed .. seed + episodes - 1`` on pybullet)."""
+    "optimal_move_rate"}`` over ``episodes`` greedy games (seeds ``seed .. seed + episodes - 1`` on pybullet);
+    on pybullet also ``extract``, ``checked``, ``moves_all``, ``abandoned`` (mean per game), ``overruled``,
+    ``stuck_rate`` and ``max_displacement_mm`` (see :func:`play_game`)."""
     from jenga_viz.solver import max_moves
 
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
@@ -68,7 +106,8 @@ def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules
     if agent.levels != levels:
         raise ValueError(f"this agent was trained for {agent.levels} levels, not {levels}: "
                          f"pass a checkpoint for {levels} levels")
-    games = [play_game(agent, levels, physics, seed + i) for i in range(episodes)]
+    games = [play_game(agent, levels, physics, seed + i, extract=extract, careful=careful, checked=checked)
+             for i in range(episodes)]
     moves = np.array([g["moves"] for g in games])
     total = int(moves.sum())
     return {
@@ -81,4 +120,11 @@ def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules
         "collapse_rate": float(np.mean([g["collapsed"] for g in games])),
         "optimal_move_rate": float(sum(g["optimal"] for g in games) / total) if total else 0.0,
         "physics": physics,
+        **({"extract": extract, "careful": extract == "push" and careful is not False, "checked": checked,
+            "seeds": [seed + i for i in range(episodes)], "moves_all": [int(m) for m in moves],
+            "abandoned": float(np.mean([g["abandoned"] for g in games])),
+            "overruled": float(np.mean([g["overruled"] for g in games])),
+            "stuck_rate": float(np.mean([g["stuck"] for g in games])),
+            "max_displacement_mm": float(max(g["max_displacement_mm"] for g in games))}
+           if physics == "pybullet" else {}),
     }

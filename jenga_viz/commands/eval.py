@@ -33,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--levels", required=True, help="tower height, or a range such as 3-18")
     parser.add_argument("--checkpoint", type=Path, default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules")
+    parser.add_argument("--extract", choices=("teleport", "push"), default="teleport",
+                        help="solo, pybullet: how blocks come out (pushes are careful unless --no-careful)")
+    parser.add_argument("--careful", action=argparse.BooleanOptionalAction, default=None,
+                        help="solo, push: stop a push when the tower answers, and try the next choice (default on)")
+    parser.add_argument("--checked", action="store_true",
+                        help="solo, pybullet: play the best move that the physics preview says stands")
     parser.add_argument("--episodes", type=int, default=1,
                         help="solo: games to play (greedy play on the rules is deterministic; pybullet varies by seed)")
     parser.add_argument("--seed", type=int, default=0, help="first pybullet seed (solo), evaluator seed (versus)")
@@ -90,13 +96,17 @@ def run(args: argparse.Namespace) -> int:
     for levels in heights:
         path = args.checkpoint or default_checkpoint(levels)
         agent = Agent.load(path, levels=levels, kind="solo")
-        res = evaluate(agent, levels, episodes=args.episodes, physics=args.physics, seed=args.seed)
+        res = evaluate(agent, levels, episodes=args.episodes, physics=args.physics, seed=args.seed,
+                       extract=args.extract, careful=args.careful, checked=args.checked)
         res["checkpoint"] = str(path)
         results.append(res)
         if not args.json:
             print(f"{levels:2d} levels: mean {res['mean_moves']:.1f}, max {res['max_moves']}, min {res['min_moves']} "
                   f"moves (optimum {res['optimum']}); collapse rate {res['collapse_rate']:.2f}; "
-                  f"optimal moves {100 * res['optimal_move_rate']:.1f}% [{args.physics}, {args.episodes} games]")
+                  f"optimal moves {100 * res['optimal_move_rate']:.1f}% [{args.physics}, {args.episodes} games]"
+                  + (f"; {res['extract']}{' careful' if res['careful'] else ''}{', checked' if res['checked'] else ''}"
+                     f": abandoned pushes {res['abandoned']:.1f}/game, largest displacement of another block "
+                     f"{res['max_displacement_mm']:.1f} mm" if args.physics == "pybullet" else ""))
     if args.json:
         print(json.dumps(results[0] if len(results) == 1 else results))
     return 0
