@@ -144,8 +144,8 @@ def click_block(page, session, move: tuple[int, int]) -> None:
     page.mouse.up()
 
 
-def wait_text(page, text: str, timeout: float = 30.0) -> None:
-    sync_api.expect(page.get_by_text(text, exact=False).first).to_be_visible(timeout=timeout * 1000)
+def wait_text(page, text: str, timeout: float = 30.0, exact: bool = False) -> None:
+    sync_api.expect(page.get_by_text(text, exact=exact).first).to_be_visible(timeout=timeout * 1000)
 
 
 def test_play_a_game_in_the_browser(app, browser, tmp_path):
@@ -225,3 +225,105 @@ def test_tabs_are_separate_and_reload_gets_a_working_game(app, browser):
     assert "Moves: 0" in status_text(b)
     a.close()
     b.close()
+
+
+# --- the physical game (issues 11 and 12) ------------------------------------------------
+
+def risk_text(page) -> str:
+    return page.get_by_text("Preview:", exact=False).first.inner_text()
+
+
+def test_risk_paints_the_blocks_and_says_how_many_moves_topple(app, browser):
+    page, session = open_tab(browser, app)
+    page.get_by_text("Risk", exact=True).first.click()
+    legal = session.tower.legal_moves()
+    # A fresh tower: every pull stands (the line says so once every move has been previewed).
+    wait_text(page, f"Preview: 0 of {len(legal)} moves topple", timeout=120, exact=True)
+    from jenga_viz.app.panels import RISK_PENDING
+    from jenga_viz.app.scene import wood_tone
+
+    painted = [(i, session.scene.colour_of(i)) for i, s in enumerate(session.backend.block_slots()) if s in legal]
+    assert all(c != wood_tone(i) and c != RISK_PENDING for i, c in painted), "legal blocks unpainted"
+    assert page.get_by_text("topples the tower", exact=False).first.is_visible()  # the legend
+    page.close()
+
+
+def test_clicks_during_a_preview_still_play(app, browser):
+    page, session = open_tab(browser, app)
+    page.get_by_text("Risk", exact=True).first.click()
+    wait_text(page, "previewed", timeout=60)  # the preview of every legal move is under way
+    start = time.monotonic()
+    click_block(page, session, (1, 0))
+    wait_text(page, "Moves: 1", timeout=15)
+    assert time.monotonic() - start < 10, "the click waited behind the preview"
+    assert page.get_by_text("Please wait", exact=False).count() == 0
+    idle(session)
+    legal = session.tower.legal_moves()
+    falls = sum(session.tower.play(m).collapsed for m in legal)
+    wait_text(page, f"Preview: {falls} of {len(legal)} moves topple", timeout=120, exact=True)  # the new position
+    page.close()
+
+
+@pytest.fixture(scope="module")
+def push_app():
+    from jenga_viz.app.server import AppConfig, JengaApp, free_port
+
+    a = JengaApp(AppConfig(levels=12, port=free_port(), physics="pybullet", extract="push")).start()
+    yield a
+    a.stop()
+
+
+def test_a_push_draws_the_pusher_and_shows_the_peak_force(push_app, browser):
+    import re
+
+    page, session = open_tab(browser, push_app)
+    seen: list[bool] = []
+    show = session.scene.show_pusher
+
+    def spy(position, wxyz):  # the pusher is drawn while the block moves
+        seen.append(True)
+        show(position, wxyz)
+
+    session.scene.show_pusher = spy
+    click_block(page, session, (6, 2))
+    wait_text(page, "Peak force:", timeout=60)
+    assert re.search(r"Peak force: \d+\.\d\d N", page.get_by_text("Peak force:", exact=False).first.inner_text())
+    assert len(seen) > 5
+    idle(session)
+    page.close()
+
+
+def test_the_camera_keeps_a_growing_tower_in_view_until_the_user_moves_it(app, browser):
+    page, session = open_tab(browser, app)
+    session.new_game(6, "rules", "teleport")
+    session.set_speed(4.0)
+    wait_camera(page, session)
+    first_camera = session.scene.camera_target
+
+    def top_block():
+        pos, _ = session.backend.poses()
+        return pos[int(np.argmax(pos[:, 2]))]
+
+    for moves in range(1, 19):  # 18 moves: the tower grows from 6 to 12 levels
+        page.get_by_role("button", name="Agent move").click()
+        wait_text(page, f"Moves: {moves}")
+        idle(session)
+    assert session.tower.height == 12
+    wait_camera(page, session)
+    assert session.scene.camera_target is not first_camera
+    x, y = screen_point(session, top_block())
+    assert 0.0 < x < 1.0 and 0.0 < y < 1.0, f"the top block is drawn at {x:.2f}, {y:.2f} of the canvas"
+    # The user turns the view: from then on the tower does not take the camera back.
+    box = page.locator("canvas").first.bounding_box()
+    page.mouse.move(box["x"] + box["width"] * 0.5, box["y"] + box["height"] * 0.5)
+    page.mouse.down()
+    page.mouse.move(box["x"] + box["width"] * 0.3, box["y"] + box["height"] * 0.45, steps=8)
+    page.mouse.up()
+    wait_for(lambda: session.scene.user_moved_camera, 15, "the page to report the user's camera")
+    target = session.scene.camera_target
+    for moves in range(19, 22):
+        page.get_by_role("button", name="Agent move").click()
+        wait_text(page, f"Moves: {moves}")
+        idle(session)
+    assert session.tower.height == 13 and session.scene.camera_target is target
+    page.close()
