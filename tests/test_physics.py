@@ -147,24 +147,10 @@ def test_lone_side_block_at_level_3_collapses_within_a_fifth_of_a_second() -> No
 
 
 def test_same_seed_same_verdicts_and_poses_bit_for_bit() -> None:
-    moves = [((0, 1), "teleport"), ((4, 0), "push"), ((7, 2), "teleport")]
+    from jenga_viz.benchmarks.verdicts import same_seed_same_poses
 
-    def play(seed: int) -> tuple[list[tuple[bool, float]], np.ndarray, np.ndarray]:
-        with PhysicsTower.from_tower(FULL18, seed=seed) as pt:
-            verdicts = []
-            for move, mode in moves:
-                if pt.tower.collapsed:
-                    break
-                r = pt.extract(move, mode=mode)
-                verdicts.append((r.collapsed, r.peak_force_n, r.sim_seconds))
-            return verdicts, *pt.poses()
-
-    v1, p1, q1 = play(5)
-    v2, p2, q2 = play(5)
-    assert v1 == v2
-    assert np.array_equal(p1, p2) and np.array_equal(q1, q2)
-    _, p3, _ = play(6)
-    assert not np.array_equal(p1, p3)  # the seed matters: other blocks, other poses
+    verdict = same_seed_same_poses()  # teleport and push moves, twice with seed 5, once with seed 6
+    assert verdict.passed, verdict.figure
 
 
 def test_push_needs_more_force_low_in_the_tower() -> None:
