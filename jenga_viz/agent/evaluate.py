@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 
 from jenga_viz.agent.api import Agent
@@ -92,11 +94,13 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
 
 
 def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules", seed: int = 0,
-             extract: str = "teleport", careful: bool | None = None, checked: bool = False) -> dict:
+             extract: str = "teleport", careful: bool | None = None, checked: bool = False,
+             on_game: Callable[[int, int, dict], None] | None = None) -> dict:
     """``{"levels", "episodes", "mean_moves", "max_moves", "min_moves", "optimum", "collapse_rate",
     "optimal_move_rate"}`` over ``episodes`` greedy games (seeds ``seed .. seed + episodes - 1`` on pybullet);
     on pybullet also ``extract``, ``checked``, ``moves_all``, ``abandoned`` (mean per game), ``overruled``,
-    ``stuck_rate`` and ``max_displacement_mm`` (see :func:`play_game`)."""
+    ``stuck_rate`` and ``max_displacement_mm`` (see :func:`play_game`). ``on_game(index, seed, game)``
+    is called after each game (pybullet games take minutes: the CLI prints progress with it)."""
     from jenga_viz.solver import max_moves
 
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
@@ -106,8 +110,11 @@ def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules
     if agent.levels != levels:
         raise ValueError(f"this agent was trained for {agent.levels} levels, not {levels}: "
                          f"pass a checkpoint for {levels} levels")
-    games = [play_game(agent, levels, physics, seed + i, extract=extract, careful=careful, checked=checked)
-             for i in range(episodes)]
+    games = []
+    for i in range(episodes):
+        games.append(play_game(agent, levels, physics, seed + i, extract=extract, careful=careful, checked=checked))
+        if on_game is not None:
+            on_game(i, seed + i, games[-1])
     moves = np.array([g["moves"] for g in games])
     total = int(moves.sum())
     return {

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+import time
 from pathlib import Path
 
 
@@ -79,6 +81,18 @@ def _versus(args: argparse.Namespace, heights: list[int]) -> int:
     return 0
 
 
+def _game_progress(levels: int, episodes: int):
+    """A per-game progress line on stderr (stdout stays clean for --json): pybullet games take minutes."""
+    start = time.perf_counter()
+
+    def report(index: int, seed: int, game: dict) -> None:
+        end = "collapsed" if game["collapsed"] else ("stuck" if game.get("stuck") else "stood")
+        print(f"[{levels} levels] game {index + 1}/{episodes} (seed {seed}): {game['moves']} moves, {end} "
+              f"({time.perf_counter() - start:.0f} s)", file=sys.stderr, flush=True)
+
+    return report
+
+
 def run(args: argparse.Namespace) -> int:
     from jenga_viz.commands.solve import parse_levels
 
@@ -97,7 +111,8 @@ def run(args: argparse.Namespace) -> int:
         path = args.checkpoint or default_checkpoint(levels)
         agent = Agent.load(path, levels=levels, kind="solo")
         res = evaluate(agent, levels, episodes=args.episodes, physics=args.physics, seed=args.seed,
-                       extract=args.extract, careful=args.careful, checked=args.checked)
+                       extract=args.extract, careful=args.careful, checked=args.checked,
+                       on_game=_game_progress(levels, args.episodes) if args.physics == "pybullet" else None)
         res["checkpoint"] = str(path)
         results.append(res)
         if not args.json:
