@@ -631,7 +631,7 @@ class PhysicsTower:
         c = self._client
         b = self._bodies[index]
         level, slot = target
-        pos, _ = self._positions_orns()
+        pos, orns = self._positions_orns()
         below = [i for i, (lv, _) in enumerate(self._slots) if lv == level - 1 and i != index]
         beside = {s: i for i, (lv, s) in enumerate(self._slots) if lv == level and i != index}
         base = max((pos[i, 2] + self._dims[i, 2] / 2 for i in below), default=0.0)
@@ -650,7 +650,7 @@ class PhysicsTower:
         for side, sign in ((slot - 1, 1.0), (slot + 1, -1.0)):  # next to a neighbour, if there is one
             n = beside.get(side)
             if n is not None:
-                xyz[across] = pos[n, across] + sign * (self._dims[n, 1] / 2 + width / 2 + SIDE_GAP)
+                xyz[across] = pos[n, across] + sign * (self._half_width(n, level, orns[n]) + width / 2 + SIDE_GAP)
                 break
         xyz = tuple(float(v) for v in xyz)
         p.resetBasePositionAndOrientation(b, [v * self._scale for v in xyz], orn, physicsClientId=c)
@@ -662,6 +662,23 @@ class PhysicsTower:
         rest_pos, rest_orn = self._rest
         rest_pos[index] = xyz
         rest_orn[index] = orn
+
+    def _half_width(self, body: int, level: int, orn: np.ndarray) -> float:
+        """Half the width body ``body`` (of ``level``) really takes across its level, turned as it is.
+
+        A block turned by an angle d about the vertical reaches ``w/2 cos d + L/2 sin d``
+        across the level: a neighbour turned 2 degrees by earlier pushes sticks out 1.3 mm
+        at its ends, and a block laid 0.5 mm beside its nominal side would land in it and
+        be shot sideways.
+        """
+        _, nominal = self._slot_pose(level, 0, 0.0, self._dims[body, 1])
+        qx, qy, qz, qw = (float(v) for v in orn)
+        nx, ny, nz, nw = nominal
+        dot = min(1.0, abs(qx * nx + qy * ny + qz * nz + qw * nw))
+        turn = 2.0 * math.acos(dot)
+        turn = min(turn, math.pi - turn)  # a box turned half a turn is the same box
+        length, width = float(self._dims[body, 0]), float(self._dims[body, 1])
+        return width / 2 * math.cos(turn) + length / 2 * math.sin(turn)
 
     def _push(self, index: int, on_frame: FrameCallback | None, fps: float, careful: bool = False,
               on_push: PushCallback | None = None) -> "_PushOutcome":

@@ -180,6 +180,26 @@ def test_teleport_moves_the_same_body_to_the_top() -> None:
         assert np.allclose(np.linalg.norm(quat, axis=1), 1.0)
 
 
+def test_a_block_is_laid_beside_a_turned_neighbour_without_shoving_it() -> None:
+    # Earlier pushes can leave a block on top turned by a few degrees; its ends then stick
+    # out past its nominal side, and a block laid at the nominal spot landed in it and shot
+    # both apart (a push game's tower fell on the next placement).
+    with PhysicsTower.from_layout("111 111 111 111 111 111", seed=0) as pt:
+        neighbour = pt.block_slots().index((1, 0))
+        assert pt.extract((1, 0)).placed == (6, 0)
+        pos, wxyz = pt.poses()
+        turned = pybullet.getQuaternionFromEuler((0.0, 0.0, np.radians(3.0)))
+        pybullet.resetBasePositionAndOrientation(pt._bodies[neighbour], (pos[neighbour] * pt._scale).tolist(),
+                                                 turned, physicsClientId=pt._client)
+        assert not pt.settle(1.0).collapsed
+        before, _ = pt.poses()
+        result = pt.extract((1, 2))
+        after, _ = pt.poses()
+        assert not result.collapsed and result.placed == (6, 1)
+        assert neighbour not in result.moved_blocks
+        assert np.linalg.norm(after[neighbour] - before[neighbour]) < 0.5e-3
+
+
 def test_poses_are_real_metres_and_wxyz(fresh18: PhysicsTower) -> None:
     pos, quat = fresh18.poses()
     assert pos.shape == (54, 3) and quat.shape == (54, 4)
