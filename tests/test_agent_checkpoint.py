@@ -287,7 +287,7 @@ def test_eval_checked_on_pybullet_gives_the_same_keys_and_plays_the_optimum(caps
     assert main(["eval", "--physics", "pybullet", "--levels", "4", "--episodes", "1", "--checked", "--json"]) == 0
     out = capsys.readouterr()
     res = json.loads(out.out)
-    assert "[4 levels] game 1/1 (seed 0): 14 moves, stood" in out.err  # the per-game progress line
+    assert "[4 levels] game 1/1 (seed 0): 14 moves, stood;" in out.err  # the per-game progress line
     assert set(res) >= {"levels", "episodes", "mean_moves", "max_moves", "min_moves", "optimum", "collapse_rate",
                         "optimal_move_rate"}
     assert res["checked"] is True and res["extract"] == "teleport" and res["seeds"] == [0]

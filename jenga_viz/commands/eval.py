@@ -87,8 +87,10 @@ def _game_progress(levels: int, episodes: int):
 
     def report(index: int, seed: int, game: dict) -> None:
         end = "collapsed" if game["collapsed"] else ("stuck" if game.get("stuck") else "stood")
-        print(f"[{levels} levels] game {index + 1}/{episodes} (seed {seed}): {game['moves']} moves, {end} "
-              f"({time.perf_counter() - start:.0f} s)", file=sys.stderr, flush=True)
+        print(f"[{levels} levels] game {index + 1}/{episodes} (seed {seed}): {game['moves']} moves, {end}; "
+              f"{game['abandoned']} abandoned pushes, {game['overruled']} overruled, largest displacement of "
+              f"another block {game['max_displacement_mm']:.1f} mm ({time.perf_counter() - start:.0f} s)",
+              file=sys.stderr, flush=True)
 
     return report
 
