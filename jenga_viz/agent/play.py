@@ -28,15 +28,7 @@ import torch
 from jenga_viz.agent.encoding import encode
 from jenga_viz.agent.targets import greedy_actions
 from jenga_viz.batched import BatchedTowers
-from jenga_viz.tower import (
-    PATTERN_CENTRE_ONLY,
-    PATTERN_SIDES_ONLY,
-    Tower,
-    move_from_action,
-    reward,
-    reward_config,
-    versus_outcome,
-)
+from jenga_viz.tower import PATTERN_CENTRE_ONLY, PATTERN_SIDES_ONLY, Tower, reward_config
 
 __all__ = ["GAMES", "EnvStep", "Games", "RulesGames", "PhysicsGames", "Seats", "seed_rewards", "versus_rewards",
            "q_values"]
@@ -171,48 +163,54 @@ class RulesGames:
 
 
 class PhysicsGames:
-    """``n`` pybullet towers (slow: for fine-tuning and evaluation). The rules decide what is legal,
-    pybullet whether the tower stood; the game also ends when the rules see no safe move."""
+    """``n`` pybullet towers. The rules decide what is legal, pybullet whether the tower stood;
+    the game also ends when the rules see no safe move.
+
+    The towers live in :class:`~jenga_viz.rollouts.TowerShard` s: in this process
+    (``workers=0``), in ``workers`` worker processes (``backend="process"``) or as Ray
+    actors (``backend="ray"``, ``ray_address``); the learner stays here. Each tower's
+    randomness is its own (:func:`~jenga_viz.rollouts.tower_seed`), so the same ``seed``
+    gives the same games wherever they run; the random moves are drawn here.
+    """
 
     def __init__(self, n: int, levels: Sequence[int], h_max: int, stability: str = "zwick", game: str = "solo",
-                 reward_preset: str = "local", p_random_start: float = 0.0, seed: int = 0) -> None:
-        from jenga_viz.physics import PhysicsTower  # lazy: pybullet only when asked for
+                 reward_preset: str = "local", p_random_start: float = 0.0, seed: int = 0, workers: int = 0,
+                 backend: str = "process", ray_address: str | None = None) -> None:
+        from jenga_viz.rollouts import ShardPool  # lazy: pybullet only when asked for
 
         if game not in GAMES:
             raise ValueError(f"game must be one of {', '.join(GAMES)}, got {game!r}")
-        self._cls = PhysicsTower
         self.n, self.levels, self.stability, self.game = n, [int(v) for v in levels], stability, game
         self.h_max = h_max
-        self.preset = reward_preset
         self.rng = np.random.default_rng(seed)
-        self._seed = seed
-        self.games = 0
-        self._moves = np.zeros(n, dtype=np.int64)
-        self.returns = np.zeros(n, dtype=np.float64)
-        self.towers = [self._fresh() for _ in range(n)]
+        self.pool = ShardPool(n, self.levels, h_max, stability, game, reward_preset, seed,
+                              workers=max(1, workers), backend=backend if workers else "local",
+                              ray_address=ray_address)
 
     @property
     def moves(self) -> np.ndarray:
-        return self._moves
+        return np.array([st.moves for st in self.pool.states], dtype=np.int64)
 
-    def _fresh(self):
-        self.games += 1
-        levels = int(self.rng.choice(self.levels))
-        return self._cls.from_tower(Tower.initial(levels, self.stability), seed=self._seed * 100_003 + self.games)
+    @property
+    def games(self) -> int:
+        """Games started so far (every tower's current one included)."""
+        return sum(st.game for st in self.pool.states)
 
-    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+    def _arrays(self, towers: Sequence[Tower]) -> tuple[np.ndarray, np.ndarray]:
         pats = np.zeros((self.n, self.h_max), dtype=np.uint8)
         masks = np.zeros((self.n, 3 * self.h_max), dtype=bool)
-        for i, sim in enumerate(self.towers):
-            t = sim.tower
+        for i, t in enumerate(towers):
             pats[i, : t.height] = t.levels[: self.h_max]
             masks[i] = t.action_mask(self.h_max)
         return pats, masks
 
+    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._arrays([st.tower for st in self.pool.states])
+
     def random_actions(self) -> np.ndarray:
         out = np.full(self.n, -1, dtype=np.int64)
-        for i, sim in enumerate(self.towers):
-            legal = np.flatnonzero(sim.tower.action_mask(self.h_max))
+        for i, st in enumerate(self.pool.states):
+            legal = np.flatnonzero(st.tower.action_mask(self.h_max))
             if legal.size:
                 out[i] = self.rng.choice(legal)
         return out
@@ -220,33 +218,21 @@ class PhysicsGames:
     def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> EnvStep:
         rewards = np.zeros(self.n, dtype=np.float32)
         done = np.zeros(self.n, dtype=bool)
-        for i, a in enumerate(actions):
-            if active is not None and not active[i]:
-                continue
-            result = self.towers[i].extract(move_from_action(int(a), self.h_max))
-            self._moves[i] += 1
-            after = self.towers[i].tower
-            verdict = versus_outcome(after, fell=result.collapsed)  # the physics decides the fall
-            if self.game == "solo":
-                rewards[i] = reward(after, int(self._moves[i]), verdict.over and not verdict.mover_lost, self.preset)
-            else:
-                rewards[i] = -1.0 if verdict.mover_lost else (1.0 if verdict.over else 0.0)
-            done[i] = verdict.over
-        pats, masks = self.observe()
-        self.returns += rewards
         finished = []
-        for i in np.flatnonzero(done):
-            fell = bool(self.towers[i].tower.collapsed)
-            finished.append((int(i), int(self._moves[i]) - fell, float(self.returns[i]), fell))
-            self.towers[i].close()
-            self.towers[i] = self._fresh()
-            self._moves[i] = 0
-            self.returns[i] = 0.0
+        final: dict[int, Tower] = {}
+        for ids, res in self.pool.step(actions, active):
+            rewards[ids] = res.rewards
+            done[ids] = res.dones
+            for i, moves, ret, fell, tower in res.ended:
+                finished.append((i, moves, ret, fell))
+                final[i] = tower
+        # The positions the moves led to, before any finished game was reset (for the buffer).
+        pats, masks = self._arrays([final.get(i, st.tower) for i, st in enumerate(self.pool.states)])
+        finished.sort()
         return EnvStep(pats, masks, rewards, done, finished)
 
     def close(self) -> None:
-        for t in self.towers:
-            t.close()
+        self.pool.close()
 
 
 class Seats:

@@ -49,7 +49,7 @@ from jenga_viz.agent.network import NetConfig, QNetwork
 from jenga_viz.agent.play import Games, PhysicsGames, RulesGames, Seats
 from jenga_viz.agent.replay import NStepBackups, ReplayBuffer
 from jenga_viz.agent.targets import td_targets
-from jenga_viz.agent.validate import GreedyGame, Validator, ValueKept
+from jenga_viz.agent.validate import VALIDATION_SEEDS, GreedyGame, PhysicsGreedyGames, Validator, ValueKept
 from jenga_viz.tower import STABILITY_MODELS, h_max_for, reward_config
 
 __all__ = ["TrainConfig", "MODES", "PRESETS", "make_config", "MetricsLog", "Trainer", "VERSUS_MIN_LEVELS"]
@@ -73,6 +73,12 @@ class TrainConfig:
     stability: str = "zwick"
     #: Environment: ``rules`` (the batched rules engine) or ``pybullet`` (slow; for fine-tuning).
     physics: str = "rules"
+    #: pybullet: worker processes stepping the towers (0: in this process; the learner stays here).
+    workers: int = 0
+    #: pybullet: run the workers as Ray actors on this cluster (``local``: a Ray started here; None: processes).
+    ray: str | None = None
+    #: pybullet (solo): physics seeds of the validation games (see ``validate.VALIDATION_SEEDS``).
+    val_seeds: tuple[int, ...] = VALIDATION_SEEDS
     #: Directional channel (seed section 5.2).
     dir: bool = True
     #: Heuristic features (seed section 5.2).
@@ -180,6 +186,13 @@ class TrainConfig:
             raise ValueError(f"levels must be a whole number from 2 to {hi} in {self.mode} mode, got {self.levels!r}")
         if self.physics not in ("rules", "pybullet"):
             raise ValueError(f"physics must be 'rules' or 'pybullet', got {self.physics!r}")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or not 0 <= self.workers <= 256:
+            raise ValueError(f"workers must be a whole number from 0 to 256, got {self.workers!r}")
+        if self.physics != "pybullet" and (self.workers or self.ray):
+            raise ValueError("workers and ray step pybullet towers: they need physics='pybullet'")
+        if not self.val_seeds or not all(isinstance(v, int) and not isinstance(v, bool) for v in self.val_seeds):
+            raise ValueError(f"val_seeds must be one or more whole numbers, got {self.val_seeds!r}")
+        self.val_seeds = tuple(self.val_seeds)
         if self.stability not in STABILITY_MODELS:
             raise ValueError(f"unknown stability model {self.stability!r}")
         if self.optimizer not in ("rmsprop", "adam"):
@@ -238,7 +251,7 @@ class TrainConfig:
 
     def options(self) -> dict[str, Any]:
         """The algorithm switches and hyper-parameters recorded in a checkpoint."""
-        skip = {"out", "metrics", "threads", "nice", "total_steps", "stop_at_optimum", "total_episodes",
+        skip = {"out", "metrics", "threads", "nice", "workers", "ray", "total_steps", "stop_at_optimum", "total_episodes",
                 "eval_every_episodes", "min_updates"}
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
@@ -372,17 +385,31 @@ def _set_nice(n: int) -> None:
 
 
 def make_games(cfg: TrainConfig) -> Games:
-    """The games ``cfg`` trains on: the batched rules engine, or pybullet towers."""
-    cls = RulesGames if cfg.physics == "rules" else PhysicsGames
-    return cls(cfg.num_envs, cfg.heights, cfg.h_max, cfg.stability, game=cfg.mode, reward_preset=cfg.reward_preset,
-               p_random_start=cfg.p_random_start if cfg.mode == "versus" else 0.0, seed=cfg.seed)
+    """The games ``cfg`` trains on: the batched rules engine, or pybullet towers (in ``cfg.workers``
+    worker processes, or Ray actors with ``cfg.ray``)."""
+    kw = dict(game=cfg.mode, reward_preset=cfg.reward_preset,
+              p_random_start=cfg.p_random_start if cfg.mode == "versus" else 0.0, seed=cfg.seed)
+    if cfg.physics == "rules":
+        return RulesGames(cfg.num_envs, cfg.heights, cfg.h_max, cfg.stability, **kw)
+    workers = cfg.workers or (1 if cfg.ray else 0)
+    return PhysicsGames(cfg.num_envs, cfg.heights, cfg.h_max, cfg.stability, **kw, workers=workers,
+                        backend="ray" if cfg.ray else "process", ray_address=cfg.ray)
 
 
 def make_validator(cfg: TrainConfig) -> Validator:
-    """How ``cfg``'s network is scored: one greedy game (solo) or the value kept (versus)."""
+    """How ``cfg``'s network is scored: greedy games in the world it trains on (solo: the rules
+    engine, or pybullet towers with fixed seeds), or the value kept (versus, by the solver)."""
     if cfg.mode == "solo":
+        if cfg.physics == "pybullet":
+            return PhysicsGreedyGames(cfg.levels, cfg.val_seeds, cfg.stability, cfg.reward_preset)
         return GreedyGame(cfg.levels, cfg.stability, cfg.reward_preset)
     return ValueKept(cfg.heights, cfg.val_per_height)
+
+
+def best_path(out: str | os.PathLike) -> Path:
+    """Where a pybullet run keeps its best-validated checkpoint beside ``out`` (the latest)."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}-best{out.suffix}")
 
 
 #: Options a resumed run must share with its checkpoint (they change what the values mean).
@@ -478,12 +505,15 @@ class Trainer:
                 "games": self.games_played, "updates": self.updates, "epsilon": self.cfg.epsilon(self.step),
                 "validation_score": v.get("score"), "validation": self.validator.description,
                 "validation_details": {k: val for k, val in v.items() if k != "score" and isinstance(val, (int, float))},
-                "optimum": self.optimum, "stability": self.cfg.stability, "trained_on": self.cfg.physics}
+                "optimum": self.optimum, "stability": self.cfg.stability, "trained_on": self.cfg.physics,
+                "validated_on": getattr(self.validator, "world", "rules"),
+                **({"validation_seeds": list(self.validator.seeds)}  # type: ignore[attr-defined]
+                   if getattr(self.validator, "world", "rules") == "pybullet" else {})}
 
-    def save(self) -> Path:
-        """Write the checkpoint (weights, target network, optimizer state, metadata) to ``config.out``."""
+    def save(self, path: str | os.PathLike | None = None) -> Path:
+        """Write the checkpoint (weights, target network, optimizer state, metadata) to ``path`` (``config.out``)."""
         assert self.cfg.out is not None
-        return save_checkpoint(self.cfg.out, self.net, self.metadata(), kind=self.cfg.mode, target=self.target,
+        return save_checkpoint(path or self.cfg.out, self.net, self.metadata(), kind=self.cfg.mode, target=self.target,
                                optimizer=self.opt)
 
     def update(self, batch: dict[str, np.ndarray | None]) -> tuple[float, float]:
@@ -633,7 +663,9 @@ class Trainer:
             torch.set_num_threads(old_threads)
         return {"mode": cfg.mode, "steps": self.step, "games": self.games_played, "updates": self.updates,
                 "validation": self.last_validation, "best_score": self.best_score, "optimum": self.optimum,
-                "reached_optimum": reached, "wall_s": time.perf_counter() - start, "warnings": warnings}
+                "reached_optimum": reached, "wall_s": time.perf_counter() - start, "warnings": warnings,
+                "validated_on": getattr(self.validator, "world", "rules"),
+                **({"best_checkpoint": str(best_path(cfg.out))} if cfg.out and cfg.physics == "pybullet" else {})}
 
     def _validate_and_save(self, log: MetricsLog, bar: Any, eps: float, loss: float, seats: Seats,
                            on_checkpoint: Callable[[Path, dict[str, Any]], None] | None,
@@ -653,11 +685,14 @@ class Trainer:
         if bar is not None:
             shown = f"{score}/{self.optimum}" if cfg.mode == "solo" else f"{score:.3f}"
             bar.set_postfix(score=shown, eps=f"{eps:.2f}", loss=f"{loss:.3g}", refresh=False)
-        if self.best_score is None or score >= self.best_score:
+        better = self.best_score is None or score >= self.best_score
+        if better:
             self.best_score = score
         if cfg.out:
             try:
                 path = self.save()
+                if better and cfg.physics == "pybullet":  # keep the best by the pybullet score
+                    self.save(best_path(cfg.out))
             except OSError as exc:
                 warn(f"checkpoint {cfg.out} could not be written ({exc.strerror or exc}); "
                      f"the previous one is intact and training goes on")

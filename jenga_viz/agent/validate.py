@@ -3,6 +3,11 @@
 * :class:`GreedyGame` (solo): one greedy game on the rules engine from a fresh tower;
   the score is the moves it made before the tower fell or no safe move was left, out
   of the solver's optimum.
+* :class:`PhysicsGreedyGames` (solo, trained on pybullet): greedy games on pybullet
+  towers built with fixed validation seeds (:data:`VALIDATION_SEEDS`, apart from the
+  training towers' seeds and the seeds ``eval`` examples use); the score is the mean of
+  the moves they made before the tower fell or no safe move was left. A pybullet-trained
+  checkpoint is judged in the world it trained on.
 * :class:`ValueKept` (versus): a fixed set of positions from random games at every
   height that the solver calls winning for the player to move; the score is the share
   where the network's greedy move keeps the win. The solver only scores; it never
@@ -25,7 +30,11 @@ from jenga_viz.agent.targets import greedy_actions
 from jenga_viz.batched import BatchedTowers
 from jenga_viz.tower import Move, Tower, move_from_action
 
-__all__ = ["Validator", "GreedyGame", "ValueKept", "play_greedy", "validation_positions"]
+__all__ = ["Validator", "GreedyGame", "PhysicsGreedyGames", "ValueKept", "play_greedy", "play_greedy_pybullet",
+           "validation_positions", "VALIDATION_SEEDS"]
+
+#: The physics seeds of pybullet validation games (training towers use seeds from 1,000,000 up).
+VALIDATION_SEEDS: tuple[int, ...] = (500_000, 500_001)
 
 
 class Validator(Protocol):
@@ -36,6 +45,8 @@ class Validator(Protocol):
     description: str
     #: The metrics log's name for the score.
     metric: str
+    #: The world the games are played in (``rules`` or ``pybullet``).
+    world: str
 
     def validate(self, net: torch.nn.Module) -> dict[str, Any]: ...
 
@@ -62,6 +73,7 @@ class GreedyGame:
     """Solo: one greedy game from a fresh tower; score = moves made (the optimum: the solver's)."""
 
     metric = "eval/greedy_moves"
+    world = "rules"
 
     def __init__(self, levels: int, stability: str = "zwick", reward_preset: str = "local") -> None:
         from jenga_viz.solver import max_moves
@@ -79,6 +91,67 @@ class GreedyGame:
             net.train(was_training)
         return {"score": game["moves"], "eval/greedy_moves": game["moves"], "eval/greedy_return": game["return"],
                 **game}
+
+
+@torch.no_grad()
+def play_greedy_pybullet(net: torch.nn.Module, levels: int, seed: int, stability: str = "zwick",
+                         reward_preset: str = "local") -> dict[str, Any]:
+    """One greedy game on a fresh pybullet tower (physics seed ``seed``, teleport moves):
+    moves (that left it standing), the seed's return, collapsed."""
+    from jenga_viz.physics import PhysicsTower
+    from jenga_viz.rollouts import play_move
+
+    h = net.cfg.h_max  # type: ignore[attr-defined]
+    sim = PhysicsTower.from_tower(Tower.initial(levels, stability), seed=seed)
+    moves, total, fell = 0, 0.0, False
+    try:
+        while True:
+            patterns, masks = towers_to_arrays([sim.tower], h)
+            a = int(greedy_actions(q_values(net, patterns, masks), masks)[0])
+            if a < 0:
+                break
+            moves += 1
+            r, over, fell = play_move(sim, a, h, moves, "solo", reward_preset)
+            total += r
+            if over:
+                moves -= fell
+                break
+    finally:
+        sim.close()
+    return {"moves": moves, "return": total, "collapsed": fell}
+
+
+class PhysicsGreedyGames:
+    """Solo on pybullet: greedy games from fresh towers with fixed physics seeds; score = mean moves made."""
+
+    metric = "eval/greedy_moves"
+    world = "pybullet"
+
+    def __init__(self, levels: int, seeds: Sequence[int] = VALIDATION_SEEDS, stability: str = "zwick",
+                 reward_preset: str = "local") -> None:
+        from jenga_viz.solver import max_moves
+
+        if not seeds:
+            raise ValueError("pybullet validation needs at least one seed")
+        self.levels, self.stability, self.reward_preset = levels, stability, reward_preset
+        self.seeds = [int(s) for s in seeds]
+        self.optimum = max_moves(Tower.initial(levels, stability)) if stability == "zwick" else None
+        self.description = (f"mean moves of {len(self.seeds)} greedy games from fresh {levels}-level pybullet "
+                            f"towers (teleport, physics seeds {', '.join(map(str, self.seeds))})")
+
+    def validate(self, net: torch.nn.Module) -> dict[str, Any]:
+        was_training = net.training
+        net.eval()
+        try:
+            games = [play_greedy_pybullet(net, self.levels, s, self.stability, self.reward_preset)
+                     for s in self.seeds]
+        finally:
+            net.train(was_training)
+        moves = float(np.mean([g["moves"] for g in games]))
+        ret = float(np.mean([g["return"] for g in games]))
+        return {"score": moves, "eval/greedy_moves": moves, "eval/greedy_return": ret, "moves": moves,
+                "return": ret, "min_moves": min(g["moves"] for g in games),
+                "collapsed": float(np.mean([g["collapsed"] for g in games]))}
 
 
 def _random_game_positions(levels: int, rng: np.random.Generator, count: int,
@@ -124,6 +197,7 @@ class ValueKept:
     """Versus: the share of fixed winning positions where the greedy move keeps the win (optimum 1)."""
 
     metric = "eval/value_kept"
+    world = "rules"
     optimum = 1.0
 
     def __init__(self, levels: Sequence[int], per_height: int = 30, seed: int = 12345) -> None:

@@ -21,7 +21,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--levels", type=int, required=True,
                         help="starting tower height (solo: 3-30; versus: the tallest, 2-18)")
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules",
-                        help="environment: the batched rules engine (default) or pybullet (slow, fine-tuning)")
+                        help="environment: the batched rules engine (default) or pybullet (validated on pybullet "
+                             "too; the best checkpoint is kept beside --out as NAME-best.safetensors)")
+    parser.add_argument("--workers", type=str, default=None,
+                        help="pybullet: worker processes stepping the towers, the learner stays in this process "
+                             "(default: one per core)")
+    parser.add_argument("--ray", default=None, metavar="ADDRESS",
+                        help="pybullet: run the workers as Ray actors on the cluster at ADDRESS (HOST:PORT, "
+                             "ray://HOST:PORT, or local); needs pip install -e \".[cluster]\"")
     parser.add_argument("--dir", action=argparse.BooleanOptionalAction, default=True,
                         help="directional input channel (default on)")
     parser.add_argument("--heu", action=argparse.BooleanOptionalAction, default=True,
@@ -58,6 +65,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--levels must lie in {lo}..{hi} in {mode} mode, got {args.levels}")
     if args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    workers = _workers(args)
+    if args.init is not None:
+        _check_init(args.init, args.levels, mode)
     default_name = f"dqn-levels-{args.levels:02d}.safetensors" if mode == "solo" else "versus.safetensors"
     out = args.out or Path("runs") / default_name
     metrics = args.metrics or out.with_suffix(".csv")
@@ -71,8 +81,9 @@ def run(args: argparse.Namespace) -> int:
     overrides = dict(levels=args.levels, physics=args.physics, dir=args.dir, heu=args.heu, seed=args.seed,
                      out=str(out), metrics=str(metrics), stop_at_optimum=args.stop_at_optimum,
                      threads=args.threads, eval_every=args.eval_every, lr=args.lr, total_steps=args.steps)
-    if args.physics == "pybullet":  # each move is a simulation: few towers, frequent checkpoints
-        overrides.update(num_envs=2, eval_every=args.eval_every or 200, learning_starts=0 if args.init else 500)
+    if args.physics == "pybullet":  # each move is a simulation: few towers (one per worker at least), frequent checkpoints
+        overrides.update(num_envs=max(2, workers), eval_every=args.eval_every or 200,
+                         learning_starts=0 if args.init else 500, workers=workers, ray=args.ray)
     cfg = make_config(args.preset, mode, **overrides)
     trainer = Trainer(cfg, resume=out if args.resume else None, init=args.init, progress=not args.no_progress)
     summary = trainer.run()
@@ -84,6 +95,49 @@ def run(args: argparse.Namespace) -> int:
         v = summary["validation"] or {}
         score = (f"greedy {v.get('score')}/{summary['optimum']} moves" if mode == "solo"
                  else f"validation value kept {v.get('score', float('nan')):.3f}")
+        best = f" (best: {summary['best_checkpoint']})" if summary.get("best_checkpoint") else ""
         print(f"trained {mode} {summary['steps']} moves, {summary['games']} games, {summary['updates']} updates "
-              f"in {summary['wall_s']:.1f} s; {score}; checkpoint {out}")
+              f"in {summary['wall_s']:.1f} s on {args.physics}; {score} on {summary['validated_on']}; "
+              f"checkpoint {out}{best}")
     return 0
+
+
+def _workers(args: argparse.Namespace) -> int:
+    """``--workers`` (default one per core) for pybullet; a count that is not one is refused."""
+    import os
+
+    from jenga_viz.rollouts import check_ray_address, check_workers
+
+    if args.physics != "pybullet":
+        if args.workers is not None or args.ray is not None:
+            raise ValueError("--workers and --ray step pybullet towers: add --physics pybullet")
+        return 0
+    if args.workers is None:
+        workers = os.cpu_count() or 1
+    else:
+        try:
+            workers = int(args.workers)
+        except ValueError:
+            raise ValueError(f"--workers must be a whole number, got {args.workers!r}") from None
+        check_workers(workers)
+    if args.ray is not None:
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ValueError('--ray needs Ray, the optional extra: pip install -e ".[cluster]"') from None
+        check_ray_address(args.ray)
+    return workers
+
+
+def _check_init(path: Path, levels: int, mode: str) -> None:
+    """``--init`` must be a checkpoint of this mode and height."""
+    from jenga_viz.agent.checkpoint import read_metadata
+
+    if not path.is_file():
+        raise ValueError(f"--init {path}: no such file")
+    meta = read_metadata(path)
+    if meta.get("kind") != mode:
+        raise ValueError(f"--init {path} is a {meta.get('kind')} checkpoint: pass a {mode} one")
+    if mode == "solo" and meta.get("levels") != levels:
+        raise ValueError(f"--init {path} was trained for {meta.get('levels')} levels, not {levels}: pass "
+                         f"checkpoints/dqn-levels-{levels:02d}.safetensors or --levels {meta.get('levels')}")
