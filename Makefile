@@ -18,8 +18,9 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -q -e .
 	touch $@
 
+# The cluster extra (Ray) too, so the Ray rollout test runs on a fresh clone.
 $(VENV)/.installed-test: $(VENV)/.installed
-	$(BIN)/pip install -q -e ".[test]"
+	$(BIN)/pip install -q -e ".[test,cluster]"
 	touch $@
 
 # Debian's chromium for the browser tests (Playwright's own browser download is unreachable here).

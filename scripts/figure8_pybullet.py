@@ -1,0 +1,110 @@
+#!/usr/bin/env python
+"""The seed's Figure 8, rerun: a DQN trained from scratch in pybullet on a 10-level tower.
+
+For each preset (``seed``: the paper's algorithm; ``tuned``: the shipped agents') this
+trains from scratch on pybullet (teleport moves, seeded block variation), exactly as
+``jenga-viz train --physics pybullet`` sets it up (2 towers per worker at least, learning
+after 500 moves), for ``--episodes`` games, validating every ``--every`` games with greedy
+games on pybullet towers of fixed physics seeds (``validate.VALIDATION_SEEDS``). It writes
+
+* ``docs/figure8-pybullet-10-levels.png``: validation return and greedy moves on pybullet
+  against episodes, both presets;
+* ``docs/figure8-pybullet.json``: every validation, wall times, the command and the machine.
+
+Usage: ``.venv/bin/python scripts/figure8_pybullet.py [--episodes 300] [--every 10] [--workers 2]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def train(preset: str, levels: int, episodes: int, every: int, workers: int, seed: int, out_dir: Path) -> dict:
+    from jenga_viz.agent.train import Trainer, make_config
+
+    out = out_dir / f"figure8-{preset}.safetensors"
+    cfg = make_config(preset, levels=levels, physics="pybullet", workers=workers, num_envs=max(2, workers),
+                      learning_starts=500, total_episodes=episodes, eval_every_episodes=every,
+                      eval_every=10**9, total_steps=10**9, seed=seed, out=str(out),
+                      metrics=str(out.with_suffix(".csv")))
+    trainer = Trainer(cfg)
+    start = time.perf_counter()
+    summary = trainer.run()
+    wall = time.perf_counter() - start
+    history = [{"episodes": h["games"], "steps": h["step"], "greedy_moves": h["eval/greedy_moves"],
+                "greedy_return": h["eval/greedy_return"], "min_moves": h.get("min_moves")}
+               for h in trainer.history]
+    moves = [h["greedy_moves"] for h in history]
+    return {"preset": preset, "levels": levels, "episodes": summary["games"], "steps": summary["steps"],
+            "updates": summary["updates"], "wall_s": wall, "optimum": summary["optimum"],
+            "best_greedy_moves": max(moves), "final_greedy_moves": moves[-1],
+            "first_episode_at_best": next(h["episodes"] for h in history if h["greedy_moves"] == max(moves)),
+            "validation_seeds": list(cfg.val_seeds), "history": history}
+
+
+def plot(runs: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_r, ax_m) = plt.subplots(1, 2, figsize=(11, 4))
+    for run in runs:
+        x = [h["episodes"] for h in run["history"]]
+        ax_r.plot(x, [h["greedy_return"] for h in run["history"]], marker=".", label=f"{run['preset']} preset")
+        ax_m.plot(x, [h["greedy_moves"] for h in run["history"]], marker=".", label=f"{run['preset']} preset")
+    opt = runs[0]["optimum"]
+    ax_m.axhline(opt, color="grey", ls="--", lw=1, label=f"optimum ({opt})")
+    ax_r.set(xlabel="episodes (games)", ylabel="validation return (seed's reward)",
+             title="Validation reward on pybullet")
+    ax_m.set(xlabel="episodes (games)", ylabel="greedy moves before collapse",
+             title="Greedy moves on pybullet")
+    seeds = ", ".join(map(str, runs[0]["validation_seeds"]))
+    fig.suptitle(f"Figure 8 rerun: DQN trained from scratch in pybullet, {runs[0]['levels']} levels "
+                 f"(mean of greedy games on physics seeds {seeds})", fontsize=10)
+    for ax in (ax_r, ax_m):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--levels", type=int, default=10)
+    p.add_argument("--episodes", type=int, default=300)
+    p.add_argument("--every", type=int, default=10, help="validate every this many episodes")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--presets", nargs="+", default=["seed", "tuned"])
+    p.add_argument("--out", type=Path, default=REPO / "docs")
+    args = p.parse_args()
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for preset in args.presets:
+            run = train(preset, args.levels, args.episodes, args.every, args.workers, args.seed, Path(tmp))
+            print(f"{preset}: {run['episodes']} episodes, {run['steps']} moves in {run['wall_s']:.0f} s; "
+                  f"best {run['best_greedy_moves']}, final {run['final_greedy_moves']} of {run['optimum']}",
+                  flush=True)
+            runs.append(run)
+    args.out.mkdir(parents=True, exist_ok=True)
+    plot(runs, args.out / f"figure8-pybullet-{args.levels}-levels.png")
+    record = {"command": "python scripts/figure8_pybullet.py " + " ".join(sys.argv[1:]),
+              "machine": {"cpus": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+                          "load_avg_end": os.getloadavg()},
+              "runs": runs}
+    (args.out / "figure8-pybullet.json").write_text(json.dumps(record, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""Training on pybullet: towers in worker processes or Ray actors, validated on pybullet, bad input refused."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from jenga_viz import rollouts
+from jenga_viz.agent.play import PhysicsGames
+from jenga_viz.cli import main
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def _play(games: PhysicsGames, steps: int) -> list[tuple]:
+    """``steps`` random moves in every game: what the trainer would store, as plain data."""
+    rows = []
+    for _ in range(steps):
+        obs, masks = games.observe()
+        actions = games.random_actions()
+        res = games.step(actions)
+        rows.append((obs.tolist(), masks.tolist(), actions.tolist(), res.next_patterns.tolist(),
+                     res.rewards.tolist(), res.dones.tolist(), res.finished))
+    return rows
+
+
+def test_worker_processes_give_the_transitions_of_one_process():
+    """Each tower's randomness is its own: 2 workers, 1 worker and this process play the same games."""
+    runs = {}
+    for workers in (0, 1, 2):
+        games = PhysicsGames(4, [4], 10, seed=7, workers=workers)
+        try:
+            runs[workers] = _play(games, 12)
+            if workers == 2:
+                assert len(set(games.pool.pids)) == 2 and os.getpid() not in games.pool.pids
+        finally:
+            games.close()
+    assert runs[0] == runs[1] == runs[2]
+    assert any(row[6] for row in runs[0]), "some games ended, so fresh towers were built too"
+
+
+def test_ray_actors_give_the_transitions_of_the_process_pool():
+    ray = pytest.importorskip("ray", reason='Ray is the optional extra: pip install -e ".[cluster]"')
+    runs = {}
+    for backend in ("process", "ray"):
+        if backend == "ray":
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        games = PhysicsGames(4, [4], 10, seed=11, workers=2, backend=backend)
+        try:
+            runs[backend] = _play(games, 8)
+            if backend == "ray":
+                assert len(set(games.pool.pids)) == 2 and os.getpid() not in games.pool.pids
+        finally:
+            games.close()
+            if backend == "ray":
+                ray.shutdown()
+    assert runs["ray"] == runs["process"]
+
+
+def test_a_worker_that_dies_is_restarted_with_its_towers_where_they_stood():
+    games = PhysicsGames(2, [6], 16, seed=3, workers=2)
+    try:
+        for level in range(3):  # the centre blocks of the lowest levels: the tower stands
+            a = (games.h_max - 1 - level) * 3 + 1
+            games.step(np.array([a, a]))
+        before = [st.tower.levels for st in games.pool.states]
+        moves = games.moves.copy()
+        old = games.pool.pids
+        restarted = rollouts.FAILURES["workers_restarted"]
+        os.kill(old[0], signal.SIGKILL)
+        res = games.step(games.random_actions())
+        assert rollouts.FAILURES["workers_restarted"] == restarted + 1
+        assert games.pool.pids[0] != old[0] and games.pool.pids[1] == old[1]
+        # The dead worker's tower was rebuilt where it stood and played its move: its game went on.
+        if not res.dones[0]:
+            assert games.moves[0] == moves[0] + 1
+            assert games.pool.states[0].tower.levels != before[0]
+        _play(games, 2)
+    finally:
+        games.close()
+
+
+def test_training_goes_on_when_a_worker_is_killed(tmp_path):
+    from jenga_viz.agent.train import Trainer, make_config
+
+    cfg = make_config("tuned", levels=4, physics="pybullet", workers=2, num_envs=2, total_steps=120,
+                      eval_every=40, learning_starts=20, batch_size=16, val_seeds=(500_000,),
+                      out=str(tmp_path / "k.safetensors"))
+    games = PhysicsGames(2, [4], cfg.h_max, seed=0, workers=2)
+    restarted = rollouts.FAILURES["workers_restarted"]
+    killed = []
+
+    def kill_one(path, meta):
+        if not killed:
+            killed.append(games.pool.pids[1])
+            os.kill(killed[0], signal.SIGKILL)
+
+    summary = Trainer(cfg, games=games).run(on_checkpoint=kill_one)
+    assert killed and summary["steps"] == 120
+    assert rollouts.FAILURES["workers_restarted"] > restarted
+    assert games.pool.shards == []  # closed at the end of the run
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--workers", "0"], "--workers must be a whole number from 1"),
+    (["--workers", "-3"], "--workers must be a whole number from 1"),
+    (["--workers", "100000"], "--workers must be a whole number from 1"),
+    (["--workers", "two"], "--workers must be a whole number"),
+    (["--ray", "127.0.0.1:1"], "no Ray cluster answers there"),
+    (["--ray", "nonsense"], "is not an address"),
+    (["--init", "checkpoints/dqn-levels-10.safetensors"], "was trained for 10 levels, not 5"),
+])
+def test_bad_worker_counts_ray_addresses_and_init_heights_are_one_line_and_exit_2(capsys, argv, says):
+    if "--ray" in argv:
+        pytest.importorskip("ray", reason='Ray is the optional extra: pip install -e ".[cluster]"')
+    code = main(["train", "--physics", "pybullet", "--levels", "5", "--steps", "10", "--no-progress", *argv])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert says in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_workers_without_pybullet_are_refused(capsys):
+    assert main(["train", "--levels", "5", "--workers", "2", "--steps", "10"]) == 2
+    assert "add --physics pybullet" in capsys.readouterr().err
+
+
+def _random_policy_moves(levels: int, seeds: list[int]) -> float:
+    from jenga_viz.physics import PhysicsTower
+    from jenga_viz.tower import Tower
+
+    rng = np.random.default_rng(0)
+    made = []
+    for s in seeds:
+        sim = PhysicsTower.from_tower(Tower.initial(levels), seed=s)
+        moves = 0
+        try:
+            while sim.tower.has_safe_move():
+                legal = sim.tower.legal_moves()
+                result = sim.extract(legal[rng.integers(len(legal))])
+                if result.collapsed or sim.tower.collapsed:
+                    break
+                moves += 1
+        finally:
+            sim.close()
+        made.append(moves)
+    return float(np.mean(made))
+
+
+@pytest.mark.slow
+def test_train_on_pybullet_with_two_workers_is_validated_on_pybullet_and_beats_random(tmp_path, capsys):
+    """The issue's check: train --physics pybullet --levels 5 --steps 1500 --workers 2."""
+    from jenga_viz.agent.api import Agent
+    from jenga_viz.agent.checkpoint import read_metadata
+    from jenga_viz.agent.evaluate import evaluate
+
+    out = tmp_path / "p5.safetensors"
+    assert main(["train", "--physics", "pybullet", "--levels", "5", "--steps", "1500", "--workers", "2",
+                 "--out", str(out), "--no-progress", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for path in (out, tmp_path / "p5-best.safetensors"):
+        meta = read_metadata(path)
+        assert meta["trained_on"] == "pybullet" and meta["validated_on"] == "pybullet"
+        assert meta["validation_seeds"] == [500_000, 500_001]
+    assert summary["validated_on"] == "pybullet" and meta["validation_score"] == summary["best_score"]
+    seeds = list(range(100, 104))  # neither training (>= 1,000,000) nor validation seeds
+    trained = evaluate(Agent.load(tmp_path / "p5-best.safetensors", levels=5), 5, episodes=len(seeds),
+                       physics="pybullet", seed=seeds[0])
+    random_moves = _random_policy_moves(5, seeds)
+    assert trained["mean_moves"] > random_moves + 5, (trained, random_moves)
