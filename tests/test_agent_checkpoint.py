@@ -305,3 +305,26 @@ def test_eval_checked_needs_pybullet(capsys):
     assert main(["eval", "--levels", "4", "--checked"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--physics pybullet" in err
+
+
+@pytest.mark.parametrize("levels", [10, 18])
+def test_shipped_pybullet_agents_were_fine_tuned_and_validated_on_pybullet(levels):
+    """checkpoints/dqn-pybullet-levels-NN: fine-tuned from the rules agent, judged on pybullet; still optimal on the rules."""
+    path = default_checkpoint(levels, physics="pybullet")
+    if not path.exists():
+        pytest.skip(f"no pybullet agent shipped for {levels} levels")
+    assert path.stat().st_size < 5 * 1024 * 1024
+    agent = Agent.load(path, levels=levels)
+    md = agent.metadata
+    assert md["trained_on"] == "pybullet" and md["validated_on"] == "pybullet"
+    assert md["fine_tuned_from"] == f"dqn-levels-{levels:02d}.safetensors"
+    held_out = set().union(*(e["seeds"] for e in md["held_out_evaluation"]))
+    assert not held_out & set(md["validation_seeds"]) and max(held_out) < 1_000_000  # training seeds are >= 1e6
+    pybullet, rules = md["held_out_evaluation"]
+    assert pybullet["mean_moves"] >= rules["mean_moves"]
+    tower, moves = Tower.initial(levels), 0
+    while tower.has_safe_move():
+        tower = tower.play(agent.best_move(tower))
+        assert not tower.collapsed
+        moves += 1
+    assert moves == max_moves(Tower.initial(levels))

@@ -571,3 +571,44 @@ def test_two_training_servers_never_share_a_checkpoint_file(make_app):
     b = make_app(levels=4, physics="rules", train=True, train_options=(("eval_every", 128),))
     assert a.trainer.out != b.trainer.out
     assert a.trainer.out.parent.is_dir() and b.trainer.out.parent.is_dir()
+
+
+def test_pybullet_games_play_the_shipped_pybullet_agent_and_say_so(tmp_path, monkeypatch):
+    """In a pybullet game the agent fine-tuned on pybullet plays where one is shipped; else the rules agent."""
+    import shutil
+
+    from jenga_viz.agent.api import checkpoint_dir
+    from jenga_viz.agent.checkpoint import read_checkpoint, save_checkpoint
+    from jenga_viz.app.players import AgentSlot
+
+    for name in ("dqn-levels-04.safetensors", "dqn-levels-05.safetensors"):
+        shutil.copy(checkpoint_dir() / name, tmp_path / name)
+    ck = read_checkpoint(tmp_path / "dqn-levels-04.safetensors")
+    save_checkpoint(tmp_path / "dqn-pybullet-levels-04.safetensors", ck.net,
+                    dict(ck.metadata, trained_on="pybullet", validated_on="pybullet", validation_score=14.0))
+    monkeypatch.setenv("JENGA_VIZ_CHECKPOINTS", str(tmp_path))
+    slot = AgentSlot()
+    rules = slot.load(tmp_path / "dqn-levels-04.safetensors", "shipped dqn-levels-04.safetensors", levels=4,
+                      shipped=True)
+    physical = slot.for_levels(4, physics=True)
+    assert physical is not rules and "dqn-pybullet-levels-04" in physical.label
+    assert "fine-tuned on pybullet, validated on pybullet" in physical.label
+    assert slot.for_levels(4) is rules and "dqn-pybullet" not in rules.label
+    # No pybullet agent shipped for 5 levels: the rules agent plays the pybullet game.
+    assert "dqn-levels-05" in slot.for_levels(5, physics=True).label
+    # A trainer checkpoint validated on pybullet with the same score takes over (judged in the world shown) ...
+    trained = save_checkpoint(tmp_path / "t.safetensors", ck.net,
+                              dict(ck.metadata, trained_on="pybullet", validated_on="pybullet"))
+    latest, became_best = slot.offer(trained, "trainer (t.safetensors)", levels=4)
+    assert became_best and slot.for_levels(4, physics=True).label == latest.label
+    assert "trained on pybullet" in latest.label
+
+
+def test_the_training_line_says_what_the_trainer_learns_on():
+    from jenga_viz.app.training import TrainerService
+
+    assert "on the rules" in TrainerService(4).text()
+    line = TrainerService(4, physics="pybullet").text()
+    assert "on pybullet, in a child process" in line
+    with pytest.raises(ValueError, match="rules or pybullet"):
+        TrainerService(4, physics="gazebo")

@@ -327,3 +327,41 @@ def test_the_camera_keeps_a_growing_tower_in_view_until_the_user_moves_it(app, b
         idle(session)
     assert session.tower.height == 13 and session.scene.camera_target is target
     page.close()
+
+
+# --- the page's trainer on the physical game (issue 14) --------------------------------------
+
+@pytest.fixture(scope="module")
+def pybullet_train_app(tmp_path_factory):
+    """``serve --train --train-physics pybullet --levels 5``, with the command's own training options."""
+    from jenga_viz.app.server import AppConfig, JengaApp, free_port
+
+    a = JengaApp(AppConfig(levels=5, port=free_port(), physics="pybullet", train=True, train_physics="pybullet",
+                           train_dir=tmp_path_factory.mktemp("pybullet-train"))).start()
+    yield a
+    a.stop()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(420)
+def test_the_page_trains_on_pybullet_in_a_child_process_and_agent_move_stays_quick(pybullet_train_app, browser):
+    app = pybullet_train_app
+    page, session = open_tab(browser, app)
+    wait_text(page, "on pybullet, in a child process", timeout=60)
+    trainer = app.trainer
+    wait_for(lambda: trainer.checkpoints >= 1, 180, "the first pybullet checkpoint (3 minutes at most)")
+    assert trainer.child_pid is not None and trainer.child_pid != os.getpid(), "the trainer must not be the server"
+    wait_text(page, "moves on pybullet at game", timeout=30)  # the training line, after a validation
+    xs, ys = session.panels.plot.data
+    assert len(xs) >= 1 and len(xs) == len(ys), "the plot shows pybullet validation moves against games"
+    for k in (1, 2, 3):  # while it trains: the child is still running
+        assert trainer.running and trainer.child_pid is not None
+        t0 = time.perf_counter()
+        page.get_by_role("button", name="Agent move").click()
+        # The move plays: its first streamed pose update (the animation runs in real time after it).
+        wait_for(lambda: (session.timing.first_frame or 0) > t0, 10, "the agent's move to start playing")
+        took = session.timing.first_frame - t0
+        assert took <= 1.0, f"Agent move took {took:.2f} s to start playing while the trainer ran"
+        wait_text(page, f"Moves: {k}", timeout=10)
+        idle(session)
+    page.close()

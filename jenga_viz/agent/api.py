@@ -46,8 +46,11 @@ def checkpoint_dir() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[2] / "checkpoints"
 
 
-def default_checkpoint(levels: int | None = None, kind: str = "solo") -> Path:
-    """The shipped checkpoint: ``dqn-levels-NN.safetensors`` for a solo height, ``versus.safetensors``."""
+def default_checkpoint(levels: int | None = None, kind: str = "solo", physics: str = "rules") -> Path:
+    """The shipped checkpoint: ``dqn-levels-NN.safetensors`` for a solo height (``physics="pybullet"``:
+    ``dqn-pybullet-levels-NN.safetensors``, fine-tuned on pybullet; it may not exist), ``versus.safetensors``."""
+    if physics not in ("rules", "pybullet"):
+        raise ValueError(f"physics must be 'rules' or 'pybullet', got {physics!r}")
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
     if levels is not None and (isinstance(levels, bool) or not isinstance(levels, (int, np.integer))):
@@ -61,7 +64,8 @@ def default_checkpoint(levels: int | None = None, kind: str = "solo") -> Path:
         raise ValueError(f"no shipped agent for {levels} levels: shipped agents cover "
                          f"{SHIPPED_LEVELS.start} to {SHIPPED_LEVELS.stop - 1}; train one with "
                          f"jenga-viz train --levels {levels}")
-    return checkpoint_dir() / f"dqn-levels-{int(levels):02d}.safetensors"
+    prefix = "dqn-pybullet-levels" if physics == "pybullet" else "dqn-levels"
+    return checkpoint_dir() / f"{prefix}-{int(levels):02d}.safetensors"
 
 
 class Agent:

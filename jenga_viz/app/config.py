@@ -24,6 +24,8 @@ class AppConfig:
     port: int = 8080
     checkpoint: Path | None = None
     train: bool = False
+    #: What the background trainer learns on: ``rules`` (a thread) or ``pybullet`` (a child process).
+    train_physics: str = "rules"
     physics: str = PHYSICS
     extract: str = "teleport"
     #: Most tabs running a pybullet game at once (each costs a core while a move plays out).
@@ -42,5 +44,7 @@ class AppConfig:
             raise ValueError(f"--physics {self.physics!r}: choose pybullet or rules")
         if self.extract not in EXTRACT_MODES:
             raise ValueError(f"--extract {self.extract!r}: choose one of {', '.join(EXTRACT_MODES)}")
+        if self.train_physics not in ("rules", "pybullet"):
+            raise ValueError(f"--train-physics {self.train_physics!r}: choose rules or pybullet")
         if self.physics_cap < 0:
             raise ValueError("the physics cap must be >= 0")

@@ -6,8 +6,13 @@ greedy moves. When no trained agent is available, the "agent" is a random legal-
 player and every label in the page says so; it never shows Q-values it does not have.
 
 With the background trainer the page keeps the *best* validated agent so far (shipped
-or trained: a trainer checkpoint replaces it only when its validation score is higher)
-and shows the trainer's *latest* checkpoint beside it; a tab can choose to play the latest.
+or trained: a trainer checkpoint replaces it only when its validation score is higher,
+or equal and validated on pybullet where the best was not) and shows the trainer's
+*latest* checkpoint beside it; a tab can choose to play the latest.
+
+In a pybullet game the shipped agent is the one fine-tuned on pybullet
+(``dqn-pybullet-levels-NN``) where one is shipped, else the rules agent; every label
+says which it is.
 """
 
 from __future__ import annotations
@@ -54,6 +59,10 @@ def load_agent(path: str | Path, levels: int | None = None, kind: str | None = "
 def describe(agent: Any, source: str) -> str:
     md = getattr(agent, "metadata", {}) or {}
     parts = [f"DQN from {source}"]
+    trained, validated = md.get("trained_on"), md.get("validated_on")
+    if trained:
+        fine = "fine-tuned" if trained == "pybullet" and "pybullet" in source and "shipped" in source else "trained"
+        parts.append(f"{fine} on {trained}" + (f", validated on {validated}" if validated else ""))
     if md.get("step") is not None:
         parts.append(f"step {md['step']}")
     if md.get("validation_score") is not None:
@@ -81,8 +90,10 @@ class AgentSlot:
     def __init__(self, use_shipped: bool = True) -> None:
         self._lock = threading.Lock()
         self._info = AgentInfo(None, self.FALLBACK_LABEL)
+        #: The best agent is the shipped default (not --checkpoint, not a trainer's).
+        self._best_is_shipped = False
         self._latest: AgentInfo | None = None
-        self._shipped: dict[int, AgentInfo | None] = {}
+        self._shipped: dict[tuple[int, str], AgentInfo | None] = {}
         self._use_shipped = use_shipped
         self._versus: tuple[AgentInfo | None, str] | None = None
 
@@ -96,36 +107,53 @@ class AgentSlot:
         with self._lock:
             return self._latest
 
-    def for_levels(self, levels: int, choice: str = "best") -> AgentInfo:
-        """The agent for a game that started with ``levels`` levels (``choice``: best or latest)."""
+    def for_levels(self, levels: int, choice: str = "best", physics: bool = False) -> AgentInfo:
+        """The agent for a game that started with ``levels`` levels (``choice``: best or latest).
+
+        ``physics``: the game is a pybullet one, so the shipped pybullet agent for ``levels``
+        plays where one is shipped, unless the best agent came from ``--checkpoint`` or the trainer.
+        """
         latest = self.latest()
         if choice == "latest" and latest is not None and latest.metadata.get("levels") == levels:
             return latest
         primary = self.get()
+        with self._lock:
+            shipped_best = self._best_is_shipped
+        if physics and (shipped_best or primary.agent is None or primary.metadata.get("levels") != levels):
+            shipped = self._shipped_agent(levels, "pybullet")
+            if shipped is not None:
+                return shipped
         if primary.agent is not None and primary.metadata.get("levels") == levels:
             return primary
-        with self._lock:
-            if levels not in self._shipped:
-                self._shipped[levels] = None
-                path = default_checkpoint(levels) if self._use_shipped else None
-                if path is not None:
-                    try:
-                        self._shipped[levels] = _info(load_agent(path, levels), f"shipped {path.name}", 0)
-                    except ValueError:
-                        pass  # a damaged shipped file: fall back to the primary agent
-            shipped = self._shipped[levels]
+        shipped = self._shipped_agent(levels, "rules")
         return shipped if shipped is not None else primary
 
-    def swap(self, agent: Any, source: str) -> AgentInfo:
-        """Put ``agent`` in place as the best one."""
+    def _shipped_agent(self, levels: int, world: str) -> AgentInfo | None:
+        """The shipped agent for ``levels`` trained on ``world`` (loaded on first use), or None."""
+        with self._lock:
+            key = (levels, world)
+            if key not in self._shipped:
+                self._shipped[key] = None
+                path = default_checkpoint(levels, world) if self._use_shipped else None
+                if path is not None:
+                    try:
+                        self._shipped[key] = _info(load_agent(path, levels), f"shipped {path.name}", 0)
+                    except ValueError:
+                        pass  # a damaged shipped file: fall back to the primary agent
+            return self._shipped[key]
+
+    def swap(self, agent: Any, source: str, shipped: bool = False) -> AgentInfo:
+        """Put ``agent`` in place as the best one (``shipped``: it is the shipped default)."""
         with self._lock:
             self._info = _info(agent, source, self._info.version + 1)
+            self._best_is_shipped = shipped
             return self._info
 
-    def load(self, path: str | Path, source: str | None = None, levels: int | None = None) -> AgentInfo:
+    def load(self, path: str | Path, source: str | None = None, levels: int | None = None,
+             shipped: bool = False) -> AgentInfo:
         """Load and swap in ``path`` as the best agent; on failure keep the current one and raise ``ValueError``."""
         agent = load_agent(path, levels)
-        return self.swap(agent, source or Path(path).name)
+        return self.swap(agent, source or Path(path).name, shipped)
 
     def offer(self, path: str | Path, source: str, levels: int | None = None) -> tuple[AgentInfo, bool]:
         """A trainer checkpoint: it becomes the latest, and the best too when it validates better
@@ -135,11 +163,15 @@ class AgentSlot:
         with self._lock:
             version = max(self._info.version, self._latest.version if self._latest else 0) + 1
             self._latest = _info(agent, source, version)
-            best = self._info
-            better = best.agent is None or (self._latest.score is not None
-                                            and (best.score is None or self._latest.score > best.score))
+            best, new = self._info, self._latest
+            # Equal scores: one validated on pybullet beats one that was not (it was judged in the world shown).
+            physical = (new.metadata.get("validated_on") == "pybullet"
+                        and best.metadata.get("validated_on") != "pybullet")
+            better = best.agent is None or (new.score is not None and (
+                best.score is None or new.score > best.score or (physical and new.score == best.score)))
             if better:
                 self._info = _info(agent, source, version)
+                self._best_is_shipped = False
             return self._latest, better
 
     def versus(self) -> tuple[AgentInfo | None, str]:
@@ -154,12 +186,13 @@ class AgentSlot:
             return self._versus
 
 
-def default_checkpoint(levels: int) -> Path | None:
-    """The shipped solo checkpoint for ``levels``, if the agent module has one on disk."""
+def default_checkpoint(levels: int, world: str = "rules") -> Path | None:
+    """The shipped solo checkpoint for ``levels`` (``world``: trained on the rules, or fine-tuned
+    on pybullet), if the agent module has one on disk."""
     from jenga_viz.agent.api import default_checkpoint as dc
 
     try:
-        path = Path(dc(levels))
+        path = Path(dc(levels, physics=world))
     except (ValueError, OSError):
         return None
     return path if path.exists() else None

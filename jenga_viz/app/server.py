@@ -78,7 +78,8 @@ class JengaApp:
         default = players.default_checkpoint(self.config.levels)
         if default is not None:
             try:
-                self.agents.load(default, source=f"shipped {default.name}", levels=self.config.levels)
+                self.agents.load(default, source=f"shipped {default.name}", levels=self.config.levels,
+                                 shipped=True)
             except ValueError as exc:
                 print(f"jenga-viz serve: warning: shipped checkpoint not loaded ({exc}); "
                       "the agent plays random legal moves")
@@ -193,7 +194,7 @@ class JengaApp:
         check_port_free(self.config.host, self.config.port)
         if self.config.train:
             self.trainer = TrainerService(self.config.levels, self.config.train_dir, self.config.checkpoint,
-                                          **dict(self.config.train_options))
+                                          physics=self.config.train_physics, **dict(self.config.train_options))
             self.trainer.add_listener(self)
         from jenga_viz.app import client_errors
 

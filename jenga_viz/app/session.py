@@ -120,6 +120,7 @@ class GameSession:
         self._watch_stop = threading.Event()
         self._watch_thread: threading.Thread | None = None
         self._agent_version = -1
+        self._agent_shown: players.AgentInfo | None = None
         self.agent_choice = "best"
         self.backend: Backend | None = None
         self.scene = TowerScene(client, self._on_block_click)
@@ -217,6 +218,8 @@ class GameSession:
         self.panels.show_force("")
         self._abandoned = set()
         self.scene.build(self.backend.block_dimensions(), *self.backend.poses())
+        if self._agent_shown is not None and self.agent_info() is not self._agent_shown:
+            self.agent_changed("")  # e.g. a pybullet game after a rules one: the pybullet agent plays
         self._new_position()
         self._refresh()
 
@@ -255,13 +258,15 @@ class GameSession:
     # agent updates (from the server) -----------------------------------------------
     def agent_info(self) -> players.AgentInfo:
         """The agent for this game's height (the best one, or the trainer's latest if chosen)."""
-        return self.app.agents.for_levels(self.start_levels, self.agent_choice)
+        physics = self.backend is not None and self.backend.name == PHYSICS
+        return self.app.agents.for_levels(self.start_levels, self.agent_choice, physics)
 
     def agent_changed(self, why: str) -> None:
         """A checkpoint arrived (or failed to): show which agent plays here, the trainer's latest
         beside it, and why not the new one."""
         info = self.agent_info()
         self._agent_version = info.version
+        self._agent_shown = info
         text = f"**Agent:** {info.label}"
         if info.metadata:
             md = info.metadata

@@ -1,8 +1,15 @@
-"""``serve --train``: the DQN trainer in a background thread, publishing what it does to listeners.
+"""``serve --train``: the DQN trainer in the background, publishing what it does to listeners.
 
-The trainer (``jenga_viz.agent.train.Trainer``) runs at low priority (niceness +10 on
-its own thread, one torch thread) and writes a checkpoint atomically after every
-validation. It knows nothing of the page: it tells its listeners
+On the rules (``--train-physics rules``, the default) the trainer
+(``jenga_viz.agent.train.Trainer``) runs in a thread of the server at low priority
+(niceness +10 on its own thread, one torch thread). On pybullet (``--train-physics
+pybullet``) it runs in a child process (``spawn``, niceness +10, one torch thread, its
+towers in that process): pybullet holds the interpreter lock while it steps, so a trainer
+in the server's process would starve every tab. The child sends its checkpoints, warnings
+and failures back over a queue; a thread of the server hands them to the listeners, so
+the rest of this module does not care where the trainer runs. Either way it writes a
+checkpoint atomically after every validation (on pybullet: validated with pybullet games
+on fixed seeds). It knows nothing of the page: it tells its listeners
 (:class:`TrainingListener`, e.g. the server) that its state changed, that a checkpoint
 is on disk, or that a write failed; the server reloads the file through ``Agent.load``
 -- the file on disk is the only thing trainer and app share -- so a damaged or
@@ -13,6 +20,9 @@ checkpoint. A run that raises is reported and leaves the service paused: Resume 
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+import queue
 import tempfile
 import threading
 import time
@@ -20,7 +30,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-__all__ = ["TrainerService", "TrainingState", "TrainingListener", "TOTAL_STEPS"]
+__all__ = ["TrainerService", "TrainingState", "TrainingListener", "TOTAL_STEPS", "TRAIN_PHYSICS"]
+
+#: What the page's trainer can learn on.
+TRAIN_PHYSICS = ("rules", "pybullet")
+#: pybullet runs: few towers, frequent validations (as ``jenga-viz train --physics pybullet``).
+PYBULLET_OPTIONS: dict[str, Any] = dict(num_envs=2, eval_every=200, learning_starts=500, workers=0)
 
 #: Environment moves a background run may take (it is meant to run as long as the server).
 TOTAL_STEPS = 50_000_000
@@ -54,8 +69,11 @@ class TrainerService:
     """
 
     def __init__(self, levels: int, out_dir: Path | None = None, resume: Path | None = None,
-                 **overrides: Any) -> None:
+                 physics: str = "rules", **overrides: Any) -> None:
+        if physics not in TRAIN_PHYSICS:
+            raise ValueError(f"--train-physics {physics!r}: choose rules or pybullet")
         self.levels = levels
+        self.physics = physics
         # A fresh folder per server by default: two servers on one machine must not share a file.
         out_dir = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="jenga-viz-serve-train-"))
         try:
@@ -79,6 +97,8 @@ class TrainerService:
         self._shutdown = threading.Event()
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._loop, name="jenga-viz-trainer", daemon=True)
+        self._child: Any = None          # the pybullet trainer's process, while it runs
+        self._child_stop: Any = None     # its stop event (a multiprocessing.Event)
 
     def add_listener(self, listener: TrainingListener) -> None:
         """``listener`` hears of every state change, checkpoint and failed write from now on."""
@@ -91,8 +111,23 @@ class TrainerService:
 
     def stop(self) -> None:
         self._shutdown.set()
-        self._stop_run.set()
+        self._signal_stop()
         self._thread.join(timeout=30)
+        child = self._child
+        if child is not None and child.is_alive():
+            child.terminate()
+            child.join(timeout=5)
+
+    def _signal_stop(self) -> None:
+        self._stop_run.set()
+        if self._child_stop is not None:
+            self._child_stop.set()
+
+    @property
+    def child_pid(self) -> int | None:
+        """The pybullet trainer's process id while it runs (None on the rules, or between runs)."""
+        child = self._child
+        return child.pid if child is not None and child.is_alive() else None
 
     @property
     def paused(self) -> bool:
@@ -101,7 +136,7 @@ class TrainerService:
     def set_paused(self, paused: bool) -> None:
         if paused:
             self._paused.set()
-            self._stop_run.set()
+            self._signal_stop()
             self.status = "paused"
         else:
             self._paused.clear()
@@ -112,13 +147,77 @@ class TrainerService:
     def _config(self):
         from jenga_viz.agent.train import make_config
 
-        kw = dict(levels=self.levels, total_steps=TOTAL_STEPS, out=str(self.out), threads=1, nice=10)
-        kw.update(self.overrides)
-        return make_config("tuned", **kw)
+        return make_config("tuned", **self._config_options())
 
-    def _loop(self) -> None:
+    def _config_options(self) -> dict[str, Any]:
+        kw: dict[str, Any] = dict(levels=self.levels, total_steps=TOTAL_STEPS, out=str(self.out), threads=1, nice=10,
+                                  physics=self.physics)
+        if self.physics == "pybullet":
+            kw.update(PYBULLET_OPTIONS)
+        kw.update(self.overrides)
+        return kw
+
+    def _started(self, step: int) -> None:
+        self.status = "training" + (f" (resumed at step {step})" if step else " from scratch")
+        self._publish()
+
+    def _run_here(self, resume: Path | None) -> dict[str, Any]:
+        """One run in this process (a thread of the server): the rules trainer."""
         from jenga_viz.agent.train import Trainer
 
+        try:
+            trainer = Trainer(self._config(), resume=resume)
+        except ValueError as exc:
+            raise _CannotStart(str(exc)) from None
+        self._started(trainer.step)
+        self.running = True
+        try:
+            return trainer.run(self._stop_run, on_checkpoint=self._on_checkpoint, on_warning=self._on_warning)
+        finally:
+            self.running = False
+
+    def _run_in_child(self, resume: Path | None) -> dict[str, Any]:
+        """One run in a child process (the pybullet trainer); its messages come back over a queue."""
+        ctx = multiprocessing.get_context("spawn")
+        messages = ctx.Queue()
+        self._child_stop = ctx.Event()
+        if self._stop_run.is_set():
+            self._child_stop.set()
+        child = ctx.Process(target=_child_main, name="jenga-viz-trainer",
+                            args=(self._config_options(), str(resume) if resume else None, messages,
+                                  self._child_stop), daemon=True)
+        child.start()
+        self._child = child
+        self.running = True
+        try:
+            while True:
+                try:
+                    kind, *payload = messages.get(timeout=0.5)
+                except queue.Empty:
+                    if not child.is_alive():
+                        raise _ChildFailed(f"the training process ended unexpectedly (exit code {child.exitcode})")
+                    continue
+                if kind == "started":
+                    self._started(payload[0])
+                elif kind == "checkpoint":
+                    self._on_checkpoint(Path(payload[0]), payload[1])
+                elif kind == "warning":
+                    self._on_warning(payload[0])
+                elif kind == "cannot_start":
+                    raise _CannotStart(payload[0])
+                elif kind == "error":
+                    raise _ChildFailed(payload[0])
+                elif kind == "done":
+                    return payload[0]
+        finally:
+            self.running = False
+            child.join(timeout=30)
+            if child.is_alive():
+                child.terminate()
+                child.join(timeout=5)
+            self._child = None
+
+    def _loop(self) -> None:
         resume = self.resume_from
         while not self._shutdown.is_set():
             if self._paused.is_set():
@@ -126,24 +225,17 @@ class TrainerService:
                 continue
             self._stop_run.clear()
             try:
-                trainer = Trainer(self._config(), resume=resume)
-            except ValueError as exc:
+                summary = (self._run_in_child if self.physics == "pybullet" else self._run_here)(resume)
+            except _CannotStart as exc:
                 if resume is not None:
                     resume = None  # e.g. --checkpoint with other options: train from scratch instead
                     self.status = f"could not resume ({exc}); training from scratch"
                     continue
                 self._fail(str(exc))
                 continue
-            self.status = "training" + (f" (resumed at step {trainer.step})" if trainer.step else " from scratch")
-            self._publish()
-            self.running = True
-            try:
-                summary = trainer.run(self._stop_run, on_checkpoint=self._on_checkpoint, on_warning=self._on_warning)
             except Exception as exc:  # the page must outlive a failed run
-                self._fail(f"{type(exc).__name__}: {exc}")
+                self._fail(str(exc) if isinstance(exc, _ChildFailed) else f"{type(exc).__name__}: {exc}")
                 continue
-            finally:
-                self.running = False
             if self.out.exists():
                 resume = self.out
             if not self._paused.is_set() and not self._shutdown.is_set():
@@ -185,10 +277,12 @@ class TrainerService:
     # what the page shows ------------------------------------------------------------
     def text(self) -> str:
         with self._lock:
-            last = f"; last validation {self.scores[-1]:.0f} moves at game {self.games[-1]:.0f}" \
+            world = " on pybullet" if self.physics == "pybullet" else ""
+            last = f"; last validation {self.scores[-1]:g} moves{world} at game {self.games[-1]:.0f}" \
                 if self.scores else ""
             warning = f"; warning: {self.warning}" if self.warning else ""
-            return (f"**Training** ({self.levels} levels): {self.status}; {self.checkpoints} checkpoints"
+            where = "on pybullet, in a child process" if self.physics == "pybullet" else "on the rules"
+            return (f"**Training** ({self.levels} levels, {where}): {self.status}; {self.checkpoints} checkpoints"
                     f"{last}{warning}")
 
     def state(self) -> TrainingState:
@@ -208,3 +302,49 @@ class TrainerService:
                 return True
             time.sleep(0.05)
         return False
+
+
+class _CannotStart(ValueError):
+    """The run could not be set up (e.g. a checkpoint to resume that does not fit)."""
+
+
+class _ChildFailed(RuntimeError):
+    """The training process failed (its message says how) or died."""
+
+
+def _die_with_parent() -> None:
+    """Linux: this process gets SIGTERM when the server that started it dies (even by SIGKILL)."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _child_main(options: dict[str, Any], resume: str | None, messages: Any, stop: Any) -> None:
+    """The pybullet trainer's process: train, and tell the server over ``messages``."""
+    _die_with_parent()
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+    options = dict(options, nice=0)  # the whole process is niced already
+    try:
+        from jenga_viz.agent.train import Trainer, make_config
+
+        try:
+            trainer = Trainer(make_config("tuned", **options), resume=resume)
+        except ValueError as exc:
+            messages.put(("cannot_start", str(exc)))
+            return
+        messages.put(("started", trainer.step))
+        summary = trainer.run(stop, on_checkpoint=lambda path, meta: messages.put(("checkpoint", str(path), meta)),
+                              on_warning=lambda message: messages.put(("warning", message)))
+        messages.put(("done", {k: v for k, v in summary.items() if isinstance(v, (int, float, str, bool))}))
+    except BaseException as exc:  # noqa: BLE001 - everything goes back to the server
+        messages.put(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        messages.close()
+        messages.join_thread()

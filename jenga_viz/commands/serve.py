@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="agent checkpoint to load (default: the shipped one for --levels, if any)")
     parser.add_argument("--train", action=argparse.BooleanOptionalAction, default=False,
                         help="train a DQN in the background and load each new checkpoint (default: off)")
+    parser.add_argument("--train-physics", choices=("rules", "pybullet"), default="rules",
+                        help="what --train learns on: the rules engine, in a thread (default), or pybullet, in a "
+                             "child process, validated on pybullet games")
     parser.add_argument("--train-dir", type=Path, default=None,
                         help="folder for --train's checkpoint and metrics (default: a new temporary folder)")
     parser.add_argument("--physics", choices=("pybullet", "rules"), default="pybullet",
@@ -53,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
     # machine: click -> update p50/p99 169/1432 ms at 5 ms, 57/437 ms at 0.5 ms.
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     app = JengaApp(AppConfig(levels=args.levels, host=args.host, port=args.port, checkpoint=args.checkpoint,
-                             train=args.train, train_dir=args.train_dir, physics=args.physics, extract=args.extract,
+                             train=args.train, train_dir=args.train_dir,
+                             train_physics=args.train_physics, physics=args.physics, extract=args.extract,
                              physics_cap=args.physics_cap))
     app.start()
     print(f"jenga-viz serve: open {app.url} in a browser (Ctrl-C to stop)", flush=True)
