@@ -19,10 +19,21 @@
 #  height 6..18, tuned preset, seed 0, 896,000 moves (the preset's default; 14,000 batched
 #  steps of 64 games), validated and checkpointed every 32,000 moves.
 #
+# Pybullet (checkpoints/dqn-pybullet-levels-NN.safetensors, 10 and 18 levels): the shipped rules agent
+#  fine-tuned on pybullet (teleport moves, seeded block variation), tuned preset at lr 1e-4, seed 0,
+#  2 worker processes (one per core), validated every E moves with greedy games on pybullet towers of
+#  physics seeds 500000 and 500001, keeping the best (NAME-best.safetensors); 10 levels: 2,000 moves,
+#  E = 250; 18 levels: 1,600 moves, E = 400. Then both the fine-tuned and the rules agent play
+#  `jenga-viz eval --physics pybullet --episodes 5 --seed 100` (seeds 100-104: neither training,
+#  whose towers use seeds >= 1,000,000, nor validation used them); the fine-tuned agent is shipped
+#  only where its mean is >= the rules agent's, its weights and metadata only (scripts/ship_checkpoint.py,
+#  which records both evaluations in it).
+#
 # Several copies may run at once (e.g. heights in opposite orders): a height is claimed by
 # creating runs/claim-NN, and skipped when its checkpoint already exists.
 # Usage: checkpoints/train_shipped.sh [HEIGHTS...]   (default 3..18)
 #        checkpoints/train_shipped.sh versus
+#        checkpoints/train_shipped.sh pybullet [HEIGHTS...]   (default 10 18)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 mkdir -p runs
@@ -32,6 +43,31 @@ if [ "${1:-}" = versus ]; then
     --out runs/versus-seed0.safetensors --no-progress --json | tee -a runs/shipped.jsonl
   mv runs/versus-seed0.safetensors checkpoints/versus.safetensors
   mv runs/versus-seed0.csv checkpoints/versus.csv
+  exit 0
+fi
+if [ "${1:-}" = pybullet ]; then
+  shift
+  heights=("$@")
+  [ ${#heights[@]} -eq 0 ] && heights=(10 18)
+  for n in "${heights[@]}"; do
+    nn=$(printf %02d "$n")
+    [ -e "checkpoints/dqn-pybullet-levels-$nn.safetensors" ] && continue
+    if [ "$n" -ge 14 ]; then steps=1600; every=400; else steps=2000; every=250; fi
+    .venv/bin/jenga-viz train --physics pybullet --levels "$n" --init "checkpoints/dqn-levels-$nn.safetensors" \
+      --lr 1e-4 --steps "$steps" --eval-every "$every" --seed 0 --out "runs/pybullet-levels-$nn.safetensors" \
+      --no-progress --json | tee -a runs/shipped.jsonl
+    for who in pybullet rules; do
+      ckpt="runs/pybullet-levels-$nn-best.safetensors"
+      [ "$who" = rules ] && ckpt="checkpoints/dqn-levels-$nn.safetensors"
+      .venv/bin/jenga-viz eval --physics pybullet --levels "$n" --episodes 5 --seed 100 --checkpoint "$ckpt" --json \
+        > "runs/eval-$who-$nn.json"
+    done
+    if .venv/bin/python -c "import json,sys; a,b=(json.load(open(f'runs/eval-{w}-$nn.json'))['mean_moves'] for w in ('pybullet','rules')); print(f'$n levels: pybullet {a} vs rules {b}'); sys.exit(a < b)"; then
+      .venv/bin/python scripts/ship_checkpoint.py "runs/pybullet-levels-$nn-best.safetensors" \
+        "checkpoints/dqn-pybullet-levels-$nn.safetensors" --from "checkpoints/dqn-levels-$nn.safetensors" \
+        --eval "runs/eval-pybullet-$nn.json" "runs/eval-rules-$nn.json"
+    fi
+  done
   exit 0
 fi
 heights=("$@")

@@ -63,6 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--physics-cap", type=int, default=4, help="the server's cap on physics games (default 4)")
     parser.add_argument("--train", action="store_true",
                         help="the server also trains a DQN in the background (serve --train)")
+    parser.add_argument("--train-physics", choices=("rules", "pybullet"), default="rules",
+                        help="with --train: what the trainer learns on (serve --train-physics; pybullet runs it "
+                             "in a child process)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 
@@ -439,7 +442,7 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
 def run(args: argparse.Namespace) -> int:
     server_args = ["--levels", str(args.levels), "--physics", args.physics, "--physics-cap", str(args.physics_cap)]
     if args.train:
-        server_args.append("--train")
+        server_args += ["--train", "--train-physics", args.train_physics]
     r = measure(args.clients, args.seconds, server_args, args.seed)
     if args.json:
         print(json.dumps(r))

@@ -6,6 +6,12 @@ own stopping rule, since an untrained network can play one perfect game by luck.
 The clock starts before the network is built and stops when that checkpoint is on disk.
 Several repeats (different seeds) give a median. Wall seconds move with the machine's load;
 the process's CPU seconds over the same span (``cpu_seconds``) do not, much.
+
+``--physics pybullet``: training moves per second on pybullet (teleport) with 1 and 2
+worker processes (``--workers-list``) and the same ``--envs`` towers, tuned preset, learning
+from move ``--learning-starts``; the clock runs from the first move to the last (the
+workers are started and their towers built before it starts; no validation). The ratio
+of 2 workers to 1 is the speed-up parallel rollouts give.
 """
 
 from __future__ import annotations
@@ -25,6 +31,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="runs (seeds 0..N-1); the median is reported")
     parser.add_argument("--max-steps", type=int, default=400_000, help="give up after this many environment steps")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules",
+                        help="pybullet: training moves/s with 1 and 2 worker processes instead")
+    parser.add_argument("--workers-list", default="1,2", help="pybullet: the worker counts to time")
+    parser.add_argument("--envs", type=int, default=4, help="pybullet: towers played at once")
+    parser.add_argument("--moves", type=int, default=600, help="pybullet: training moves timed per worker count")
+    parser.add_argument("--learning-starts", type=int, default=100, help="pybullet: moves before learning")
     parser.add_argument("--latency", action="store_true",
                         help="instead: time agent.q_values + agent.best_move per position (shipped agents)")
     parser.add_argument("--json", action="store_true")
@@ -69,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.latency:
         return _latency(args)
+    if args.physics == "pybullet":
+        return _pybullet(args)
     if args.repeats < 1:
         raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
     runs = []
@@ -115,4 +129,64 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(result))
     else:
         print(f"median {result['median_seconds']} s over {args.repeats} runs ({len(done)} reached the optimum)")
+    return 0
+
+
+class _NoValidation:
+    """A validator that scores nothing: the pybullet benchmark times moves, not validation games."""
+
+    optimum = None
+    description = "none (benchmark)"
+    metric = "eval/none"
+    world = "pybullet"
+
+    def validate(self, net) -> dict:
+        return {"score": 0.0}
+
+
+def _pybullet(args: argparse.Namespace) -> int:
+    """Training moves per second on pybullet with each worker count (see the module docstring)."""
+    import torch
+
+    from jenga_viz.agent.play import PhysicsGames
+    from jenga_viz.agent.train import Trainer, make_config
+    from jenga_viz.rollouts import check_workers
+
+    try:
+        counts = [check_workers(int(w)) for w in str(args.workers_list).split(",")]
+    except ValueError as exc:
+        raise ValueError(f"--workers-list must be whole numbers separated by commas ({exc})") from None
+    if args.envs < max(counts):
+        raise ValueError(f"--envs {args.envs} is fewer towers than workers ({max(counts)})")
+    if args.moves < args.envs:
+        raise ValueError(f"--moves must be at least --envs ({args.envs})")
+    results = []
+    for workers in counts:
+        cfg = make_config("tuned", levels=args.levels, physics="pybullet", workers=workers, num_envs=args.envs,
+                          total_steps=args.moves, eval_every=10**9, learning_starts=args.learning_starts,
+                          threads=args.threads, seed=0)
+        games = PhysicsGames(args.envs, cfg.heights, cfg.h_max, seed=0, workers=workers)
+        trainer = Trainer(cfg, games=games, validator=_NoValidation())
+        cpu0, load0 = time.process_time(), os.getloadavg()[0]
+        summary = trainer.run()
+        wall = summary["wall_s"]
+        results.append({"workers": workers, "moves": summary["steps"], "games": summary["games"],
+                        "updates": summary["updates"], "wall_s": wall, "moves_per_s": summary["steps"] / wall,
+                        "learner_cpu_s": time.process_time() - cpu0, "load_avg_start": load0,
+                        "load_avg_end": os.getloadavg()[0]})
+        if not args.json:
+            r = results[-1]
+            print(f"{workers} worker(s): {r['moves_per_s']:.1f} moves/s ({r['moves']} moves, {r['games']} games, "
+                  f"{r['updates']} updates in {wall:.1f} s; load {load0:.1f} -> {r['load_avg_end']:.1f})")
+    by = {r["workers"]: r["moves_per_s"] for r in results}
+    out = {"target": "train", "physics": "pybullet", "levels": args.levels, "envs": args.envs, "preset": "tuned",
+           "results": results,
+           "ratio_2_to_1": by[2] / by[1] if 1 in by and 2 in by else None,
+           "machine": {"cpus": os.cpu_count(), "torch_threads": args.threads,
+                       "processor": platform.processor() or platform.machine(), "torch": torch.__version__}}
+    out["goal_ratio_ge_1_6"] = out["ratio_2_to_1"] is not None and out["ratio_2_to_1"] >= 1.6
+    if args.json:
+        print(json.dumps(out))
+    elif out["ratio_2_to_1"] is not None:
+        print(f"2 workers / 1 worker: {out['ratio_2_to_1']:.2f}x (goal >= 1.6x) on {os.cpu_count()} cores")
     return 0
