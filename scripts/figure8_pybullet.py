@@ -11,7 +11,13 @@ games on pybullet towers of fixed physics seeds (``validate.VALIDATION_SEEDS``).
   against episodes, both presets;
 * ``docs/figure8-pybullet.json``: every validation, wall times, the command and the machine.
 
+Validations before the first gradient update (the first 500 moves are random play) score
+the untrained network: the plot marks where learning starts, and ``best_after_learning``
+leaves those out. ``--replot`` redraws the figure and the derived figures from a recorded
+JSON without training again.
+
 Usage: ``.venv/bin/python scripts/figure8_pybullet.py [--episodes 300] [--every 10] [--workers 2]``
+       ``.venv/bin/python scripts/figure8_pybullet.py --replot docs/figure8-pybullet.json``
 """
 
 from __future__ import annotations
@@ -43,12 +49,24 @@ def train(preset: str, levels: int, episodes: int, every: int, workers: int, see
     history = [{"episodes": h["games"], "steps": h["step"], "greedy_moves": h["eval/greedy_moves"],
                 "greedy_return": h["eval/greedy_return"], "min_moves": h.get("min_moves")}
                for h in trainer.history]
+    run = {"preset": preset, "levels": levels, "episodes": summary["games"], "steps": summary["steps"],
+           "updates": summary["updates"], "wall_s": wall, "optimum": summary["optimum"],
+           "learning_starts": cfg.learning_starts, "validation_seeds": list(cfg.val_seeds), "history": history}
+    return derive(run)
+
+
+def derive(run: dict) -> dict:
+    """Best and final greedy moves, over all validations and over those after learning began."""
+    history = run["history"]
     moves = [h["greedy_moves"] for h in history]
-    return {"preset": preset, "levels": levels, "episodes": summary["games"], "steps": summary["steps"],
-            "updates": summary["updates"], "wall_s": wall, "optimum": summary["optimum"],
-            "best_greedy_moves": max(moves), "final_greedy_moves": moves[-1],
-            "first_episode_at_best": next(h["episodes"] for h in history if h["greedy_moves"] == max(moves)),
-            "validation_seeds": list(cfg.val_seeds), "history": history}
+    learnt = [h for h in history if h["steps"] > run.get("learning_starts", 500)]
+    best_learnt = max((h["greedy_moves"] for h in learnt), default=None)
+    return dict(run, best_greedy_moves=max(moves), final_greedy_moves=moves[-1],
+                first_episode_at_best=next(h["episodes"] for h in history if h["greedy_moves"] == max(moves)),
+                best_after_learning=best_learnt,
+                first_episode_at_best_after_learning=next((h["episodes"] for h in learnt
+                                                           if h["greedy_moves"] == best_learnt), None),
+                first_learnt_episode=learnt[0]["episodes"] if learnt else None)
 
 
 def plot(runs: list[dict], path: Path) -> None:
@@ -64,6 +82,11 @@ def plot(runs: list[dict], path: Path) -> None:
         ax_m.plot(x, [h["greedy_moves"] for h in run["history"]], marker=".", label=f"{run['preset']} preset")
     opt = runs[0]["optimum"]
     ax_m.axhline(opt, color="grey", ls="--", lw=1, label=f"optimum ({opt})")
+    start = runs[0].get("first_learnt_episode")
+    if start is not None:
+        for ax in (ax_r, ax_m):  # before this: the untrained network (random play fills the buffer)
+            ax.axvline(start - 5, color="black", ls=":", lw=1,
+                       label=f"first update (move {runs[0].get('learning_starts', 500)})" if ax is ax_m else None)
     ax_r.set(xlabel="episodes (games)", ylabel="validation return (seed's reward)",
              title="Validation reward on pybullet")
     ax_m.set(xlabel="episodes (games)", ylabel="greedy moves before collapse",
@@ -87,7 +110,14 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--presets", nargs="+", default=["seed", "tuned"])
     p.add_argument("--out", type=Path, default=REPO / "docs")
+    p.add_argument("--replot", type=Path, default=None, help="redraw from this recorded JSON (no training)")
     args = p.parse_args()
+    if args.replot is not None:
+        record = json.loads(args.replot.read_text())
+        record["runs"] = [derive(dict(r, learning_starts=r.get("learning_starts", 500))) for r in record["runs"]]
+        plot(record["runs"], args.out / f"figure8-pybullet-{record['runs'][0]['levels']}-levels.png")
+        args.replot.write_text(json.dumps(record, indent=1) + "\n")
+        return 0
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for preset in args.presets:
