@@ -41,6 +41,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="validate and write the checkpoint every this many moves")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--lr", type=float, default=None, help="learning rate (default: the preset's)")
+    parser.add_argument("--eps-start", type=float, default=None,
+                        help="exploration rate when learning starts (default: the preset's; fine-tuning a good "
+                             "agent wants a small one)")
+    parser.add_argument("--eps-end", type=float, default=None,
+                        help="exploration rate at the end of its decay (default: the preset's)")
     parser.add_argument("--out", type=Path, default=None,
                         help="checkpoint path (default runs/dqn-levels-NN.safetensors, or runs/versus.safetensors)")
     parser.add_argument("--metrics", type=Path, default=None, help="metrics CSV (default: beside the checkpoint)")
@@ -80,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"{out} is a shipped checkpoint: pass another --out, or --resume to continue it")
     overrides = dict(levels=args.levels, physics=args.physics, dir=args.dir, heu=args.heu, seed=args.seed,
                      out=str(out), metrics=str(metrics), stop_at_optimum=args.stop_at_optimum,
-                     threads=args.threads, eval_every=args.eval_every, lr=args.lr, total_steps=args.steps)
+                     threads=args.threads, eval_every=args.eval_every, lr=args.lr, total_steps=args.steps,
+                     eps_start=args.eps_start, eps_end=args.eps_end)
     if args.physics == "pybullet":  # each move is a simulation: few towers (one per worker at least), frequent checkpoints
         overrides.update(num_envs=max(2, workers), eval_every=args.eval_every or 200,
                          learning_starts=0 if args.init else 500, workers=workers, ray=args.ray)
