@@ -36,7 +36,7 @@ import numpy as np
 from jenga_viz.tower import Tower, move_from_action, reward, versus_outcome
 
 __all__ = ["TowerShard", "TowerState", "ShardStep", "ShardPool", "BACKENDS", "MAX_WORKERS", "check_workers",
-           "check_ray_address", "tower_seed", "play_move", "FAILURES"]
+           "check_ray_address", "tower_seed", "play_move", "die_with_parent", "FAILURES"]
 
 log = logging.getLogger(__name__)
 
@@ -199,8 +199,20 @@ class TowerShard:
 _SHARD: TowerShard | None = None  # in a worker process: its shard
 
 
+def die_with_parent(sig: int = 15) -> None:
+    """Linux: this process gets signal ``sig`` (SIGTERM) when the process that started it dies, even by
+    SIGKILL, so a killed trainer leaves no worker behind (elsewhere: nothing)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").prctl(1, sig)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _worker_build(kwargs: dict[str, Any]) -> int:
     global _SHARD
+    die_with_parent()
     if _SHARD is not None:
         _SHARD.close()
     _SHARD = TowerShard(**kwargs)

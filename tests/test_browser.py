@@ -354,6 +354,7 @@ def test_the_page_trains_on_pybullet_in_a_child_process_and_agent_move_stays_qui
     wait_text(page, "moves on pybullet at game", timeout=30)  # the training line, after a validation
     xs, ys = session.panels.plot.data
     assert len(xs) >= 1 and len(xs) == len(ys), "the plot shows pybullet validation moves against games"
+    assert "pybullet" in session.panels.plot.title
     for k in (1, 2, 3):  # while it trains: the child is still running
         assert trainer.running and trainer.child_pid is not None
         t0 = time.perf_counter()

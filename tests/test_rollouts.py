@@ -172,3 +172,32 @@ def test_train_on_pybullet_with_two_workers_is_validated_on_pybullet_and_beats_r
     trained = evaluate(Agent.load(out, levels=5), 5, episodes=len(seeds), physics="pybullet", seed=seeds[0])
     random_moves = _random_policy_moves(5, seeds)
     assert trained["mean_moves"] > random_moves + 5, (trained, random_moves)
+
+
+def test_a_trainer_killed_outright_leaves_no_worker_behind():
+    """The workers get SIGTERM when the process that started them dies, even by SIGKILL."""
+    import subprocess
+    import sys
+    import time
+
+    code = ("import os, signal\n"
+            "from jenga_viz.agent.play import PhysicsGames\n"
+            "g = PhysicsGames(2, [3], 7, workers=2)\n"
+            "print('PIDS', *g.pool.pids, flush=True)\n"
+            "os.kill(os.getpid(), signal.SIGKILL)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120).stdout
+    line = next(x for x in out.splitlines() if x.startswith("PIDS "))  # pybullet prints on stdout too
+    pids = [int(w) for w in line.split()[1:]]
+    assert len(pids) == 2
+
+    def alive(pid: int) -> bool:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                return f.read().split(")")[-1].split()[0] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 20
+    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(alive(p) for p in pids), "a rollout worker outlived its trainer"

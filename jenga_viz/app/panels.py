@@ -75,7 +75,8 @@ def risk_legend_html(push: bool) -> str:
 class Panels:
     """The GUI handles of one tab (the session wires their callbacks)."""
 
-    def __init__(self, gui, *, levels: int, physics: str, extract: str, training: bool) -> None:
+    def __init__(self, gui, *, levels: int, physics: str, extract: str, training: bool,
+                 train_physics: str = "rules") -> None:
         self.gui = gui
         gui.set_panel_label("jenga-viz")
         with gui.add_folder("Game"):
@@ -127,8 +128,9 @@ class Panels:
                 self.train_info = gui.add_markdown("Training: starting…")
                 self.plot = gui.add_uplot(
                     (np.zeros(0), np.zeros(0)),
-                    ({"label": "games"}, {"label": "validation moves", "stroke": "#b5651d", "width": 2}),
-                    title="Validation moves vs games", aspect=1.6)
+                    ({"label": "games"}, {"label": f"validation moves ({train_physics})", "stroke": "#b5651d",
+                                          "width": 2}),
+                    title=f"Validation moves on {train_physics} vs games", aspect=1.6)
                 self.pause = gui.add_button("Pause training")
                 self.resume = gui.add_button("Resume training", disabled=True)
 

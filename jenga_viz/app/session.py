@@ -126,7 +126,8 @@ class GameSession:
         self.scene = TowerScene(client, self._on_block_click)
         training = app.training_state()
         self.panels = Panels(client.gui, levels=cfg.levels, physics=cfg.physics, extract=cfg.extract,
-                             training=training is not None)
+                             training=training is not None,
+                             train_physics=training.physics if training is not None else "rules")
         self._wire(self.panels)
         kind = self._claim_engine(cfg.physics, announce=True)
         self._start(Tower.initial(cfg.levels), kind)

@@ -3,8 +3,8 @@
 On the rules (``--train-physics rules``, the default) the trainer
 (``jenga_viz.agent.train.Trainer``) runs in a thread of the server at low priority
 (niceness +10 on its own thread, one torch thread). On pybullet (``--train-physics
-pybullet``) it runs in a child process (``spawn``, niceness +10, one torch thread, its
-towers in that process): pybullet holds the interpreter lock while it steps, so a trainer
+pybullet``) it runs in a child process (``spawn``, Linux's SCHED_IDLE priority -- it
+gets only the CPU time nobody else wants -- one torch thread, its towers in that process): pybullet holds the interpreter lock while it steps, so a trainer
 in the server's process would starve every tab. The child sends its checkpoints, warnings
 and failures back over a queue; a thread of the server hands them to the listeners, so
 the rest of this module does not care where the trainer runs. Either way it writes a
@@ -49,6 +49,7 @@ class TrainingState:
     games: list[float] = field(default_factory=list)   #: games played at each validation
     scores: list[float] = field(default_factory=list)  #: validation score at each
     paused: bool = False
+    physics: str = "rules"                             #: what the trainer learns on
 
 
 class TrainingListener(Protocol):
@@ -289,7 +290,7 @@ class TrainerService:
         """A snapshot of what the page shows."""
         text = self.text()
         with self._lock:
-            return TrainingState(text, list(self.games), list(self.scores), self.paused)
+            return TrainingState(text, list(self.games), list(self.scores), self.paused, self.physics)
 
     def _publish(self) -> None:
         self._each_listener("training_changed", self.state())
@@ -312,25 +313,27 @@ class _ChildFailed(RuntimeError):
     """The training process failed (its message says how) or died."""
 
 
-def _die_with_parent() -> None:
-    """Linux: this process gets SIGTERM when the server that started it dies (even by SIGKILL)."""
+def _lowest_priority() -> None:
+    """Linux: SCHED_IDLE, so the trainer runs only on CPU time nobody else wants (the tabs come
+    first); elsewhere niceness +10."""
     try:
-        import ctypes
-        import signal
-
-        ctypes.CDLL("libc.so.6").prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))  # type: ignore[attr-defined]
+        return
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.nice(10)
+    except OSError:
         pass
 
 
 def _child_main(options: dict[str, Any], resume: str | None, messages: Any, stop: Any) -> None:
     """The pybullet trainer's process: train, and tell the server over ``messages``."""
-    _die_with_parent()
-    try:
-        os.nice(10)
-    except OSError:
-        pass
-    options = dict(options, nice=0)  # the whole process is niced already
+    from jenga_viz.rollouts import die_with_parent
+
+    die_with_parent()  # a server that dies takes its trainer with it
+    _lowest_priority()
+    options = dict(options, nice=0)  # the whole process runs at the lowest priority already
     try:
         from jenga_viz.agent.train import Trainer, make_config
 
