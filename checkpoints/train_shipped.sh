@@ -20,10 +20,12 @@
 #  steps of 64 games), validated and checkpointed every 32,000 moves.
 #
 # Pybullet (checkpoints/dqn-pybullet-levels-NN.safetensors, 10 and 18 levels): the shipped rules agent
-#  fine-tuned on pybullet (teleport moves, seeded block variation), tuned preset at lr 1e-4, seed 0,
-#  2 worker processes (one per core), validated every E moves with greedy games on pybullet towers of
-#  physics seeds 500000 and 500001, keeping the best (NAME-best.safetensors); 10 levels: 2,000 moves,
-#  E = 250; 18 levels: 1,600 moves, E = 400. Then both the fine-tuned and the rules agent play
+#  fine-tuned on pybullet (teleport moves, seeded block variation), tuned preset, seed 0, 2 worker
+#  processes (one per core), validated every E moves with greedy games on pybullet towers of physics
+#  seeds 500000 and 500001, keeping the best (NAME-best.safetensors). 10 levels: lr 1e-4, the preset's
+#  exploration (0.5 -> 0.02), 2,000 moves, E = 250. 18 levels: lr 1e-5, exploration 0.05 -> 0.02,
+#  1,200 moves, E = 400 (with lr 1e-4 the 18-level agent got worse on pybullet: validations 77, 68 at
+#  the preset's exploration, 95, 83 at 0.05). Then both the fine-tuned and the rules agent play
 #  `jenga-viz eval --physics pybullet --episodes 5 --seed 100` (seeds 100-104: neither training,
 #  whose towers use seeds >= 1,000,000, nor validation used them); the fine-tuned agent is shipped
 #  only where its mean is >= the rules agent's, its weights and metadata only (scripts/ship_checkpoint.py,
@@ -52,10 +54,13 @@ if [ "${1:-}" = pybullet ]; then
   for n in "${heights[@]}"; do
     nn=$(printf %02d "$n")
     [ -e "checkpoints/dqn-pybullet-levels-$nn.safetensors" ] && continue
-    if [ "$n" -ge 14 ]; then steps=1600; every=400; else steps=2000; every=250; fi
+    if [ "$n" -ge 14 ]; then
+      opts=(--lr 1e-5 --eps-start 0.05 --eps-end 0.02 --steps 1200 --eval-every 400)
+    else
+      opts=(--lr 1e-4 --steps 2000 --eval-every 250)
+    fi
     .venv/bin/jenga-viz train --physics pybullet --levels "$n" --init "checkpoints/dqn-levels-$nn.safetensors" \
-      --lr 1e-4 --steps "$steps" --eval-every "$every" --seed 0 --out "runs/pybullet-levels-$nn.safetensors" \
-      --no-progress --json | tee -a runs/shipped.jsonl
+      "${opts[@]}" --seed 0 --out "runs/pybullet-levels-$nn.safetensors" --no-progress --json | tee -a runs/shipped.jsonl
     for who in pybullet rules; do
       ckpt="runs/pybullet-levels-$nn-best.safetensors"
       [ "$who" = rules ] && ckpt="checkpoints/dqn-levels-$nn.safetensors"

@@ -290,10 +290,11 @@ def test_versus_dqn_is_the_self_play_agent_and_the_status_says_if_it_kept_the_wi
     with p:
         versus(p, session, "DQN")
         p.click_node(block_name(session, (0, 0)))
-        # "Moves: 2" is shown as soon as the agent's move is played, the solver's note a moment later.
+        # "Moves: 2" is shown as soon as the agent's move is played, the solver's note a moment later
+        # (the tab lets go once the note is sent; the page may receive it a moment after that).
         idle(p, session, lambda: "Moves: 2" in p.status(), 20)
         assert "versus DQN" in session.moves[1][1]
-        assert "By the solver, the agent" in p.status()
+        p.wait_until(lambda: "By the solver, the agent" in p.status(), 10)
 
 
 def test_value_kept_note_follows_the_solver():
