@@ -4,8 +4,9 @@ On the rules (``--train-physics rules``, the default) the trainer
 (``jenga_viz.agent.train.Trainer``) runs in a thread of the server at low priority
 (niceness +10 on its own thread, one torch thread). On pybullet (``--train-physics
 pybullet``) it runs in a child process (``spawn``, Linux's SCHED_IDLE priority -- it
-gets only the CPU time nobody else wants -- one torch thread, its towers in that process): pybullet holds the interpreter lock while it steps, so a trainer
-in the server's process would starve every tab. The child sends its checkpoints, warnings
+gets only the CPU time nobody else wants -- one torch thread, its towers in that
+process): pybullet holds the interpreter lock while it steps, so a trainer in the
+server's process would starve every tab. The child sends its checkpoints, warnings
 and failures back over a queue; a thread of the server hands them to the listeners, so
 the rest of this module does not care where the trainer runs. Either way it writes a
 checkpoint atomically after every validation (on pybullet: validated with pybullet games

@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
                      out=str(out), metrics=str(metrics), stop_at_optimum=args.stop_at_optimum,
                      threads=args.threads, eval_every=args.eval_every, lr=args.lr, total_steps=args.steps,
                      eps_start=args.eps_start, eps_end=args.eps_end)
-    if args.physics == "pybullet":  # each move is a simulation: few towers (one per worker at least), frequent checkpoints
+    if args.physics == "pybullet":  # each move is a simulation: few towers (one per worker), frequent checkpoints
         overrides.update(num_envs=max(2, workers), eval_every=args.eval_every or 200,
                          learning_starts=0 if args.init else 500, workers=workers, ray=args.ray)
     cfg = make_config(args.preset, mode, **overrides)
