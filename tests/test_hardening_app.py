@@ -38,7 +38,11 @@ def server():
 
 
 def _our_tracebacks(server: Server) -> list[str]:
-    return [block for block in server.stderr().split("Traceback (most recent call last):")[1:] if "jenga_viz/" in block]
+    """Tracebacks with a frame in our code. A frame line reads ``File ".../jenga_viz/..."``; a
+    warning printed after viser's own traceback (a camera message queued for a tab that just
+    closed) names our file too, but is not an exception from our code."""
+    return [block for block in server.stderr().split("Traceback (most recent call last):")[1:]
+            if re.search(r'File "[^"]*jenga_viz/', block)]
 
 
 @pytest.fixture(autouse=True)
