@@ -47,6 +47,9 @@ CANDIDATES: list[tuple[PhysicsRecipe, str]] = [
     (_variant(RECIPE, "wood, 12 iterations", solver_iterations=12), "solver iterations (cost)"),
     (_variant(RECIPE, "wood + drop from support", drop_from="support"), "collapse rule"),
     (_variant(RECIPE, "wood + axis placement", placement="axis"), "placement"),
+    (_variant(RECIPE, "wood at 240 Hz", step_hz=240.0), "larger step (cost)"),
+    (_variant(RECIPE, "wood at 240 Hz + warm start 0.8", step_hz=240.0, warm_start=0.8), "larger step, more warm start"),
+    (_variant(RECIPE, "wood at 320 Hz", step_hz=320.0), "larger step (cost)"),
     (_variant(RECIPE, "wood at real size", scale=1.0, step_hz=RECIPE.step_hz * math.sqrt(RECIPE.scale)),
      "world scale (same real step)"),
 ]
