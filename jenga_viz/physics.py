@@ -130,13 +130,15 @@ ABSURD_M = 5.0  #: a pose farther than this from the tower's foot means the simu
 # --- push (real units) ----------------------------------------------------------
 PUSH_SPEED = 0.05  #: m/s, steady pusher speed along the block's long axis
 PUSH_MAX_FORCE = 50.0  #: N, the pusher's strength
-PUSH_BEYOND = 0.004  #: m the block's centre is pushed past the tower's side before the hand takes it
+PUSH_BEYOND = 0.004  #: m the block's centre is pushed past the tower's side before the hand takes it ...
+HAND_MARGIN = 0.001  #: ... or, sooner, when its centre is this close to its support's far edge
 PUSHER_SIZE = (0.012, 0.010, 0.008)  #: across, along, height (metres)
 FORCE_SECONDS = 0.0105  #: the push force is averaged over this long; its peak is the peak force
 # --- careful push: it stops when the tower answers (see docs/physics.md for the force limit)
 CAREFUL_MOVED_M = 0.001  #: another block moved more than this from where it was ...
 CAREFUL_TURN_DEG = 2.0  #: ... or turned more than this ...
 CAREFUL_FORCE_N = 3.0  #: ... or the push force passed this
+RETURN_MIN_M = 0.0005  #: an abandoned block pushed out farther than this is pushed back into its slot
 
 FrameCallback = Callable[[np.ndarray, np.ndarray], None]
 #: ``on_push(position, wxyz, force_n)``: the pusher's pose (real metres) and the push force.
@@ -591,7 +593,16 @@ class PhysicsTower:
                 self.tower = Tower(tuple(removed), self.tower.stability, True, f"pybullet: {hold.reason}")
                 return self._result(True, index, before, push, sim, start, rules_collapsed, hold.reason, None, drift)
             if push.abandoned is not None:
-                # The tower answered: leave the block where it is and let the tower settle.
+                # The tower answered. The official rules: a block moved out of place is put
+                # back before another is tried; so the block is pushed back into its slot from
+                # its other end, and the tower settles.
+                if push.pushed_m > RETURN_MIN_M:
+                    back = self._push(index, on_frame, fps, on_push=on_push, back_by=push.pushed_m).result
+                    sim, drift = sim + back.sim_seconds, max(drift, back.max_drift_mm)
+                    if back.collapsed:
+                        self.tower = Tower(self.tower.levels, self.tower.stability, True, f"pybullet: {back.reason}")
+                        return self._result(True, index, before, push, sim, start, rules_collapsed, back.reason,
+                                            None, drift, abandoned=True)
                 after = self._settle(PLACE_SECONDS, None, on_frame, fps)
                 if after.collapsed:
                     self.tower = Tower(self.tower.levels, self.tower.stability, True, f"pybullet: {after.reason}")
@@ -681,14 +692,20 @@ class PhysicsTower:
         return width / 2 * math.cos(turn) + length / 2 * math.sin(turn)
 
     def _push(self, index: int, on_frame: FrameCallback | None, fps: float, careful: bool = False,
-              on_push: PushCallback | None = None) -> "_PushOutcome":
-        """Push body ``index`` out along its long axis (see :meth:`extract`) and retract the pusher."""
+              on_push: PushCallback | None = None, back_by: float | None = None) -> "_PushOutcome":
+        """Push body ``index`` out along its long axis (see :meth:`extract`) and retract the pusher.
+
+        ``back_by``: instead push it back into its slot by that many metres, from its other
+        end (after an abandoned careful push; never careful, never taken by the hand).
+        """
         c = self._client
         b = self._bodies[index]
         pos, orn = self._positions_orns()
         start = pos[index].copy()
         level = self._slots[index][0]
         axis = np.array([0.0, 1.0, 0.0]) if level % 2 == 0 else np.array([1.0, 0.0, 0.0])
+        if back_by is not None:
+            axis, careful = -axis, False
         length = self._dims[index, 0]
         pusher, cid = self._make_pusher()
         p.setCollisionFilterPair(pusher, b, -1, -1, 1, physicsClientId=c)
@@ -697,9 +714,7 @@ class PhysicsTower:
         begin = start - axis * (length / 2 + PUSHER_SIZE[1] / 2 + 0.0002)
         p.resetBasePositionAndOrientation(pusher, begin * self._scale, porn, physicsClientId=c)
         p.resetBaseVelocity(pusher, (0, 0, 0), (0, 0, 0), physicsClientId=c)
-        # Pushed out past half its length (its centre just beyond the tower's side), the
-        # block would tip over the edge: there the hand takes it, as a player would.
-        distance = length / 2 + PUSH_BEYOND
+        distance = self._hand_takes_at(index, pos, orn, axis) if back_by is None else back_by
         r = self._recipe
         per_step = PUSH_SPEED * r.real_dt
         total_steps = int(math.ceil((distance + 0.002) / per_step))  # the pusher lags its target a little
@@ -729,8 +744,8 @@ class PhysicsTower:
                 if why is not None:
                     state["abandoned"] = f"stopped after {max(moved, 0.0) * 1e3:.0f} mm at {force:.1f} N: {why}"
                     return True
-            # Out far enough, or the pusher reached its end and the block lags (jammed or
-            # turned): either way the hand takes it now.
+            # Out far enough (or back in place), or the pusher reached its end and the block
+            # lags (jammed or turned): either way the push ends now.
             return moved >= distance or step >= total_steps + grace
 
         drive(0)
@@ -741,6 +756,24 @@ class PhysicsTower:
         p.resetBasePositionAndOrientation(pusher, (0, 0, -10 * self._scale), porn, physicsClientId=c)
         p.changeConstraint(cid, jointChildPivot=(0, 0, -10 * self._scale), maxForce=PUSH_MAX_FORCE, physicsClientId=c)
         return _PushOutcome(result, state["peak"], max(state["moved"], 0.0), state["abandoned"])
+
+    def _hand_takes_at(self, index: int, pos: np.ndarray, orn: np.ndarray, axis: np.ndarray) -> float:
+        """How far body ``index`` is pushed along ``axis`` before the hand takes it.
+
+        A pushed block tips once its centre passes the far edge of what it stands on: past
+        the tower's side over a full level, but after only half a block's width over a
+        centre-only one. A player takes the block from the other side before that, so the
+        hand takes it :data:`HAND_MARGIN` short of that edge (and never later than
+        :data:`PUSH_BEYOND` past the tower's side; on the table, there).
+        """
+        level = self._slots[index][0]
+        beyond_side = float(self._dims[index, 0]) / 2 + PUSH_BEYOND
+        below = [i for i, (lv, _) in enumerate(self._slots) if lv == level - 1 and i != index]
+        if not below:
+            return beyond_side
+        centre = float(pos[index] @ axis)
+        edge = max(float(pos[i] @ axis) + self._half_width(i, level - 1, orn[i]) for i in below)
+        return min(beyond_side, max(edge - centre - HAND_MARGIN, 0.0))
 
     def _tower_answers(self, others: np.ndarray, pos0: np.ndarray, orn0: np.ndarray, force: float) -> str | None:
         """Why a careful push stops now (another block moved or turned, or the force climbed), or None."""

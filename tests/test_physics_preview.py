@@ -137,6 +137,8 @@ def test_a_careful_push_of_a_tight_block_is_abandoned_before_the_tower_moves() -
         assert np.linalg.norm(after_pos - before_pos, axis=1)[others].max() < 0.002
         assert 0.0 < result.pushed_mm < 10.0 and result.peak_force_n > 0.0
         assert "stopped after" in result.reason
+        # ... and, as the official rules ask, the tried block is pushed back into its slot.
+        assert np.linalg.norm(after_pos[index] - before_pos[index]) < 0.7e-3 < result.pushed_mm * 1e-3
     with PhysicsTower.from_tower(Tower.initial(12), seed=0) as plain:
         dragged = plain.extract((6, 0), mode="push")
         assert dragged.max_displacement_mm > 10.0  # what careful pushing spared the tower
@@ -148,6 +150,18 @@ def test_a_careful_push_of_a_loose_block_runs_through() -> None:
         assert not result.abandoned and not result.collapsed
         assert result.placed == (12, 0) and pt.tower.levels[6] == 0b110
         assert result.max_displacement_mm < 1.0
+
+
+@pytest.mark.parametrize("slot", [0, 1, 2])
+def test_a_block_over_a_centre_only_level_is_taken_before_it_tips(slot: int) -> None:
+    # Level 3 holds only its centre: a level-4 block pushed 12.5 mm (half a block's width)
+    # along its axis would have its centre past that support's edge. The hand takes it
+    # before then (seed 1: pushed 41 mm as before, (4, 1) tipped and the tower fell).
+    with PhysicsTower.from_layout("111 111 111 111 111 111 010 111 111 111", seed=1) as pt:
+        result = pt.extract((4, slot), mode="push")
+        assert not result.collapsed, result.reason
+        assert result.placed == (10, 0)
+        assert 5.0 < result.pushed_mm < 12.5
 
 
 def test_after_an_abandoned_push_another_block_can_be_played() -> None:
@@ -173,3 +187,19 @@ def test_careful_is_only_for_pushes() -> None:
     with PhysicsTower.from_tower(Tower.initial(6), seed=0) as pt:
         with pytest.raises(ValueError, match="careful"):
             pt.extract((1, 1), mode="teleport", careful=True)
+
+
+def test_the_checked_move_does_not_depend_on_how_many_are_previewed_at_once():
+    # 12 levels, seed 0, careful pushes: the shipped agent's first choice (6, 0) is a tight block.
+    from jenga_viz.agent.api import Agent, default_checkpoint
+    from jenga_viz.agent.checked import TowerPreviews, checked_move
+
+    agent = Agent.load(default_checkpoint(12), levels=12)
+    with PhysicsTower.from_tower(Tower.initial(12), seed=0) as pt:
+        game = TowerPreviews(pt, mode="push", careful=True)
+        one_at_a_time = checked_move(agent, game, top=1)
+        four_at_a_time = checked_move(agent, game, top=4)
+    assert one_at_a_time.overruled and one_at_a_time.first_choice == (6, 0)
+    assert one_at_a_time.previews[(6, 0)].abandoned
+    assert (one_at_a_time.move, one_at_a_time.rank) == (four_at_a_time.move, four_at_a_time.rank)
+    assert "overruled the network" in one_at_a_time.status()

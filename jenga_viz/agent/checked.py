@@ -9,6 +9,7 @@ physics beyond that verdict: the preview answers, the agent reads.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal, Protocol
 
@@ -17,8 +18,10 @@ if TYPE_CHECKING:
     from ..physics_preview import MovePreview
     from ..tower import Move, Tower
 
-#: How many of the network's choices are previewed at a time (one round per core pair).
-TOP = 4
+#: How many of the network's choices are previewed at a time: one per core, so a round
+#: costs one preview's wall time (the first choice usually stands, and the move waits for
+#: the round). The move chosen does not depend on it: always the best-ranked that stands.
+TOP = max(2, os.cpu_count() or 1)
 
 
 class RatesMoves(Protocol):

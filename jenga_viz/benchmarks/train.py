@@ -11,7 +11,8 @@ the process's CPU seconds over the same span (``cpu_seconds``) do not, much.
 worker processes (``--workers-list``) and the same ``--envs`` towers, tuned preset, learning
 from move ``--learning-starts``; the clock runs from the first move to the last (the
 workers are started and their towers built before it starts; no validation). The ratio
-of 2 workers to 1 is the speed-up parallel rollouts give.
+of 2 workers to 1 is the speed-up parallel rollouts give; ``--repeats`` rounds (1 and 2
+workers in turn) give its median.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--levels", type=int, default=10)
-    parser.add_argument("--repeats", type=int, default=3, help="runs (seeds 0..N-1); the median is reported")
+    parser.add_argument("--repeats", type=int, default=3, help="runs (seeds 0..N-1; pybullet: rounds of every worker count); the median is reported")
     parser.add_argument("--max-steps", type=int, default=400_000, help="give up after this many environment steps")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules",
@@ -81,10 +82,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.latency:
         return _latency(args)
-    if args.physics == "pybullet":
-        return _pybullet(args)
     if args.repeats < 1:
         raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
+    if args.physics == "pybullet":
+        return _pybullet(args)
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for seed in range(args.repeats):
@@ -161,32 +162,42 @@ def _pybullet(args: argparse.Namespace) -> int:
     if args.moves < args.envs:
         raise ValueError(f"--moves must be at least --envs ({args.envs})")
     results = []
-    for workers in counts:
-        cfg = make_config("tuned", levels=args.levels, physics="pybullet", workers=workers, num_envs=args.envs,
-                          total_steps=args.moves, eval_every=10**9, learning_starts=args.learning_starts,
-                          threads=args.threads, seed=0)
-        games = PhysicsGames(args.envs, cfg.heights, cfg.h_max, seed=0, workers=workers)
-        trainer = Trainer(cfg, games=games, validator=_NoValidation())
-        cpu0, load0 = time.process_time(), os.getloadavg()[0]
-        summary = trainer.run()
-        wall = summary["wall_s"]
-        results.append({"workers": workers, "moves": summary["steps"], "games": summary["games"],
-                        "updates": summary["updates"], "wall_s": wall, "moves_per_s": summary["steps"] / wall,
-                        "learner_cpu_s": time.process_time() - cpu0, "load_avg_start": load0,
-                        "load_avg_end": os.getloadavg()[0]})
-        if not args.json:
-            r = results[-1]
-            print(f"{workers} worker(s): {r['moves_per_s']:.1f} moves/s ({r['moves']} moves, {r['games']} games, "
-                  f"{r['updates']} updates in {wall:.1f} s; load {load0:.1f} -> {r['load_avg_end']:.1f})")
-    by = {r["workers"]: r["moves_per_s"] for r in results}
+    # Rounds alternate the worker counts (1, 2, 1, 2, ...) so that a change in the shared
+    # machine's load falls on both; each round's ratio is taken within the round.
+    for round_ in range(args.repeats):
+        for workers in counts:
+            cfg = make_config("tuned", levels=args.levels, physics="pybullet", workers=workers, num_envs=args.envs,
+                              total_steps=args.moves, eval_every=10**9, learning_starts=args.learning_starts,
+                              threads=args.threads, seed=0)
+            games = PhysicsGames(args.envs, cfg.heights, cfg.h_max, seed=0, workers=workers)
+            trainer = Trainer(cfg, games=games, validator=_NoValidation())
+            cpu0, load0 = time.process_time(), os.getloadavg()[0]
+            summary = trainer.run()
+            wall = summary["wall_s"]
+            results.append({"round": round_, "workers": workers, "moves": summary["steps"],
+                            "games": summary["games"], "updates": summary["updates"], "wall_s": wall,
+                            "moves_per_s": summary["steps"] / wall, "learner_cpu_s": time.process_time() - cpu0,
+                            "load_avg_start": load0, "load_avg_end": os.getloadavg()[0]})
+            if not args.json:
+                r = results[-1]
+                print(f"round {round_ + 1}: {workers} worker(s): {r['moves_per_s']:.1f} moves/s ({r['moves']} moves, "
+                      f"{r['games']} games, {r['updates']} updates in {wall:.1f} s; load {load0:.1f} -> "
+                      f"{r['load_avg_end']:.1f})")
+    by = {w: statistics.median(r["moves_per_s"] for r in results if r["workers"] == w) for w in counts}
+    ratios = []
+    if 1 in counts and 2 in counts:
+        for round_ in range(args.repeats):
+            rate = {r["workers"]: r["moves_per_s"] for r in results if r["round"] == round_}
+            ratios.append(rate[2] / rate[1])
     out = {"target": "train", "physics": "pybullet", "levels": args.levels, "envs": args.envs, "preset": "tuned",
-           "results": results,
-           "ratio_2_to_1": by[2] / by[1] if 1 in by and 2 in by else None,
+           "repeats": args.repeats, "results": results, "median_moves_per_s": {str(w): v for w, v in by.items()},
+           "ratios_2_to_1": ratios, "ratio_2_to_1": statistics.median(ratios) if ratios else None,
            "machine": {"cpus": os.cpu_count(), "torch_threads": args.threads,
                        "processor": platform.processor() or platform.machine(), "torch": torch.__version__}}
     out["goal_ratio_ge_1_6"] = out["ratio_2_to_1"] is not None and out["ratio_2_to_1"] >= 1.6
     if args.json:
         print(json.dumps(out))
     elif out["ratio_2_to_1"] is not None:
-        print(f"2 workers / 1 worker: {out['ratio_2_to_1']:.2f}x (goal >= 1.6x) on {os.cpu_count()} cores")
+        print(f"2 workers / 1 worker: median {out['ratio_2_to_1']:.2f}x over {len(ratios)} round(s) "
+              f"({', '.join(f'{x:.2f}' for x in ratios)}; goal >= 1.6x) on {os.cpu_count()} cores")
     return 0
