@@ -201,3 +201,16 @@ def test_a_trainer_killed_outright_leaves_no_worker_behind():
     while any(alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not any(alive(p) for p in pids), "a rollout worker outlived its trainer"
+
+
+def test_bench_train_on_pybullet_times_rounds_of_one_and_two_workers(capsys):
+    assert main(["bench", "train", "--physics", "pybullet", "--levels", "4", "--envs", "2", "--moves", "16",
+                 "--learning-starts", "4", "--repeats", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [(r["round"], r["workers"]) for r in out["results"]] == [(0, 1), (0, 2), (1, 1), (1, 2)]
+    assert all(r["moves"] == 16 and r["moves_per_s"] > 0 for r in out["results"])
+    rates = {(r["round"], r["workers"]): r["moves_per_s"] for r in out["results"]}
+    ratios = [rates[(k, 2)] / rates[(k, 1)] for k in (0, 1)]
+    assert out["ratios_2_to_1"] == pytest.approx(ratios)
+    assert out["ratio_2_to_1"] == pytest.approx(sum(ratios) / 2)  # the median of two rounds
+    assert out["goal_ratio_ge_1_6"] == (out["ratio_2_to_1"] >= 1.6)
