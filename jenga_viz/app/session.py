@@ -224,6 +224,15 @@ class GameSession:
         self._new_position()
         self._refresh()
 
+    def _say_meanwhile(self, text: str) -> None:
+        """Show ``text`` under the status while something slow runs; the next refresh replaces it."""
+        kept = self.note
+        self.note = " ".join(filter(None, [kept, text]))
+        try:
+            self._refresh()
+        finally:
+            self.note = kept
+
     def _refresh(self) -> None:
         """Status text, overlay and buttons after anything changed."""
         if self.closed:
@@ -501,6 +510,8 @@ class GameSession:
         network = self._network(versus, strength)
         for _ in range(MAX_AGENT_TRIES):
             if network is not None and self.backend.name == PHYSICS:
+                # Previews take a few tenths of a second: say so at once, so the click is answered.
+                self._say_meanwhile("The agent is checking its top choices in the physics before it moves…")
                 try:
                     choice = checked_move(network, self.backend, exclude=self._abandoned)
                 except ValueError:

@@ -14,7 +14,8 @@ waits for the move to finish (the status panel's ``Moves: N``), thinks for a ran
 
 * ``latency_ms``: from sending the click/press to the first message that answers it
   (a pose update of the tower, a status update, or the refusal notification), p50/p99
-  overall and per action;
+  overall and per action; ``agent_move_starts``: from pressing "Agent move" to the first
+  pose update of its move (after the physics check, in pybullet games);
 * ``server``: CPU (percent of one core, from /proc) and resident memory at start (all
   tabs connected) and end, memory growth in percent, thread count, and whether the
   server printed any traceback (``server_exceptions``);
@@ -207,6 +208,8 @@ def _make_probe_class():
 @dataclass
 class TabStats:
     latency_ms: dict[str, list[float]] = field(default_factory=lambda: {"legal": [], "forbidden": [], "agent": []})
+    #: "Agent move" press -> the first pose update of its move (the move itself, after the physics check)
+    agent_move_starts_ms: list[float] = field(default_factory=list)
     actions: int = 0
     moves_made: int = 0
     refusals: int = 0           #: forbidden clicks answered with a notification
@@ -229,6 +232,14 @@ def _answer(since: int):
         if t in ("SetPositionMessage", "SetOrientationMessage", "SceneNodeUpdateMessage"):
             return str(r.message.get("name", "")).startswith("/tower/")
         return True
+    return pred
+
+
+def _moved():
+    """A pose update of a tower block: the move itself has begun."""
+    def pred(r) -> bool:
+        return (r.message.get("type") in ("SetPositionMessage", "SetOrientationMessage")
+                and str(r.message.get("name", "")).startswith("/tower/"))
     return pred
 
 
@@ -284,6 +295,12 @@ def _tab(probe_cls, port: int, deadline: dict[str, float], seed: int, stats: Tab
             elif _refused_busy(r):
                 stats.busy += 1  # answered at once: the last move had not let go of the tab yet
             else:
+                if kind == "agent":
+                    try:
+                        _, first_pose = p.wait_for(_moved(), 15, mark)
+                        stats.agent_move_starts_ms.append((first_pose.at - t0) * 1000)
+                    except TimeoutError:
+                        pass  # a refused or abandoned move moves no block; the status still counts it
                 try:  # the move plays out; wait until the status counts it (or says the tab was busy)
                     p.wait_until(lambda: (p.moves() or 0) > before or any(w in p.status() for w in _GAME_OVER), 30)
                     stats.moves_made += 1
@@ -390,7 +407,8 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
         "actions": sum(s.actions for s in stats), "moves_made": sum(s.moves_made for s in stats),
         "refusals": sum(s.refusals for s in stats), "new_games": sum(s.new_games for s in stats),
         "latency_ms": {"all": _lat(all_lat), **{k: _lat([x for s in stats for x in s.latency_ms[k]])
-                                              for k in ("legal", "forbidden", "agent")}},
+                                              for k in ("legal", "forbidden", "agent")},
+                       "agent_move_starts": _lat([x for s in stats for x in s.agent_move_starts_ms])},
         "server": {
             "alive_at_end": alive,
             "rss_mb_idle": round(idle.get("VmRSS", 0) / 1024, 1),
@@ -454,6 +472,8 @@ def run(args: argparse.Namespace) -> int:
     for k in ("all", "legal", "forbidden", "agent"):
         v = lat[k]
         print(f"  click -> update {k:>9}: p50 {v['p50']} ms  p99 {v['p99']} ms  max {v['max']} ms  (n={v['n']})")
+    v = lat["agent_move_starts"]
+    print(f"  Agent move -> its first block pose: p50 {v['p50']} ms  p99 {v['p99']} ms  max {v['max']} ms  (n={v['n']})")
     print(f"  server CPU {srv['cpu_pct_mean']}% of a core (first 10% {srv['cpu_pct_first_10pct']}%, "
           f"last 10% {srv['cpu_pct_last_10pct']}%); RSS {srv['rss_mb_start']} -> {srv['rss_mb_end']} MB "
           f"({srv['rss_growth_pct']}%); threads {srv['threads_start']} -> {srv['threads_end']}")
