@@ -595,9 +595,11 @@ class PhysicsTower:
             if push.abandoned is not None:
                 # The tower answered. The official rules: a block moved out of place is put
                 # back before another is tried; so the block is pushed back into its slot from
-                # its other end, and the tower settles.
+                # its other end (carefully: it stops there too if the tower answers), and the
+                # tower settles.
                 if push.pushed_m > RETURN_MIN_M:
-                    back = self._push(index, on_frame, fps, on_push=on_push, back_by=push.pushed_m).result
+                    back = self._push(index, on_frame, fps, careful=True, on_push=on_push,
+                                      back_by=push.pushed_m).result
                     sim, drift = sim + back.sim_seconds, max(drift, back.max_drift_mm)
                     if back.collapsed:
                         self.tower = Tower(self.tower.levels, self.tower.stability, True, f"pybullet: {back.reason}")
@@ -696,7 +698,8 @@ class PhysicsTower:
         """Push body ``index`` out along its long axis (see :meth:`extract`) and retract the pusher.
 
         ``back_by``: instead push it back into its slot by that many metres, from its other
-        end (after an abandoned careful push; never careful, never taken by the hand).
+        end (after an abandoned careful push; never taken by the hand). Careful or not, as the
+        push it undoes: a careful player stops putting a block back when the tower answers.
         """
         c = self._client
         b = self._bodies[index]
@@ -705,7 +708,7 @@ class PhysicsTower:
         level = self._slots[index][0]
         axis = np.array([0.0, 1.0, 0.0]) if level % 2 == 0 else np.array([1.0, 0.0, 0.0])
         if back_by is not None:
-            axis, careful = -axis, False
+            axis = -axis
         length = self._dims[index, 0]
         pusher, cid = self._make_pusher()
         p.setCollisionFilterPair(pusher, b, -1, -1, 1, physicsClientId=c)

@@ -93,12 +93,15 @@ def test_the_agent_skips_a_move_the_physics_check_rejects(app_factory):
     with p:
         first = max(session.agent_info().agent.q_values(session.tower).items(), key=lambda kv: kv[1])[0]
         assert first == (6, 0)
+        mark = p.mark()
         p.press("Agent move")
         # The click is answered at once: the status says what the agent is doing meanwhile.
-        p.wait_until(lambda: "checking its top choices in the physics" in p.status(), 10)
+        p.wait_for(lambda r: r.message.get("type") == "GuiUpdateMessage"
+                   and "checking its top choices in the physics" in str(r.message), 10, mark)
         p.wait_until(lambda: "Moves: 1" in p.status(), 120)
-        idle(p, session)
-        assert "overruled the network" in p.status() and "(6, 0)" in p.status()
+        # The note comes in the status update after the move's own: wait for it, not just the lock.
+        idle(p, session, lambda: "overruled the network" in p.status())
+        assert "(6, 0)" in p.status()
         assert "checking its top choices" not in p.status()
         assert session.moves[-1][0] != (6, 0) and "physics-checked" in session.moves[-1][1]
         assert session.tower.levels[6] == 0b111
