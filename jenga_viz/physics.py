@@ -698,8 +698,8 @@ class PhysicsTower:
         """Push body ``index`` out along its long axis (see :meth:`extract`) and retract the pusher.
 
         ``back_by``: instead push it back into its slot by that many metres, from its other
-        end (after an abandoned careful push; never taken by the hand). Careful or not, as the
-        push it undoes: a careful player stops putting a block back when the tower answers.
+        end (after an abandoned careful push; never taken by the hand). The caller makes that
+        careful too: a careful player stops putting a block back when the tower answers.
         """
         c = self._client
         b = self._bodies[index]

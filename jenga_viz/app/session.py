@@ -225,18 +225,14 @@ class GameSession:
         self._refresh()
 
     def _say_meanwhile(self, text: str) -> None:
-        """Show ``text`` under the status while something slow runs; the next refresh replaces it."""
-        kept = self.note
-        self.note = " ".join(filter(None, [kept, text]))
-        try:
-            self._refresh()
-        finally:
-            self.note = kept
+        """Show ``text`` under the status while something slow runs; the next refresh replaces it.
 
-    def _refresh(self) -> None:
-        """Status text, overlay and buttons after anything changed."""
-        if self.closed:
-            return
+        Only the status text is sent (the overlays and the camera have not changed)."""
+        if not self.closed:
+            self.panels.status.content = self._status_text(extra=text)
+
+    def _status_text(self, extra: str = "") -> str:
+        """The status panel's markdown; ``extra`` is said after the note."""
         t = self.tower
         engine = "pybullet" + f" ({self.extract})" if self.backend.name == PHYSICS else \
             "rules engine (scripted animation, not a simulation)"
@@ -253,10 +249,18 @@ class GameSession:
             lines.append(f"**{self.game_over}**")
         elif not t.has_safe_move():
             lines.append("No safe move is left: any pull topples the tower.")
-        if self.note:
-            lines.append(f"_{self.note}_")
+        note = " ".join(filter(None, [self.note, extra]))
+        if note:
+            lines.append(f"_{note}_")
         lines.append(f"Engine: {engine}")
-        self.panels.status.content = "\n\n".join(lines)
+        return "\n\n".join(lines)
+
+    def _refresh(self) -> None:
+        """Status text, overlay and buttons after anything changed."""
+        if self.closed:
+            return
+        t = self.tower
+        self.panels.status.content = self._status_text()
         self.panels.layout.value = t.layout()
         self.panels.undo.disabled = not self.history
         self.scene.follow_tower(t.height)
