@@ -314,6 +314,8 @@ class ShardPool:
         self.common = dict(levels=list(levels), h_max=h_max, stability=stability, game=game,
                            reward_preset=reward_preset, seed=seed)
         self.splits = [list(map(int, part)) for part in np.array_split(np.arange(n), workers)]
+        self._inflight: dict[int, dict[int, list[Any]]] = {}  # ticket -> shard -> [future, step args]
+        self._next_ticket = 0
         if backend == "ray":
             import ray  # the optional extra: pip install -e ".[cluster]"
 
@@ -355,28 +357,56 @@ class ShardPool:
         ids = self.splits[k]
         self.shards[k] = self._make(dict(self.common, ids=ids, restore=[self.states[i] for i in ids]))
 
-    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> list[tuple[list[int], ShardStep]]:
-        """One move in every (active) tower; a shard whose worker died is rebuilt and asked again."""
-        dead = _ray_dead_errors() + (BrokenProcessPool, EOFError, ConnectionError)
+    def submit(self, actions: np.ndarray, active: np.ndarray | None = None) -> int:
+        """Start one move in every (active) tower without waiting; returns the ticket :meth:`collect` takes.
+
+        Steps are queued per worker in the order they are submitted, so a worker starts the
+        next one the moment it finishes the last (the trainer keeps two in flight). A tower
+        must not be in two steps in flight at once.
+        """
         args = [([int(actions[i]) for i in ids], None if active is None else [bool(active[i]) for i in ids])
                 for ids in self.splits]
-        pending = {k: self.shards[k].submit("step", *args[k]) for k in range(len(self.shards))}
+        ticket = self._next_ticket
+        self._next_ticket += 1
+        self._inflight[ticket] = {k: [self.shards[k].submit("step", *args[k]), args[k]]
+                                  for k in range(len(self.shards))}
+        return ticket
+
+    def collect(self, ticket: int) -> list[tuple[list[int], ShardStep]]:
+        """The results of step ``ticket`` (the oldest in flight: steps are collected in order).
+
+        A shard whose worker died is rebuilt where its towers stood after the steps
+        collected so far, and asked again for this step and every later one in flight.
+        """
+        if not self._inflight or ticket != next(iter(self._inflight)):
+            raise ValueError(f"step {ticket} is not the oldest step in flight: collect in submission order")
+        dead = _ray_dead_errors() + (BrokenProcessPool, EOFError, ConnectionError)
+        pending = self._inflight[ticket]
         out: list[tuple[list[int], ShardStep]] = []
         for k in range(len(self.shards)):
             for attempt in range(RESTARTS_PER_STEP + 1):
                 try:
-                    res = self.shards[k].result(pending[k])
+                    res = self.shards[k].result(pending[k][0])
                     break
                 except dead as exc:
                     if attempt == RESTARTS_PER_STEP:
+                        del self._inflight[ticket]
                         raise RuntimeError(f"rollout worker {k} died {attempt + 1} times on one move: "
                                            f"giving up ({exc})") from exc
                     self._restart(k, exc)
-                    pending[k] = self.shards[k].submit("step", *args[k])
-            for i, st in zip(self.splits[k], res.states):
-                self.states[i] = st
+                    for later in self._inflight.values():  # this step first, then the ones queued behind it
+                        later[k][0] = self.shards[k].submit("step", *later[k][1])
+            active = pending[k][1][1]
+            for j, (i, st) in enumerate(zip(self.splits[k], res.states)):
+                if active is None or active[j]:
+                    self.states[i] = st
             out.append((self.splits[k], res))
+        del self._inflight[ticket]
         return out
+
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> list[tuple[list[int], ShardStep]]:
+        """One move in every (active) tower, waited for; a shard whose worker died is rebuilt and asked again."""
+        return self.collect(self.submit(actions, active))
 
     def close(self) -> None:
         for s in self.shards:

@@ -105,6 +105,89 @@ def test_training_goes_on_when_a_worker_is_killed(tmp_path):
     assert games.pool.shards == []  # closed at the end of the run
 
 
+def test_two_steps_in_flight_give_the_transitions_of_steps_taken_one_at_a_time():
+    """The trainer keeps one bank's step in flight while it learns from the other's: the same moves
+    played that way (banks of towers 0, 2 and 1, 3, each step queued behind the other) end in the
+    same towers as one step at a time, and steps are collected in the order they were sent."""
+    actions_of = {}
+    ends = {}
+    for pipelined in (False, True):
+        games = PhysicsGames(4, [4], 10, seed=5, workers=2)
+        try:
+            rng = np.random.default_rng(0)
+            banks = [np.array([0, 2]), np.array([1, 3])]
+            played = []
+            if pipelined:
+                tickets = []
+                for k, rows in enumerate(banks):
+                    acts = np.zeros(4, np.int64)
+                    acts[rows] = actions_of[(0, k)]
+                    tickets.append(games.submit(acts, np.isin(np.arange(4), rows)))
+                with pytest.raises(ValueError, match="not the oldest step in flight"):
+                    games.collect(tickets[1])
+                for step in range(1, 6):
+                    for k, rows in enumerate(banks):
+                        played.append(games.collect(tickets.pop(0)).rewards[rows].tolist())
+                        if step < 5:
+                            acts = np.zeros(4, np.int64)
+                            acts[rows] = actions_of[(step, k)]
+                            tickets.append(games.submit(acts, np.isin(np.arange(4), rows)))
+            else:
+                for step in range(5):
+                    for k, rows in enumerate(banks):
+                        acts = np.zeros(4, np.int64)
+                        acts[rows] = actions_of[(step, k)] = games.random_actions(rows)
+                        played.append(games.step(acts, np.isin(np.arange(4), rows)).rewards[rows].tolist())
+            ends[pipelined] = (played, [(st.tower.levels, st.moves, st.game) for st in games.pool.states])
+        finally:
+            games.close()
+    assert ends[True] == ends[False]
+
+
+def test_banked_training_learns_the_same_network_with_one_worker_or_two(tmp_path):
+    """Two banks of two towers (one step in flight while the learner learns): the run is the same
+    whatever the number of workers, weights included."""
+    import torch
+
+    from jenga_viz.agent.train import Trainer, make_config
+
+    nets = {}
+    for workers in (1, 2):
+        cfg = make_config("tuned", levels=4, physics="pybullet", workers=workers, num_envs=4, total_steps=90,
+                          eval_every=10**9, learning_starts=30, batch_size=16, val_seeds=(500_000,))
+        games = PhysicsGames(4, [4], cfg.h_max, seed=0, workers=workers)
+        assert games.banks == 2
+        trainer = Trainer(cfg, games=games)
+        summary = trainer.run()
+        assert summary["steps"] == 90 and summary["updates"] > 0
+        nets[workers] = (summary["updates"], summary["games"], trainer.net.state_dict())
+    assert nets[1][:2] == nets[2][:2]
+    for name, weight in nets[1][2].items():
+        assert torch.equal(weight, nets[2][2][name]), name
+
+
+def test_a_worker_that_dies_with_two_steps_in_flight_is_rebuilt_and_both_are_played():
+    games = PhysicsGames(4, [6], 16, seed=3, workers=2)
+    try:
+        first = games.submit(games.random_actions(), np.array([True, False, True, False]))
+        games.collect(first)
+        states = [(st.tower.levels, st.moves) for st in games.pool.states]
+        restarted = rollouts.FAILURES["workers_restarted"]
+        victim = games.pool.pids[1]
+        os.kill(victim, signal.SIGSTOP)  # it takes neither step before it dies
+        a = games.submit(games.random_actions(), np.array([False, True, False, True]))
+        b = games.submit(games.random_actions(), np.array([True, False, True, False]))
+        os.kill(victim, signal.SIGKILL)
+        games.collect(a)
+        games.collect(b)
+        assert rollouts.FAILURES["workers_restarted"] == restarted + 1
+        moved = [st.moves - m for st, (_, m) in zip(games.pool.states, states)]
+        # every tower played its one move (or its game ended and a fresh one began)
+        assert all(d == 1 or st.moves == 0 for d, st in zip(moved, games.pool.states)), moved
+    finally:
+        games.close()
+
+
 @pytest.mark.parametrize("argv, says", [
     (["--workers", "0"], "--workers must be a whole number from 1"),
     (["--workers", "-3"], "--workers must be a whole number from 1"),
@@ -113,6 +196,9 @@ def test_training_goes_on_when_a_worker_is_killed(tmp_path):
     (["--ray", "127.0.0.1:1"], "no Ray cluster answers there"),
     (["--ray", "nonsense"], "is not an address"),
     (["--init", "checkpoints/dqn-levels-10.safetensors"], "was trained for 10 levels, not 5"),
+    (["--envs", "0"], "--envs must be a whole number of towers from 1"),
+    (["--envs", "5000"], "--envs must be a whole number of towers from 1"),
+    (["--envs", "1", "--workers", "2"], "fewer towers than --workers 2"),
 ])
 def test_bad_worker_counts_ray_addresses_and_init_heights_are_one_line_and_exit_2(capsys, argv, says):
     if "--ray" in argv:
@@ -123,8 +209,9 @@ def test_bad_worker_counts_ray_addresses_and_init_heights_are_one_line_and_exit_
     assert says in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err
 
 
-def test_workers_without_pybullet_are_refused(capsys):
-    assert main(["train", "--levels", "5", "--workers", "2", "--steps", "10"]) == 2
+@pytest.mark.parametrize("flag", [["--workers", "2"], ["--envs", "4"]])
+def test_workers_without_pybullet_are_refused(capsys, flag):
+    assert main(["train", "--levels", "5", *flag, "--steps", "10"]) == 2
     assert "add --physics pybullet" in capsys.readouterr().err
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
-from typing import Protocol, Sequence
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -171,17 +171,26 @@ class PhysicsGames:
     actors (``backend="ray"``, ``ray_address``); the learner stays here. Each tower's
     randomness is its own (:func:`~jenga_viz.rollouts.tower_seed`), so the same ``seed``
     gives the same games wherever they run; the random moves are drawn here.
+
+    ``banks``: how many :class:`Bank` s the trainer plays in turn, one step in flight while it
+    learns from another (default: 2 for solo games of at least 4 towers, else 1; the same
+    for any number of workers, so the games do not depend on it).
     """
 
     def __init__(self, n: int, levels: Sequence[int], h_max: int, stability: str = "zwick", game: str = "solo",
                  reward_preset: str = "local", p_random_start: float = 0.0, seed: int = 0, workers: int = 0,
-                 backend: str = "process", ray_address: str | None = None) -> None:
+                 backend: str = "process", ray_address: str | None = None, banks: int | None = None) -> None:
         from jenga_viz.rollouts import ShardPool  # lazy: pybullet only when asked for
 
         if game not in GAMES:
             raise ValueError(f"game must be one of {', '.join(GAMES)}, got {game!r}")
         self.n, self.levels, self.stability, self.game = n, [int(v) for v in levels], stability, game
         self.h_max = h_max
+        if banks is None:
+            banks = 2 if game == "solo" and n >= 4 else 1
+        if isinstance(banks, bool) or not isinstance(banks, int) or not 1 <= banks <= n:
+            raise ValueError(f"banks must be a whole number from 1 to the number of towers ({n}), got {banks!r}")
+        self.banks = banks
         self.rng = np.random.default_rng(seed)
         self.pool = ShardPool(n, self.levels, h_max, stability, game, reward_preset, seed,
                               workers=max(1, workers), backend=backend if workers else "local",
@@ -207,20 +216,28 @@ class PhysicsGames:
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
         return self._arrays([st.tower for st in self.pool.states])
 
-    def random_actions(self) -> np.ndarray:
-        out = np.full(self.n, -1, dtype=np.int64)
-        for i, st in enumerate(self.pool.states):
+    def random_actions(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """A uniformly random legal action per tower (-1 where none), or per tower of ``rows``."""
+        picked = range(self.n) if rows is None else [int(i) for i in rows]
+        out = np.full(len(picked), -1, dtype=np.int64)
+        for i, k in enumerate(picked):
+            st = self.pool.states[k]
             legal = np.flatnonzero(st.tower.action_mask(self.h_max))
             if legal.size:
                 out[i] = self.rng.choice(legal)
         return out
 
-    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> EnvStep:
+    def submit(self, actions: np.ndarray, active: np.ndarray | None = None) -> int:
+        """Start a move in every (``active``) tower without waiting; :meth:`collect` takes the ticket."""
+        return self.pool.submit(actions, active)
+
+    def collect(self, ticket: int) -> EnvStep:
+        """The :class:`EnvStep` of step ``ticket`` (steps are collected in submission order)."""
         rewards = np.zeros(self.n, dtype=np.float32)
         done = np.zeros(self.n, dtype=bool)
         finished = []
         final: dict[int, Tower] = {}
-        for ids, res in self.pool.step(actions, active):
+        for ids, res in self.pool.collect(ticket):
             rewards[ids] = res.rewards
             done[ids] = res.dones
             for i, moves, ret, fell, tower in res.ended:
@@ -231,8 +248,65 @@ class PhysicsGames:
         finished.sort()
         return EnvStep(pats, masks, rewards, done, finished)
 
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None) -> EnvStep:
+        return self.collect(self.submit(actions, active))
+
     def close(self) -> None:
         self.pool.close()
+
+
+class Bank:
+    """Some of a :class:`Games`' towers (``rows``), stepped together, with indices of their own (0..n-1).
+
+    The trainer plays each bank in turn and keeps one bank's step in flight while it learns
+    from another's (:attr:`PhysicsGames.banks`): the workers always have a step queued, so
+    neither a slow move in one worker nor the learner leaves the other idle. A bank of
+    every row steps the games directly (the rules engine, or one bank), exactly as before.
+    """
+
+    def __init__(self, games: Games, rows: np.ndarray) -> None:
+        self.games, self.rows = games, np.asarray(rows, dtype=np.int64)
+        self.n = len(self.rows)
+        self.whole = self.n == games.n and bool((self.rows == np.arange(games.n)).all())
+
+    @property
+    def moves(self) -> np.ndarray:
+        return self.games.moves if self.whole else self.games.moves[self.rows]
+
+    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+        obs, masks = self.games.observe()
+        return (obs, masks) if self.whole else (obs[self.rows], masks[self.rows])
+
+    def random_actions(self) -> np.ndarray:
+        if self.whole:
+            return self.games.random_actions()
+        return self.games.random_actions(self.rows)  # type: ignore[call-arg]
+
+    def submit(self, actions: np.ndarray, active: np.ndarray | None = None) -> Any:
+        """Start this bank's step (the whole games' step, waited for, when the bank is every row)."""
+        if self.whole:
+            return self.games.step(actions, active)
+        full = np.zeros(self.games.n, dtype=np.int64)
+        on = np.zeros(self.games.n, dtype=bool)
+        full[self.rows] = actions
+        on[self.rows] = True if active is None else active
+        return self.games.submit(full, on)  # type: ignore[attr-defined]
+
+    def collect(self, ticket: Any) -> EnvStep:
+        """The :class:`EnvStep` of this bank's step ``ticket``, in the bank's own indices."""
+        if self.whole:
+            return ticket
+        res = self.games.collect(ticket)  # type: ignore[attr-defined]
+        local = {int(i): k for k, i in enumerate(self.rows)}
+        return EnvStep(res.next_patterns[self.rows], res.next_masks[self.rows], res.rewards[self.rows],
+                       res.dones[self.rows], [(local[i], *rest) for i, *rest in res.finished if i in local])
+
+
+def banks_of(games: Games) -> list[Bank]:
+    """``games.banks`` interleaved banks (tower ``i`` in bank ``i % banks``, so each bank spans every
+    worker), or one bank of every tower."""
+    count = int(getattr(games, "banks", 1))
+    return [Bank(games, np.arange(b, games.n, count)) for b in range(count)]
 
 
 class Seats:

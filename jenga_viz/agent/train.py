@@ -46,7 +46,7 @@ import torch.nn.functional as F
 from jenga_viz.agent.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from jenga_viz.agent.encoding import encode
 from jenga_viz.agent.network import NetConfig, QNetwork
-from jenga_viz.agent.play import Games, PhysicsGames, RulesGames, Seats
+from jenga_viz.agent.play import Games, PhysicsGames, RulesGames, Seats, banks_of
 from jenga_viz.agent.replay import NStepBackups, ReplayBuffer
 from jenga_viz.agent.targets import td_targets
 from jenga_viz.agent.validate import VALIDATION_SEEDS, GreedyGame, PhysicsGreedyGames, Validator, ValueKept
@@ -417,6 +417,20 @@ _RESUME_SAME = ("mode", "double", "n_step", "nstep_cut", "huber", "gamma", "rewa
                 "stability", "target_clip")
 
 
+@dataclass
+class _InFlight:
+    """A bank's step that is playing: what the trainer chose, to pair with what comes back."""
+
+    ticket: Any
+    obs: np.ndarray
+    masks: np.ndarray
+    actions: np.ndarray
+    on_policy: np.ndarray
+    learner_moved: np.ndarray
+    eps: float
+    count: int  #: moves in it (fewer than the bank's towers only at the end of a run)
+
+
 class Trainer:
     """A DQN training run, solo or versus; usable from a background thread.
 
@@ -578,12 +592,17 @@ class Trainer:
         _set_nice(cfg.nice)
         rng = np.random.default_rng(cfg.seed + 1 + 7919 * self.step)
         games = self._games or make_games(cfg)
-        seats = Seats(cfg.num_envs, cfg.mode == "versus", rng, cfg.p_self, cfg.p_random, cfg.pool_size,
-                      cfg.snapshot_explore)
-        seats.snapshot(self.net)
+        # The towers are played in banks (pybullet: two, one step in flight while the learner
+        # learns from the other; the rules engine: one, all games in every step). Each bank has
+        # its own seats and n-step backups, in the bank's own indices.
+        banks = banks_of(games)
+        seats_of = [Seats(bank.n, cfg.mode == "versus", rng, cfg.p_self, cfg.p_random, cfg.pool_size,
+                          cfg.snapshot_explore) for bank in banks]
+        for seats in seats_of:
+            seats.snapshot(self.net)
         buf = ReplayBuffer(cfg.buffer_size, games.h_max, seed=cfg.seed + 2, obs_masks=self.net.cfg.needs_masks)
-        backups = NStepBackups(cfg.num_envs, cfg.n_step, cfg.gamma, games.h_max,
-                               sign=-1.0 if cfg.mode == "versus" else 1.0)
+        backups_of = [NStepBackups(bank.n, cfg.n_step, cfg.gamma, games.h_max,
+                                   sign=-1.0 if cfg.mode == "versus" else 1.0) for bank in banks]
         log = MetricsLog(cfg.metrics, append=self.step > 0, warn=warn)
         if self.progress:
             from tqdm import tqdm
@@ -601,60 +620,76 @@ class Trainer:
         losses: list[float] = []
         qs: list[float] = []
         loss = float("nan")
+        owed = 0.0  # gradient updates due: updates_per_step per num_envs moves, shared by the banks
+        in_flight: list[_InFlight | None] = [None] * len(banks)
         self.net.train()
         try:
-            while (self.step < cfg.total_steps and not stop_event.is_set()
-                   and not (cfg.total_episodes and self.games_played >= cfg.total_episodes)):
-                obs, masks = games.observe()
-                eps = cfg.epsilon(self.step)
-                learner_moved = seats.learner_moves(games.moves)
-                actions, on_policy = seats.act(self.net, obs, masks, games.random_actions(), games.moves, eps)
-                left = cfg.total_steps - self.step
-                if left >= cfg.num_envs:
-                    res = games.step(actions)
-                    out = backups.push(obs, masks, actions, res.rewards * cfg.reward_scale, res.next_patterns,
-                                       res.next_masks, res.dones, on_policy if cfg.nstep_cut else None)
-                    if out is not None:
-                        buf.add(out)
-                    self.step += cfg.num_envs
-                else:  # the last moves of the run: only as many games move as moves are left
-                    res = games.step(actions, np.arange(cfg.num_envs) < left)
-                    self.step += left
-                seats.record(res.finished, res.rewards, learner_moved)
-                for i, moves, ret, _collapsed in res.finished:
-                    self.games_played += 1
-                    log.log(self.step, self.games_played, "charts/episodic_return", ret)
-                    log.log(self.step, self.games_played, "charts/episodic_length", moves)
-                if res.finished:
-                    seats.new_games(np.array([f[0] for f in res.finished]))
-                if self.step >= cfg.learning_starts and buf.size >= min_fill:
-                    for _ in range(cfg.updates_per_step):
-                        loss, qmean = self.update(buf.sample(cfg.batch_size))
-                        losses.append(loss)
-                        qs.append(qmean)
-                    if self.updates % 100 < cfg.updates_per_step:
-                        log.log(self.step, self.games_played, "losses/td_loss", float(np.mean(losses)))
-                        log.log(self.step, self.games_played, "losses/q_values", float(np.mean(qs)))
-                        log.log(self.step, self.games_played, "charts/epsilon", eps)
-                        log.log(self.step, self.games_played, "charts/SPS",
-                                (self.step - start_step) / max(time.perf_counter() - start, 1e-9))
-                        losses.clear()
-                        qs.clear()
-                if self.step >= next_snapshot:
-                    next_snapshot += cfg.snapshot_every
-                    seats.snapshot(self.net)
-                if bar is not None:
-                    bar.update(min(cfg.num_envs, cfg.total_steps - bar.n))
-                out_of_games = bool(cfg.total_episodes) and self.games_played >= cfg.total_episodes
-                due = self.games_played >= next_eval_games if by_games else self.step >= next_eval
-                if due or out_of_games or self.step >= cfg.total_steps or stop_event.is_set():
-                    while next_eval <= self.step:
-                        next_eval += cfg.eval_every
-                    while by_games and next_eval_games <= self.games_played:
-                        next_eval_games += cfg.eval_every_episodes
-                    reached = self._validate_and_save(log, bar, eps, loss, seats, on_checkpoint, warn)
-                    if reached:
-                        break
+            b = 0
+            while True:
+                bank, seats, fl = banks[b], seats_of[b], in_flight[b]
+                if fl is not None:  # this bank's last step: into the buffer, then learn
+                    in_flight[b] = None
+                    res = bank.collect(fl.ticket)
+                    if fl.count == bank.n:
+                        out = backups_of[b].push(fl.obs, fl.masks, fl.actions, res.rewards * cfg.reward_scale,
+                                                 res.next_patterns, res.next_masks, res.dones,
+                                                 fl.on_policy if cfg.nstep_cut else None)
+                        if out is not None:
+                            buf.add(out)
+                    self.step += fl.count
+                    seats.record(res.finished, res.rewards, fl.learner_moved)
+                    for i, moves, ret, _collapsed in res.finished:
+                        self.games_played += 1
+                        log.log(self.step, self.games_played, "charts/episodic_return", ret)
+                        log.log(self.step, self.games_played, "charts/episodic_length", moves)
+                    if res.finished:
+                        seats.new_games(np.array([f[0] for f in res.finished]))
+                    if self.step >= cfg.learning_starts and buf.size >= min_fill:
+                        owed += cfg.updates_per_step / len(banks)
+                        due = int(owed)
+                        owed -= due
+                        for _ in range(due):
+                            loss, qmean = self.update(buf.sample(cfg.batch_size))
+                            losses.append(loss)
+                            qs.append(qmean)
+                        if due and self.updates % 100 < due:
+                            log.log(self.step, self.games_played, "losses/td_loss", float(np.mean(losses)))
+                            log.log(self.step, self.games_played, "losses/q_values", float(np.mean(qs)))
+                            log.log(self.step, self.games_played, "charts/epsilon", fl.eps)
+                            log.log(self.step, self.games_played, "charts/SPS",
+                                    (self.step - start_step) / max(time.perf_counter() - start, 1e-9))
+                            losses.clear()
+                            qs.clear()
+                    if self.step >= next_snapshot:
+                        next_snapshot += cfg.snapshot_every
+                        for each in seats_of:
+                            each.snapshot(self.net)
+                    if bar is not None:
+                        bar.update(min(fl.count, cfg.total_steps - bar.n))
+                    out_of_games = bool(cfg.total_episodes) and self.games_played >= cfg.total_episodes
+                    due_eval = self.games_played >= next_eval_games if by_games else self.step >= next_eval
+                    if due_eval or out_of_games or self.step >= cfg.total_steps or stop_event.is_set():
+                        while next_eval <= self.step:
+                            next_eval += cfg.eval_every
+                        while by_games and next_eval_games <= self.games_played:
+                            next_eval_games += cfg.eval_every_episodes
+                        reached = self._validate_and_save(log, bar, fl.eps, loss, seats_of[0], on_checkpoint, warn)
+                        if reached:
+                            break
+                left = cfg.total_steps - self.step - sum(f.count for f in in_flight if f is not None)
+                if (left > 0 and not stop_event.is_set()
+                        and not (cfg.total_episodes and self.games_played >= cfg.total_episodes)):
+                    obs, masks = bank.observe()
+                    eps = cfg.epsilon(self.step)
+                    learner_moved = seats.learner_moves(bank.moves)
+                    actions, on_policy = seats.act(self.net, obs, masks, bank.random_actions(), bank.moves, eps)
+                    # The last moves of the run: only as many games move as moves are left.
+                    count = min(bank.n, left)
+                    ticket = bank.submit(actions, None if count == bank.n else np.arange(bank.n) < count)
+                    in_flight[b] = _InFlight(ticket, obs, masks, actions, on_policy, learner_moved, eps, count)
+                elif all(f is None for f in in_flight):
+                    break
+                b = (b + 1) % len(banks)
         finally:
             if bar is not None:
                 bar.close()

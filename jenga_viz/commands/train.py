@@ -26,6 +26,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=str, default=None,
                         help="pybullet: worker processes stepping the towers, the learner stays in this process "
                              "(default: one per core)")
+    parser.add_argument("--envs", type=int, default=None,
+                        help="pybullet: towers played at once (default: one per worker, at least 2); with 4 or "
+                             "more the trainer plays them in two banks, one bank's moves in flight while it "
+                             "learns from the other's, so the workers never wait for the learner")
     parser.add_argument("--ray", default=None, metavar="ADDRESS",
                         help="pybullet: run the workers as Ray actors on the cluster at ADDRESS (HOST:PORT, "
                              "ray://HOST:PORT, or local); needs pip install -e \".[cluster]\"")
@@ -88,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
                      threads=args.threads, eval_every=args.eval_every, lr=args.lr, total_steps=args.steps,
                      eps_start=args.eps_start, eps_end=args.eps_end)
     if args.physics == "pybullet":  # each move is a simulation: few towers (one per worker), frequent checkpoints
-        overrides.update(num_envs=max(2, workers), eval_every=args.eval_every or 200,
+        overrides.update(num_envs=_envs(args, workers), eval_every=args.eval_every or 200,
                          learning_starts=0 if args.init else 500, workers=workers, ray=args.ray)
     cfg = make_config(args.preset, mode, **overrides)
     trainer = Trainer(cfg, resume=out if args.resume else None, init=args.init, progress=not args.no_progress)
@@ -108,6 +112,21 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+#: More towers than this is a typo, not a training run.
+MAX_ENVS = 1024
+
+
+def _envs(args: argparse.Namespace, workers: int) -> int:
+    """``--envs`` (pybullet towers played at once; default one per worker, at least 2)."""
+    if args.envs is None:
+        return max(2, workers)
+    if not 1 <= args.envs <= MAX_ENVS:
+        raise ValueError(f"--envs must be a whole number of towers from 1 to {MAX_ENVS}, got {args.envs}")
+    if args.envs < workers:
+        raise ValueError(f"--envs {args.envs} is fewer towers than --workers {workers}: each worker needs a tower")
+    return args.envs
+
+
 def _workers(args: argparse.Namespace) -> int:
     """``--workers`` (default one per core) for pybullet; a count that is not one is refused."""
     import os
@@ -115,8 +134,8 @@ def _workers(args: argparse.Namespace) -> int:
     from jenga_viz.rollouts import check_ray_address, check_workers
 
     if args.physics != "pybullet":
-        if args.workers is not None or args.ray is not None:
-            raise ValueError("--workers and --ray step pybullet towers: add --physics pybullet")
+        if args.workers is not None or args.ray is not None or args.envs is not None:
+            raise ValueError("--workers, --envs and --ray are for pybullet towers: add --physics pybullet")
         return 0
     if args.workers is None:
         workers = os.cpu_count() or 1
