@@ -10,9 +10,12 @@ the process's CPU seconds over the same span (``cpu_seconds``) do not, much.
 ``--physics pybullet``: training moves per second on pybullet (teleport) with 1 and 2
 worker processes (``--workers-list``) and the same ``--envs`` towers, tuned preset, learning
 from move ``--learning-starts``; the clock runs from the first move to the last (the
-workers are started and their towers built before it starts; no validation). The ratio
-of 2 workers to 1 is the speed-up parallel rollouts give; ``--repeats`` rounds (1 and 2
-workers in turn) give its median.
+workers are started and their towers built before it starts; no validation). With 4 or
+more towers the trainer plays them in two banks, one bank's moves in flight while it learns
+from the other's (as ``train --physics pybullet --envs 4`` does), so the same moves are
+made, and the same network learnt, with either worker count. The ratio of 2 workers to 1
+is the speed-up parallel rollouts give; ``--repeats`` rounds (1 and 2 workers in turn)
+give its median.
 """
 
 from __future__ import annotations
