@@ -815,7 +815,7 @@ class PhysicsTower:
     def preview(self, moves: list[Move] | None = None, mode: Literal["teleport", "push"] = "teleport",
                 careful: bool = False, workers: int | None = None,
                 on_result: Callable[[Move, MovePreview], None] | None = None,
-                cancelled: Callable[[], bool] | None = None) -> dict[Move, MovePreview]:
+                cancelled: Callable[[], bool] | None = None, nice: int = 0) -> dict[Move, MovePreview]:
         """What each move would do, played from the current state in a copy of the world.
 
         ``moves=None`` previews every legal move (the toppling ones included). Each move is
@@ -824,8 +824,9 @@ class PhysicsTower:
         poses and every later result stay bit-identical to a twin that never previewed.
         ``workers`` processes (default: one per core) share the moves; ``on_result(move,
         preview)`` is called as each arrives; when ``cancelled()`` (asked after each) says True,
-        the previews so far are returned (the rest are dropped). An illegal move, or a collapsed or closed
-        tower, raises ``ValueError`` and changes nothing. See :mod:`jenga_viz.physics_preview`.
+        the previews so far are returned (the rest are dropped). ``nice`` (0-19) lowers the workers'
+        priority by that much. An illegal move, or a collapsed or closed tower, raises ``ValueError``
+        and changes nothing. See :mod:`jenga_viz.physics_preview`.
         """
         if mode not in ("teleport", "push"):
             raise ValueError(f"unknown extract mode {mode!r}: choose 'teleport' or 'push'")
@@ -843,7 +844,7 @@ class PhysicsTower:
                     if why is not None:
                         raise ValueError(f"illegal move {m!r}: {why}")
                 moves = [(int(m[0]), int(m[1])) for m in moves]
-            return preview_moves(self, list(dict.fromkeys(moves)), mode, careful, workers, on_result, cancelled)
+            return preview_moves(self, list(dict.fromkeys(moves)), mode, careful, workers, on_result, cancelled, nice)
 
     # lifetime -------------------------------------------------------------------
     def _check_open(self) -> None:

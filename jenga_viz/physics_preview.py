@@ -73,16 +73,20 @@ _TOWER: Previewable | None = None
 
 def preview_moves(tower: Previewable, moves: list[Move], mode: str, careful: bool, workers: int | None,
                   on_result: Callable[[Move, "MovePreview"], None] | None = None,
-                  cancelled: Callable[[], bool] | None = None) -> dict[Move, "MovePreview"]:
+                  cancelled: Callable[[], bool] | None = None, nice: int = 0) -> dict[Move, "MovePreview"]:
     """Preview ``moves`` of ``tower`` (locked by the caller) in forked copies; see the module docstring.
 
     ``cancelled()`` is asked after every answer: when it says True the moves not yet
     started are dropped, the ones playing finish, and the previews so far are returned.
+    ``nice``: the workers run at this much more niceness than the caller (the page's
+    previews: the server and the moves being shown come first on a busy machine).
     """
     if "fork" not in multiprocessing.get_all_start_methods():
         raise RuntimeError("previews need the fork start method (Linux or macOS)")
     if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
         raise ValueError(f"workers must be a positive whole number, got {workers!r}")
+    if isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19:
+        raise ValueError(f"nice must be a whole number from 0 to 19, got {nice!r}")
     global _TOWER
     out: dict[Move, MovePreview] = {}
     pending = list(moves)
@@ -92,7 +96,8 @@ def preview_moves(tower: Previewable, moves: list[Move], mode: str, careful: boo
         while pending:
             try:
                 with ProcessPoolExecutor(max_workers=min(workers or os.cpu_count() or 1, len(pending)),
-                                         mp_context=multiprocessing.get_context("fork")) as pool:
+                                         mp_context=multiprocessing.get_context("fork"),
+                                         initializer=_lower_priority, initargs=(nice,)) as pool:
                     futures = {pool.submit(_preview_in_copy, m, mode, careful): m for m in pending}
                     for future in as_completed(futures):
                         move = futures[future]
@@ -118,6 +123,12 @@ def preview_moves(tower: Previewable, moves: list[Move], mode: str, careful: boo
     finally:
         _TOWER = None
     return {m: out[m] for m in moves}
+
+
+def _lower_priority(nice: int) -> None:
+    """In a pool worker, first: raise its niceness by ``nice`` (its forked copies inherit it)."""
+    if nice:
+        os.nice(nice)
 
 
 def _preview_in_copy(move: Move, mode: str, careful: bool) -> "MovePreview":

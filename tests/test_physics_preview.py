@@ -75,6 +75,24 @@ def test_preview_runs_every_legal_move_by_default_and_reports_each_as_it_arrives
         assert all(isinstance(v, MovePreview) and v.error is None for v in previews.values())
 
 
+def test_previews_at_lower_priority_run_their_workers_niced_and_answer_the_same() -> None:
+    """The page previews at +5 niceness (clicks first on a busy machine); the verdicts do not change."""
+    mine = os.getpriority(os.PRIO_PROCESS, 0)
+    seen: list[int] = []
+
+    def niceness(move: tuple[int, int], preview: MovePreview) -> None:
+        seen.extend(os.getpriority(os.PRIO_PROCESS, w.pid) for w in multiprocessing.active_children())
+
+    moves = [(1, 1), (3, 2), (2, 0)]
+    with _tower(levels=9) as pt:
+        niced = pt.preview(moves, on_result=niceness, workers=2, nice=5)
+        plain = pt.preview(moves, workers=2)
+        with pytest.raises(ValueError, match="nice must be a whole number from 0 to 19"):
+            pt.preview(moves, nice=-1)
+    assert seen and set(seen) == {min(19, mine + 5)}
+    assert niced == plain
+
+
 def test_a_dead_preview_worker_is_reported_and_its_moves_previewed_again() -> None:
     killed: list[int] = []
 

@@ -36,6 +36,8 @@ EXTRACT_MODES = ("teleport", "push")
 FALL_SECONDS = 1.6
 #: How long the page shows the hand pulling a teleported block out (real seconds).
 HAND_SECONDS = 0.3
+#: Niceness the page's previews run at above the physics process: clicks and shown moves first.
+PREVIEW_NICE = 5
 #: Roughly where the default camera looks from (x, y): blocks are pulled out towards it.
 CAMERA_SIDE = np.array([0.55, -0.78, 0.0])
 
@@ -226,9 +228,13 @@ class PhysicsBackend:
 
     def preview(self, moves: list[Move] | None, on_result: PreviewSink | None = None,
                 background: bool = False, cancelled: Callable[[], bool] | None = None) -> dict[Move, MovePreview]:
-        """Each move played in a copy of the world, the way :meth:`play` would play it now."""
+        """Each move played in a copy of the world, the way :meth:`play` would play it now.
+
+        The copies run at :data:`PREVIEW_NICE` more niceness: on a busy machine the server's
+        answers to clicks and the moves being shown come first.
+        """
         return self._sim.preview(moves, mode=self.extract_mode, careful=self.careful_push, on_result=on_result,
-                                 cancelled=cancelled)
+                                 cancelled=cancelled, nice=PREVIEW_NICE)
 
     def play(self, move: Move, on_frame: FrameSink, fps: float, on_push: PushSink | None = None) -> MoveOutcome:
         require_legal(self._sim.tower, move)
