@@ -166,6 +166,19 @@ def test_banked_training_learns_the_same_network_with_one_worker_or_two(tmp_path
         assert torch.equal(weight, nets[2][2][name]), name
 
 
+def test_a_banked_run_that_reaches_its_episodes_validates_once_and_stops():
+    """The other bank's step in flight is dropped at the stop, not played and validated again."""
+    from jenga_viz.agent.train import Trainer, make_config
+
+    cfg = make_config("tuned", levels=4, physics="pybullet", workers=2, num_envs=4, total_steps=10**6,
+                      total_episodes=3, eval_every=10**9, learning_starts=10**6, val_seeds=(500_000,))
+    games = PhysicsGames(4, [4], cfg.h_max, seed=0, workers=2)
+    trainer = Trainer(cfg, games=games)
+    summary = trainer.run()
+    assert 3 <= summary["games"] <= 4  # the bank that ended the third game may end a fourth with it
+    assert len(trainer.history) == 1 and trainer.history[0]["games"] == summary["games"]
+
+
 def test_a_worker_that_dies_with_two_steps_in_flight_is_rebuilt_and_both_are_played():
     games = PhysicsGames(4, [6], 16, seed=3, workers=2)
     try:

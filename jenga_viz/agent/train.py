@@ -674,7 +674,8 @@ class Trainer:
                         while by_games and next_eval_games <= self.games_played:
                             next_eval_games += cfg.eval_every_episodes
                         reached = self._validate_and_save(log, bar, fl.eps, loss, seats_of[0], on_checkpoint, warn)
-                        if reached:
+                        # Stopping: the other bank's step in flight is dropped, not validated again.
+                        if reached or out_of_games or stop_event.is_set():
                             break
                 left = cfg.total_steps - self.step - sum(f.count for f in in_flight if f is not None)
                 if (left > 0 and not stop_event.is_set()
