@@ -144,26 +144,43 @@ def test_two_steps_in_flight_give_the_transitions_of_steps_taken_one_at_a_time()
     assert ends[True] == ends[False]
 
 
-def test_banked_training_learns_the_same_network_with_one_worker_or_two(tmp_path):
-    """Two banks of two towers (one step in flight while the learner learns): the run is the same
-    whatever the number of workers, weights included."""
-    import torch
-
+def _banked_run(workers: int, backend: str = "process") -> tuple:
     from jenga_viz.agent.train import Trainer, make_config
 
-    nets = {}
-    for workers in (1, 2):
-        cfg = make_config("tuned", levels=4, physics="pybullet", workers=workers, num_envs=4, total_steps=90,
-                          eval_every=10**9, learning_starts=30, batch_size=16, val_seeds=(500_000,))
-        games = PhysicsGames(4, [4], cfg.h_max, seed=0, workers=workers)
-        assert games.banks == 2
-        trainer = Trainer(cfg, games=games)
-        summary = trainer.run()
-        assert summary["steps"] == 90 and summary["updates"] > 0
-        nets[workers] = (summary["updates"], summary["games"], trainer.net.state_dict())
-    assert nets[1][:2] == nets[2][:2]
-    for name, weight in nets[1][2].items():
-        assert torch.equal(weight, nets[2][2][name]), name
+    cfg = make_config("tuned", levels=4, physics="pybullet", workers=workers, num_envs=4, total_steps=90,
+                      eval_every=10**9, learning_starts=30, batch_size=16, val_seeds=(500_000,))
+    games = PhysicsGames(4, [4], cfg.h_max, seed=0, workers=workers, backend=backend)
+    assert games.banks == 2
+    trainer = Trainer(cfg, games=games)
+    summary = trainer.run()
+    assert summary["steps"] == 90 and summary["updates"] > 0
+    return summary["updates"], summary["games"], trainer.net.state_dict()
+
+
+def _same_network(a: tuple, b: tuple) -> None:
+    import torch
+
+    assert a[:2] == b[:2]
+    for name, weight in a[2].items():
+        assert torch.equal(weight, b[2][name]), name
+
+
+def test_banked_training_learns_the_same_network_with_one_worker_or_two():
+    """Two banks of two towers (one step in flight while the learner learns): the run is the same
+    whatever the number of workers, weights included."""
+    _same_network(_banked_run(1), _banked_run(2))
+
+
+def test_banked_training_on_ray_actors_learns_the_network_of_the_process_pool():
+    """Ray runs an actor's calls in the order they were sent, as a worker's queue does."""
+    ray = pytest.importorskip("ray", reason='Ray is the optional extra: pip install -e ".[cluster]"')
+    pooled = _banked_run(2)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        on_ray = _banked_run(2, backend="ray")
+    finally:
+        ray.shutdown()
+    _same_network(pooled, on_ray)
 
 
 def test_a_banked_run_that_reaches_its_episodes_validates_once_and_stops():
