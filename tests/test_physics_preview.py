@@ -79,9 +79,11 @@ def test_previews_at_lower_priority_run_their_workers_niced_and_answer_the_same(
     """The page previews at +5 niceness (clicks first on a busy machine); the verdicts do not change."""
     mine = os.getpriority(os.PRIO_PROCESS, 0)
     seen: list[int] = []
+    others = {w.pid for w in multiprocessing.active_children()}  # anything an earlier test left running
 
     def niceness(move: tuple[int, int], preview: MovePreview) -> None:
-        seen.extend(os.getpriority(os.PRIO_PROCESS, w.pid) for w in multiprocessing.active_children())
+        seen.extend(os.getpriority(os.PRIO_PROCESS, w.pid) for w in multiprocessing.active_children()
+                    if w.pid not in others)
 
     moves = [(1, 1), (3, 2), (2, 0)]
     with _tower(levels=9) as pt:
