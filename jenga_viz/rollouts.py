@@ -321,7 +321,9 @@ class ShardPool:
 
             if not ray.is_initialized():
                 if ray_address in (None, "local"):
-                    ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+                    # "local" starts a Ray of our own: with no address Ray would join whatever
+                    # RAY_ADDRESS or the machine's last `ray start` names.
+                    ray.init(address="local", num_cpus=workers, include_dashboard=False, log_to_driver=False)
                 else:
                     check_ray_address(ray_address)
                     ray.init(address=ray_address, log_to_driver=False)

@@ -43,12 +43,12 @@ def test_worker_processes_give_the_transitions_of_one_process():
     assert any(row[6] for row in runs[0]), "some games ended, so fresh towers were built too"
 
 
-def test_ray_actors_give_the_transitions_of_the_process_pool():
+def test_ray_actors_give_the_transitions_of_the_process_pool(monkeypatch):
+    """The pool starts a Ray of its own, even where RAY_ADDRESS names a cluster that is not there."""
     ray = pytest.importorskip("ray", reason='Ray is the optional extra: pip install -e ".[cluster]"')
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:1")
     runs = {}
     for backend in ("process", "ray"):
-        if backend == "ray":
-            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
         games = PhysicsGames(4, [4], 10, seed=11, workers=2, backend=backend)
         try:
             runs[backend] = _play(games, 8)
@@ -175,7 +175,7 @@ def test_banked_training_on_ray_actors_learns_the_network_of_the_process_pool():
     """Ray runs an actor's calls in the order they were sent, as a worker's queue does."""
     ray = pytest.importorskip("ray", reason='Ray is the optional extra: pip install -e ".[cluster]"')
     pooled = _banked_run(2)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         on_ray = _banked_run(2, backend="ray")
     finally:
