@@ -20,12 +20,12 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 @pytest.fixture
 def app_factory():
     """Start real ``JengaApp`` servers on free loopback ports; every one is stopped after the test."""
-    from jenga_viz.app.server import AppConfig, JengaApp, free_port
+    from jenga_viz.app.server import start_on_free_port
 
     apps = []
 
     def make(**kw):
-        app = JengaApp(AppConfig(port=free_port(), **kw)).start()
+        app = start_on_free_port(**kw)
         apps.append(app)
         return app
 

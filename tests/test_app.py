@@ -99,6 +99,41 @@ def test_taken_port_is_one_clear_line_and_exit_2(capsys):
     assert f"port {port}" in err and "already in use" in err
 
 
+def test_a_port_taken_after_it_was_found_free_is_retried(monkeypatch):
+    """The race free_port() cannot close: another program binds the port before the server does.
+    Staged by handing out a port that is already taken (and listening) first."""
+    from jenga_viz.app import server as server_module
+    from jenga_viz.benchmarks.load import ServerProcess
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        real = server_module.free_port
+        for starter in ("in process", "subprocess"):
+            handed: list[int] = []
+
+            def racy_free_port(host: str = "127.0.0.1") -> int:
+                handed.append(taken.getsockname()[1] if not handed else real(host))
+                return handed[-1]
+
+            if starter == "in process":
+                monkeypatch.setattr(server_module, "free_port", racy_free_port)
+                app = server_module.start_on_free_port(physics="rules", levels=5)
+                try:
+                    assert app.config.port == handed[-1] != handed[0] and len(handed) == 2
+                finally:
+                    app.stop()
+            else:
+                from jenga_viz.benchmarks import load
+
+                monkeypatch.setattr(load, "free_port", racy_free_port)
+                proc = ServerProcess(["--physics", "rules", "--levels", "5"])
+                try:
+                    assert proc.port == handed[-1] != handed[0] and len(handed) == 2 and proc.alive()
+                finally:
+                    proc.stop()
+
+
 def test_bad_checkpoint_at_start_is_one_clear_line_and_exit_2(tmp_path, capsys):
     bad = tmp_path / "damaged.safetensors"
     bad.write_bytes(b"this is not a checkpoint")

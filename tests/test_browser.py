@@ -32,9 +32,9 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not 
 
 @pytest.fixture(scope="module")
 def app():
-    from jenga_viz.app.server import AppConfig, JengaApp, free_port
+    from jenga_viz.app.server import start_on_free_port
 
-    a = JengaApp(AppConfig(levels=18, port=free_port(), physics="pybullet")).start()
+    a = start_on_free_port(levels=18, physics="pybullet")
     yield a
     a.stop()
 
@@ -266,9 +266,9 @@ def test_clicks_during_a_preview_still_play(app, browser):
 
 @pytest.fixture(scope="module")
 def push_app():
-    from jenga_viz.app.server import AppConfig, JengaApp, free_port
+    from jenga_viz.app.server import start_on_free_port
 
-    a = JengaApp(AppConfig(levels=12, port=free_port(), physics="pybullet", extract="push")).start()
+    a = start_on_free_port(levels=12, physics="pybullet", extract="push")
     yield a
     a.stop()
 
@@ -334,10 +334,10 @@ def test_the_camera_keeps_a_growing_tower_in_view_until_the_user_moves_it(app, b
 @pytest.fixture(scope="module")
 def pybullet_train_app(tmp_path_factory):
     """``serve --train --train-physics pybullet --levels 5``, with the command's own training options."""
-    from jenga_viz.app.server import AppConfig, JengaApp, free_port
+    from jenga_viz.app.server import start_on_free_port
 
-    a = JengaApp(AppConfig(levels=5, port=free_port(), physics="pybullet", train=True, train_physics="pybullet",
-                           train_dir=tmp_path_factory.mktemp("pybullet-train"))).start()
+    a = start_on_free_port(levels=5, physics="pybullet", train=True, train_physics="pybullet",
+                           train_dir=tmp_path_factory.mktemp("pybullet-train"))
     yield a
     a.stop()
 

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from jenga_viz.app.panels import MAX_LEVELS, MIN_LEVELS, MODES  # noqa: E402
 from jenga_viz.app.players import STRENGTHS  # noqa: E402
 from jenga_viz.app.probe import Probe  # noqa: E402
-from jenga_viz.app.server import AppConfig, JengaApp, free_port  # noqa: E402
+from jenga_viz.app.server import start_on_free_port  # noqa: E402
 from jenga_viz.app.session import SPEED_MAX, SPEED_MIN  # noqa: E402
 from jenga_viz.tower import Tower  # noqa: E402
 
@@ -41,7 +41,7 @@ anything = st.one_of(numbers, junk)
 @pytest.fixture(scope="module")
 def live():
     """One app (rules engine, 5 levels) and one tab, shared by every example."""
-    app = JengaApp(AppConfig(port=free_port(), physics="rules", levels=5)).start()
+    app = start_on_free_port(physics="rules", levels=5)
     p = Probe("127.0.0.1", app.config.port)
     try:
         p.wait_until(lambda: "Blocks:" in p.status() and len(app.sessions) == 1, 60)

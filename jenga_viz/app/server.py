@@ -21,7 +21,7 @@ from jenga_viz.app.engine import physics_available
 from jenga_viz.app.session import GameSession
 from jenga_viz.app.training import TrainerService, TrainingState
 
-__all__ = ["AppConfig", "JengaApp", "free_port", "check_port_free"]
+__all__ = ["AppConfig", "JengaApp", "free_port", "check_port_free", "start_on_free_port", "PORT_IN_USE"]
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -29,6 +29,10 @@ def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket() as s:
         s.bind((host, 0))
         return s.getsockname()[1]
+
+
+#: The words every "port taken" refusal contains (callers that pick a port themselves retry on them).
+PORT_IN_USE = "is already in use"
 
 
 def check_port_free(host: str, port: int) -> None:
@@ -44,7 +48,7 @@ def check_port_free(host: str, port: int) -> None:
             s.bind(addr)
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
-                raise ValueError(f"port {port} on {host} is already in use: stop the other server "
+                raise ValueError(f"port {port} on {host} {PORT_IN_USE}: stop the other server "
                                  f"or pass --port with a free port") from None
             raise ValueError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
 
@@ -202,7 +206,7 @@ class JengaApp:
         server = viser.ViserServer(host=self.config.host, port=self.config.port, label="jenga-viz", verbose=False)
         if server.get_port() != self.config.port:  # viser moved to another port after all
             server.stop()
-            raise ValueError(f"port {self.config.port} on {self.config.host} is already in use: "
+            raise ValueError(f"port {self.config.port} on {self.config.host} {PORT_IN_USE}: "
                              "pass --port with a free port")
         self.server = server
         server.gui.configure_theme(control_width="medium", show_share_button=False, dark_mode=False,
@@ -228,3 +232,20 @@ class JengaApp:
         if self.server is not None:
             self.server.stop()
             self.server = None
+
+
+def start_on_free_port(attempts: int = 5, **config: Any) -> JengaApp:
+    """A started :class:`JengaApp` on a free loopback port (tests and benchmarks).
+
+    :func:`free_port` only says a port was free a moment ago; another program's connection
+    can take it before the server binds. Then another port is tried, ``attempts`` times.
+    """
+    for _ in range(attempts - 1):
+        app = JengaApp(AppConfig(port=free_port(), **config))
+        try:
+            return app.start()
+        except ValueError as exc:
+            app.stop()
+            if PORT_IN_USE not in str(exc):
+                raise
+    return JengaApp(AppConfig(port=free_port(), **config)).start()

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from jenga_viz.app.server import free_port
+from jenga_viz.app.server import PORT_IN_USE, free_port
 from jenga_viz.benchmarks.procfs import proc_cpu_seconds, proc_status, tree_cpu_seconds, tree_memory
 from jenga_viz.benchmarks.rules import machine
 
@@ -80,23 +80,31 @@ class ServerProcess:
     that default is loopback). Used by ``bench load``, ``bench serve`` and the tests.
     """
 
-    def __init__(self, args: list[str], start_timeout: float = 120.0, host: str | None = "127.0.0.1") -> None:
-        self.port = free_port()
+    def __init__(self, args: list[str], start_timeout: float = 120.0, host: str | None = "127.0.0.1",
+                 attempts: int = 5) -> None:
         self._dir = tempfile.TemporaryDirectory(prefix="jenga-bench-")
         self.err_path = Path(self._dir.name) / "serve.err"
         self.out_path = Path(self._dir.name) / "serve.out"
-        self._out = open(self.out_path, "w")
-        self._err = open(self.err_path, "w")
         host_args = ["--host", host] if host is not None else []
-        self.proc = subprocess.Popen([sys.executable, "-m", "jenga_viz.cli", "serve", *host_args,
-                                      "--port", str(self.port), *args], stdout=self._out, stderr=self._err,
-                                     stdin=subprocess.DEVNULL)
-        deadline = time.monotonic() + start_timeout
-        while "open http" not in self.out_path.read_text():
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                self.stop()
-                raise ValueError(f"jenga-viz serve did not start: {self.stderr()[-500:]}")
-            time.sleep(0.2)
+        # free_port() only says a port was free a moment ago: one taken before the server
+        # binds it is refused (exit 2), and another is tried.
+        for attempt in range(attempts):
+            self.port = free_port()
+            self._out = open(self.out_path, "w")
+            self._err = open(self.err_path, "w")
+            self.proc = subprocess.Popen([sys.executable, "-m", "jenga_viz.cli", "serve", *host_args,
+                                          "--port", str(self.port), *args], stdout=self._out, stderr=self._err,
+                                         stdin=subprocess.DEVNULL)
+            deadline = time.monotonic() + start_timeout
+            while "open http" not in self.out_path.read_text():
+                if self.proc.poll() is not None or time.monotonic() > deadline:
+                    self.stop()
+                    if PORT_IN_USE in self.stderr() and attempt < attempts - 1:
+                        break
+                    raise ValueError(f"jenga-viz serve did not start: {self.stderr()[-500:]}")
+                time.sleep(0.2)
+            else:
+                return
 
     @property
     def pid(self) -> int:

@@ -37,7 +37,7 @@ import threading
 import time
 from typing import Any
 
-from jenga_viz.benchmarks.load import free_port, growth_pct
+from jenga_viz.benchmarks.load import growth_pct
 from jenga_viz.benchmarks.procfs import descendants, proc_status, tree_memory
 from jenga_viz.benchmarks.rules import machine
 
@@ -95,16 +95,14 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
     if not 1 <= tabs <= 20:
         raise ValueError(f"--tabs {tabs}: choose 1 to 20")
     from jenga_viz.app.probe import Probe
-    from jenga_viz.app.server import AppConfig, JengaApp
+    from jenga_viz.app.server import start_on_free_port
 
     info = machine()
     before = {**_counts(), "os_threads": proc_status_self().get("Threads")}
     tee = _Tee(sys.stderr)
     # viser prints its banner on stdout: keep stdout for the report (--json).
     with contextlib.redirect_stderr(tee), contextlib.redirect_stdout(sys.stderr):
-        app = JengaApp(AppConfig(levels=levels, port=free_port(), train=True, physics=physics,
-                                 physics_cap=max(tabs, 1)))
-        app.start()
+        app = start_on_free_port(levels=levels, train=True, physics=physics, physics_cap=max(tabs, 1))
         probes: list[Probe] = []
         samples: list[dict[str, Any]] = []
         games = [0] * tabs
