@@ -6,6 +6,16 @@ import os
 
 import pytest
 
+try:  # the property tests draw the same examples every run: the default suite passes every
+    # time or fails every time (HYPOTHESIS_PROFILE=explore draws new ones, for a search)
+    from hypothesis import settings
+
+    settings.register_profile("repeatable", derandomize=True, database=None)
+    settings.register_profile("explore")
+    settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
+except ImportError:  # pragma: no cover - hypothesis is in the test extra
+    pass
+
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     markexpr = config.getoption("-m") or ""

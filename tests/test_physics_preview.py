@@ -97,10 +97,11 @@ def test_previews_at_lower_priority_run_their_workers_niced_and_answer_the_same(
 
 def test_a_dead_preview_worker_is_reported_and_its_moves_previewed_again() -> None:
     killed: list[int] = []
+    others = {w.pid for w in multiprocessing.active_children()}  # anything an earlier test left running
 
     def kill_a_worker(move: tuple[int, int], preview: MovePreview) -> None:
         if not killed:
-            workers = [p for p in multiprocessing.active_children() if p.is_alive()]
+            workers = [p for p in multiprocessing.active_children() if p.is_alive() and p.pid not in others]
             os.kill(workers[0].pid, signal.SIGKILL)
             killed.append(workers[0].pid)
 
