@@ -169,15 +169,13 @@ def test_play_a_game_in_the_browser(app, browser, tmp_path):
     idle(session)
 
     page.get_by_text("Q-values", exact=True).first.click()
-    if app.agents.get().is_fallback:
-        wait_text(page, "no trained agent is loaded", timeout=15)
-    else:
-        wait_text(page, "Top moves (Q)", timeout=15)
-        legal = set(session.tower.legal_moves())
-        painted = [session.scene.colour_of(i) for i, s in enumerate(session.backend.block_slots()) if s in legal]
-        from jenga_viz.app.scene import wood_tone
+    assert not app.agents.get().is_fallback, "the shipped 18-level agent is in checkpoints/"
+    wait_text(page, "Top moves (Q)", timeout=15)
+    legal = set(session.tower.legal_moves())
+    painted = [(i, session.scene.colour_of(i)) for i, s in enumerate(session.backend.block_slots()) if s in legal]
+    from jenga_viz.app.scene import wood_tone
 
-        assert any(c != wood_tone(i) for i, c in enumerate(painted)), "legal blocks were not painted by Q"
+    assert painted and all(c != wood_tone(i) for i, c in painted), "legal blocks were not painted by Q"
     notes = page.locator(".mantine-Notification-root")
     for _ in range(20):  # a clean picture: dismiss the notifications, one at a time
         n = notes.count()
@@ -252,12 +250,13 @@ def test_clicks_during_a_preview_still_play(app, browser):
     page, session = open_tab(browser, app)
     page.get_by_text("Risk", exact=True).first.click()
     wait_text(page, "previewed", timeout=60)  # the preview of every legal move is under way
-    start = time.monotonic()
+    given_way = session.backend.previews_given_way
     click_block(page, session, (1, 0))
-    wait_text(page, "Moves: 1", timeout=15)
-    assert time.monotonic() - start < 10, "the click waited behind the preview"
+    wait_text(page, "Moves: 1", timeout=60)
     assert page.get_by_text("Please wait", exact=False).count() == 0
     idle(session)
+    # Order, not a stopwatch: the running preview stopped early to let the click's move through.
+    assert session.backend.previews_given_way > given_way, "the click waited behind the preview"
     legal = session.tower.legal_moves()
     falls = sum(session.tower.play(m).collapsed for m in legal)
     wait_text(page, f"Preview: {falls} of {len(legal)} moves topple", timeout=120, exact=True)  # the new position

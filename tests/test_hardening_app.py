@@ -252,17 +252,28 @@ def test_buttons_pressed_with_odd_payloads_and_clicks_on_forbidden_blocks(server
         a.close()
 
 
+def _settled_stderr(server: Server, still: float = 1.0, timeout: float = 30.0) -> str:
+    """The server's stderr once it has stopped growing for ``still`` seconds (its log of what
+    was just sent is written by its own threads, later on a loaded machine)."""
+    text, since = server.stderr(), time.monotonic()
+    deadline = since + timeout
+    while time.monotonic() - since < still and time.monotonic() < deadline:
+        time.sleep(0.1)
+        now = server.stderr()
+        if now != text:
+            text, since = now, time.monotonic()
+    return text
+
+
 def test_malformed_traffic_is_logged_in_short_rate_limited_lines(server: Server) -> None:
     """Each malformed message used to print ~15 lines of viser's and websockets' stack: a page
     looping on garbage could fill the log. Now the first of each kind of error keeps its
     stack (a real bug stays visible), later ones are one line each, at most 5 a minute."""
     asyncio.run(_send_raw(server.port, raw_frames()))  # every kind of error seen at least once
-    time.sleep(1.0)
-    before = server.stderr()
+    before = _settled_stderr(server)
     outcomes = asyncio.run(_send_raw(server.port, raw_frames() * 3))  # 60 more malformed messages
     assert not any(o.startswith("refused") for o in outcomes)
-    time.sleep(1.0)
-    new = server.stderr()[len(before):]
+    new = _settled_stderr(server)[len(before):]
     assert "Traceback" not in new, new[:3000]
     assert len(new.splitlines()) <= 12, new  # at most 5 a minute (plus a viser warning or two)
     assert "Traceback" in before  # the first of each kind did keep its stack

@@ -196,6 +196,7 @@ def test_callbacks_that_arrive_after_the_tab_closed_start_nothing(app_factory) -
 def test_a_physics_process_that_stops_answering_is_killed_and_the_game_rebuilt(app_factory, monkeypatch) -> None:
     from jenga_viz.app import physics_process
 
+    real_limit = physics_process.REPLY_TIMEOUT_S
     monkeypatch.setattr(physics_process, "REPLY_TIMEOUT_S", 2.0)  # the real limit is 30 s
     app = app_factory(physics="pybullet", levels=4)
     p, session = connect(app)
@@ -207,6 +208,8 @@ def test_a_physics_process_that_stops_answering_is_killed_and_the_game_rebuilt(a
         assert re.search(r"did not (play|preview) (the|a) move within 2 s; it was stopped", note["body"]), note
         assert backend._proc.exitcode is not None  # killed and reaped
         assert moves(p) == 0
+        # The real limit again: the rebuilt game's start and checked move may be slow on a busy machine.
+        monkeypatch.setattr(physics_process, "REPLY_TIMEOUT_S", real_limit)
         p.press("Agent move")
         p.wait_until(lambda: moves(p) == 1, 30)
     finally:

@@ -186,6 +186,8 @@ class ProcessPhysicsBackend:
         self._lock = threading.Lock()
         #: Set by a move (or a foreground preview) that wants the pipe: a background preview stops.
         self._wanted = threading.Event()
+        #: Background previews that stopped early to let a move or a foreground preview through.
+        self.previews_given_way = 0
         ctx = _mp_context()
         self._conn, child_end = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=_serve, args=(child_end, tower, extract_mode, int(seed), bool(careful)),
@@ -271,6 +273,7 @@ class ProcessPhysicsBackend:
                     if on_result is not None:
                         on_result(tuple(reply[1]), reply[2])
                 elif reply[0] == "preview_done":
+                    self.previews_given_way += cancelled
                     return out
                 else:
                     raise self._failure(reply)
