@@ -300,7 +300,10 @@ def test_eval_careful_push_on_pybullet_counts_abandoned_pushes(capsys):
                  "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["extract"] == "push" and res["careful"] is True and res["checked"] is False
-    assert res["abandoned"] >= 0.0 and res["mean_moves"] + res["collapse_rate"] + res["stuck_rate"] > 0
+    # Seed 0 is deterministic: two careful pushes stop at tight blocks, the agent tries its next
+    # choices, and the game ends standing after 5 moves with every block within 2 mm.
+    assert res["abandoned"] == 2.0 and res["moves_all"] == [5] and res["collapse_rate"] == 0.0
+    assert res["max_displacement_mm"] < 2.0
 
 
 def test_eval_checked_needs_pybullet(capsys):

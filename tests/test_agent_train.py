@@ -158,5 +158,8 @@ def test_the_games_are_pluggable(tmp_path):
     games = RulesGames(8, [4], cfg.h_max, p_random_start=1.0, seed=5)
     fresh = Tower.initial(4)
     assert any(games.towers.tower(i) != fresh for i in range(8))   # not all fresh: these games are played
+    before = [games.towers.tower(i) for i in range(8)]
     summary = Trainer(cfg, games=games).run()
     assert summary["steps"] == 256 and summary["games"] > 0
+    # These very games were played: their towers moved on (256 moves over 8 towers).
+    assert sum(games.towers.tower(i) != t for i, t in enumerate(before)) >= 4

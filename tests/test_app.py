@@ -211,16 +211,31 @@ def test_blocks_at_rest_are_not_sent_and_a_move_streams_frames(make_app):
         assert not [r for r in p.received[mark:end] if r.message["type"] == "SetPositionMessage"]
 
 
-def test_agent_move_button_plays_a_labelled_move(make_app):
+def test_agent_move_button_plays_the_shipped_agents_best_move_labelled(make_app):
     app = make_app()
     p, session = connect(app)
     with p:
+        start = session.tower
+        p.press("Agent move")
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        agent = app.agents.get()
+        assert not agent.is_fallback, "checkpoints/ ships a 6-level agent"
+        assert session.moves[0][1] == "the agent (DQN)"
+        assert session.moves[0][0] == tuple(agent.agent.best_move(start))
+
+
+def test_agent_move_without_a_trained_agent_plays_a_random_move_and_says_so(make_app, tmp_path, monkeypatch):
+    monkeypatch.setenv("JENGA_VIZ_CHECKPOINTS", str(tmp_path))  # a checkpoint folder with nothing in it
+    app = make_app()
+    p, session = connect(app)
+    with p:
+        assert app.agents.get().is_fallback
         p.press("Agent move")
         p.wait_until(lambda: "Moves: 1" in p.status(), 10)
         who = session.moves[0][1]
-        if app.agents.get().is_fallback:
-            assert "random" in who and "no trained agent" in who
-            assert any("random legal moves (fallback)" in t for t in p.markdown())
+        assert "random" in who and "no trained agent" in who
+        assert session.moves[0][0] in Tower.initial(6).legal_moves()
+        assert any("random legal moves (fallback)" in t for t in p.markdown())
 
 
 def test_undo_restores_the_position(make_app):

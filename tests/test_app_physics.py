@@ -12,7 +12,8 @@ import re
 
 import pytest
 
-from jenga_viz.app.panels import RISK_FALLS, RISK_PENDING, RISK_STANDS
+from jenga_viz.app.panels import RISK_FALLS, RISK_PENDING
+from jenga_viz.app.scene import GREY
 from test_app import block_name, connect, idle
 
 pytestmark = pytest.mark.timeout(240)
@@ -58,13 +59,19 @@ def test_clicks_during_a_preview_still_play_and_no_stale_preview_is_shown(app_fa
                        for r in p.received[mark:])
         idle(p, session)
         legal = session.tower.legal_moves()
-        falls = sum(session.tower.play(m).collapsed for m in legal)  # (1, 1) now leaves level 1 on one block
-        p.wait_until(lambda: risk_line(p) == f"Preview: {falls} of {len(legal)} moves topple", 90)
-        # Every painted block belongs to the new position: the pulled block's level now has two.
-        assert session.tower.levels[1] == 0b110
-        painted = {slot for i, slot in enumerate(session.backend.block_slots())
-                   if session.scene.colour_of(i) == RISK_STANDS or slot in legal}
-        assert set(legal) <= painted
+        falls = {m for m in legal if session.tower.play(m).collapsed}  # (1, 1) now leaves level 1 on one block
+        p.wait_until(lambda: risk_line(p) == f"Preview: {len(falls)} of {len(legal)} moves topple", 90)
+        # Every block is painted for the new position: the pulled block's level now has two,
+        # and its blocks (like every legal one) show this position's verdict; the rest are grey.
+        assert session.tower.levels[1] == 0b110 and (1, 1) in falls
+        for i, slot in enumerate(session.backend.block_slots()):
+            colour = session.scene.colour_of(i)
+            if slot in falls:
+                assert colour == RISK_FALLS, slot
+            elif slot in legal:
+                assert colour not in (RISK_FALLS, RISK_PENDING) and colour[1] > colour[0], slot
+            else:
+                assert colour == GREY, slot
 
 
 def test_a_push_shows_the_force_and_a_tight_block_is_stopped(app_factory):
@@ -80,9 +87,10 @@ def test_a_push_shows_the_force_and_a_tight_block_is_stopped(app_factory):
         assert re.search(r"stopped after \d+ mm at \d+\.\d N", p.status())
         assert any(re.fullmatch(r"Peak force: \d+\.\d\d N", t) for t in p.markdown())
         assert session.tower.levels[6] == 0b111  # the rules state is unchanged
-        p.click_node(block_name(session, (6, 2)))
-        p.wait_until(lambda: "Moves: 1" in p.status() or "Tight block level 6, slot 2" in p.status(), 30)
+        p.click_node(block_name(session, (6, 2)))  # tight too in this tower: stopped, the force shown again
+        p.wait_until(lambda: "Tight block level 6, slot 2" in p.status(), 30)
         idle(p, session)
+        assert "Moves: 0" in p.status() and session.tower.levels[6] == 0b111
         assert any(re.fullmatch(r"Peak force: \d+\.\d\d N", t) for t in p.markdown())
 
 

@@ -233,20 +233,30 @@ def test_out_of_range_gui_values_change_nothing_and_the_tab_keeps_working(server
 def test_buttons_pressed_with_odd_payloads_and_clicks_on_forbidden_blocks(server: Server) -> None:
     a = tab(server)
     try:
+        top = a.block_names()[-1]  # the top level's blocks are forbidden
+
+        def answered(mark: int, titles: tuple[str, ...]) -> int:
+            return sum(r.message["type"] == "NotificationShowMessage" and r.message["props"]["title"] in titles
+                       for r in a.received[mark:])
+
+        # On a quiet tab each forbidden click is refused (why not, or "Please wait" while the
+        # click before it is being handled), and nothing is played.
+        answers = ("You can't take that block", "Please wait")
+        n, mark = moves(a), a.mark()
+        for _ in range(5):
+            a.click_node(top)
+        a.wait_until(lambda: answered(mark, answers) >= 5, 30)
+        assert answered(mark, answers[:1]) >= 1 and moves(a) == n
+        # Odd payloads on a button, then forbidden clicks while whatever they started plays:
+        # each click is answered (why not, or "Please wait"), and the server stays up.
         uuid = a.find("GuiButtonMessage", "Agent move")
         for updates in ({"value": "x"}, {"value": None}, {"label": "pwned"}, {"no_such_prop": 1}, {}):
             a.send({"type": "GuiUpdateMessage", "uuid": uuid, "updates": updates})
-        top = a.block_names()[-1]  # the top level's blocks are forbidden
-        n = moves(a)
         mark = a.mark()
         for _ in range(5):
             a.click_node(top)
-        # Each forbidden click is answered: why not, or "Please wait" while an odd press plays.
-        answers = ("You can't take that block", "Please wait")
-        a.wait_until(lambda: sum(r.message["type"] == "NotificationShowMessage"
-                                 and r.message["props"]["title"] in answers for r in a.received[mark:]) >= 5, 30)
+        a.wait_until(lambda: answered(mark, answers) >= 5, 30)
         assert server.alive()
-        assert moves(a) >= n  # at most the odd "Agent move" presses played; the forbidden clicks did nothing
         play_one_legal(a)
     finally:
         a.close()

@@ -149,7 +149,10 @@ def test_training_can_be_restarted_from_the_page_after_an_error(app_factory, fai
         p.wait_until(lambda: "boom: injected trainer failure" in _training_text(p), 60)
         p.press("Pause training")
         p.press("Resume training")
-        p.wait_until(lambda: failing_trainer["n"] >= 2 and "training" in _training_text(p).split(":", 1)[1], 30)
+        # The second run is under way, and the page says so: the error is gone from the line.
+        p.wait_until(lambda: failing_trainer["n"] >= 2 and re.search(r"training( \(resumed at step \d+\)| from scratch)|finished: ",
+                                                                      _training_text(p)) is not None, 30)
+        assert "stopped" not in _training_text(p) and "boom" not in _training_text(p)
     finally:
         p.close()
 

@@ -58,7 +58,8 @@ def test_from_layout_accepts_exactly_round_trippable_text(text: str) -> None:
     assert tower.layout() == " ".join(text.split())
     assert set(tower.layout()) <= set("01 ")
     assert not tower.collapsed
-    assert tower.safe_moves() is not None  # a position one can play on
+    assert Tower.from_layout(tower.layout()) == tower  # a position one can play on, and come back to
+    assert all(tower.is_legal(m) for m in tower.legal_moves())
 
 
 @FAST

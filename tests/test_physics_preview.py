@@ -189,8 +189,8 @@ def test_after_an_abandoned_push_another_block_can_be_played() -> None:
     with PhysicsTower.from_tower(Tower.initial(12), seed=0) as pt:
         assert pt.extract((6, 0), mode="push", careful=True).abandoned
         result = pt.extract((6, 1), mode="push", careful=True)
-        assert not result.collapsed
-        assert result.abandoned or result.placed == (12, 0)
+        # Seed 0: the centre is loose (it carries nothing once the tight side stopped): it runs through.
+        assert not result.collapsed and not result.abandoned and result.placed == (12, 0)
 
 
 def test_push_reports_the_pusher_and_the_force_as_it_moves() -> None:

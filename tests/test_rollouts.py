@@ -12,6 +12,7 @@ import pytest
 from jenga_viz import rollouts
 from jenga_viz.agent.play import PhysicsGames
 from jenga_viz.cli import main
+from jenga_viz.tower import Tower
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -72,13 +73,14 @@ def test_a_worker_that_dies_is_restarted_with_its_towers_where_they_stood():
         old = games.pool.pids
         restarted = rollouts.FAILURES["workers_restarted"]
         os.kill(old[0], signal.SIGKILL)
-        res = games.step(games.random_actions())
+        a = (games.h_max - 1 - 3) * 3 + 1  # the centre of level 3, still full: the tower stands
+        res = games.step(np.array([a, a]))
         assert rollouts.FAILURES["workers_restarted"] == restarted + 1
         assert games.pool.pids[0] != old[0] and games.pool.pids[1] == old[1]
         # The dead worker's tower was rebuilt where it stood and played its move: its game went on.
-        if not res.dones[0]:
-            assert games.moves[0] == moves[0] + 1
-            assert games.pool.states[0].tower.levels != before[0]
+        assert not res.dones.any()
+        assert games.moves[0] == moves[0] + 1
+        assert games.pool.states[0].tower.levels == Tower(before[0]).play((3, 1)).levels
         _play(games, 2)
     finally:
         games.close()

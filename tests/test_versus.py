@@ -151,7 +151,10 @@ def test_cli_eval_versus_on_pybullet(capsys):
     assert main(["eval", "--mode", "versus", "--levels", "6", "--physics", "pybullet", "--games", "1",
                  "--opponent", "random", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert res["games"] == 1 and res["per_height"]["6"]["games"] == 1 and res["wins"] in (0, 1)
+    # Seed 0: the shipped versus agent beats the random player in 4 moves, the physics agreeing with the rules.
+    assert res["games"] == 1 and res["wins"] == 1
+    assert res["per_height"]["6"] == {"games": 1, "wins": 1, "moves": 4, "physics_vs_rules": 0,
+                                      "physics_fell_rules_stood": 0}
 
 
 def test_cli_versus_refuses_an_unknown_height_in_one_line(capsys):
