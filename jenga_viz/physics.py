@@ -120,6 +120,7 @@ REST_SPEED = 0.01  #: m/s: below this (and REST_SPIN) every block counts as at r
 REST_SPIN = 0.2  #: rad/s
 REST_WINDOW = 0.05  #: seconds every block must stay at rest before settle stops early
 MIN_SETTLE = 0.1  #: settle never stops earlier than this (a topple takes time to show)
+MAX_LEVELS = 150  #: the tallest tower built (2.2 m; the record is 40 2/3 levels, far under the blow-up guard)
 CHECK_SECONDS = 0.0105  #: real seconds between collapse/rest checks
 MOVED_M = 0.001  #: a block that moved more than this, or tilted more than MOVED_DEG, "moved"
 MOVED_DEG = 2.0
@@ -221,6 +222,11 @@ class PhysicsTower:
             raise ValueError("cannot build a physics tower from a collapsed Tower: start from a standing one")
         if not isinstance(recipe, PhysicsRecipe):
             raise ValueError(f"recipe must be a PhysicsRecipe, got {type(recipe).__name__}")
+        if not 1 <= len(tower.levels) <= MAX_LEVELS or any(not 0 < lv <= 0b111 for lv in tower.levels):
+            raise ValueError(f"a physics tower has 1 to {MAX_LEVELS} levels of 1 to 3 blocks, got "
+                             f"{len(tower.levels)} levels {tower.levels[:8]!r}{'...' if len(tower.levels) > 8 else ''}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
         self._lock = threading.RLock()
         self._seed = int(seed)
         self._recipe = recipe
@@ -515,7 +521,7 @@ class PhysicsTower:
         """
         if not (isinstance(max_seconds, (int, float)) and math.isfinite(max_seconds) and max_seconds > 0):
             raise ValueError(f"max_seconds must be a positive number of seconds, got {max_seconds!r}")
-        _check_fps(fps)
+        _check_fps(fps, on_frame=on_frame)
         with self._lock:
             self._check_open()
             result = self._settle(float(max_seconds), None, on_frame, fps, early_stop)
@@ -532,7 +538,7 @@ class PhysicsTower:
         """
         if not (isinstance(seconds, (int, float)) and math.isfinite(seconds) and seconds > 0):
             raise ValueError(f"seconds must be a positive number of seconds, got {seconds!r}")
-        _check_fps(fps)
+        _check_fps(fps, on_frame=on_frame)
         with self._lock:
             self._check_open()
             self._wake()
@@ -570,7 +576,7 @@ class PhysicsTower:
             raise ValueError(f"unknown extract mode {mode!r}: choose 'teleport' or 'push'")
         if careful and mode != "push":
             raise ValueError("careful=True is for push moves: a teleport cannot feel the tower")
-        _check_fps(fps)
+        _check_fps(fps, on_frame=on_frame, on_push=on_push)
         with self._lock:
             self._check_open()
             why = self.tower.forbidden_reason(move)
@@ -836,8 +842,12 @@ class PhysicsTower:
             self._check_open()
             if self.tower.collapsed:
                 raise ValueError("the tower has collapsed: there is nothing to preview")
+            if on_result is not None and not callable(on_result):
+                raise ValueError(f"on_result must be a function or None, got {type(on_result).__name__}")
             if moves is None:
                 moves = self.tower.legal_moves()
+            elif not isinstance(moves, (list, tuple)):
+                raise ValueError(f"moves must be a list of (level, slot) pairs or None, got {type(moves).__name__}")
             else:
                 for m in moves:
                     why = self.tower.forbidden_reason(m)
@@ -875,6 +885,11 @@ class PhysicsTower:
             pass
 
 
-def _check_fps(fps: float) -> None:
+def _check_fps(fps: float, **callbacks: object) -> None:
+    """``fps`` is a positive number and each named callback is None or callable (checked before
+    anything moves, so a bad argument leaves the tower as it was)."""
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be a positive number of frames per second, got {fps!r}")
+    for name, fn in callbacks.items():
+        if fn is not None and not callable(fn):
+            raise ValueError(f"{name} must be a function or None, got {type(fn).__name__}")

@@ -95,14 +95,31 @@ def test_preset_eval_every_and_threads_are_honoured(tmp_path, capsys, mode):
 
 
 @pytest.mark.parametrize("mode", ["solo", "versus"])
-def test_a_checkpoint_that_cannot_be_written_is_a_warning_in_both_modes(tmp_path, capsys, mode):
+def test_a_checkpoint_that_cannot_be_written_is_a_warning_in_both_modes(tmp_path, mode):
     out = tmp_path / "blocked.safetensors"
     out.mkdir()   # a folder where the file should go: every write fails (root ignores chmod)
-    assert main(["train", "--mode", mode, "--levels", "6", "--steps", "512", "--eval-every", "256",
-                 "--out", str(out), "--no-progress", "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out)
+    # (the command refuses such an --out up front; the trainer meets it when a folder turns bad later)
+    cfg = make_config("tuned", mode, levels=6, total_steps=512, eval_every=256, out=str(out),
+                      metrics=str(tmp_path / "m.csv"))
+    summary = Trainer(cfg, progress=False).run()
     assert summary["steps"] == 512
     assert any("could not be written" in w and "training goes on" in w for w in summary["warnings"])
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--out", "{tmp}"], "is a folder: name a file in it"),
+    (["--out", "{tmp}/agent.csv"], "would be written over the checkpoint"),
+    (["--out", "{tmp}/a.safetensors", "--metrics", "{tmp}/a.safetensors"], "would be written over the checkpoint"),
+    (["--out", "{tmp}/a.safetensors", "--metrics", "{tmp}"], "--metrics"),
+    (["--out", "/proc/no-such-folder/a.safetensors"], "cannot make its folder"),
+])
+def test_train_refuses_outputs_it_could_not_write_before_training(tmp_path, capsys, argv, says):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    before = sorted(tmp_path.iterdir())
+    assert main(["train", "--levels", "5", "--steps", "64", "--no-progress", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and says in err, err
+    assert sorted(tmp_path.iterdir()) == before  # nothing written
 
 
 def test_the_checkpoint_folder_setting_is_honoured_for_both_kinds(tmp_path, monkeypatch):

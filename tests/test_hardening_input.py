@@ -247,8 +247,18 @@ BAD_ARGS: dict[str, list[list[str]]] = {
               ["--physics", "x"], ["--bogus"], ["--levels", "4", "--seed", "x"]],
     "eval": [["--levels", "x"], ["--levels", "0"], ["--episodes", "x"], ["--episodes", "0"],
              ["--physics", "x"], ["--checkpoint", "/nonexistent/x.safetensors"], ["--bogus"]],
-    "ablate": [["--levels", "x"], ["--levels", "0"], ["--bogus"]],
+    "ablate": [["--levels", "x"], ["--levels", "0"], ["--bogus"], ["--no-dqn"], ["--levels", "3", "3"],
+               ["--no-dqn", "--sarsa", "--sarsa-levels", "1"], ["--no-dqn", "--sarsa", "--sarsa-episodes", "0"],
+               ["--no-dqn", "--sarsa", "--sarsa-levels", "1000"], ["--no-dqn", "--sarsa", "--out", "/etc/passwd"]],
 }
+# Added to the lists above: values that used to run for minutes, or fail late with a traceback.
+BAD_ARGS["train"] += [["--levels", "5", "--seed", "-1"]]
+BAD_ARGS["eval"] += [["--levels", "5", "--seed", "-1"], ["--levels", "5", "--episodes", "100000000"],
+                     ["--mode", "versus", "--levels", "6", "--games", "100000000"]]
+BAD_ARGS["solve"] += [["--layout", " ".join(["111"] * 2000)]]
+BAD_ARGS["bench"] += [["train", "--latency", "--threads", "0"], ["rules", "--seconds", "inf"],
+                      ["rules", "--seed", "-1"], ["soak", "--every", "0"], ["soak", "--every", "-1"],
+                      ["physics", "--tall-levels", "3000"], ["physics", "--seed", "-1"]]
 CASES = [(cmd, args) for cmd, lists in BAD_ARGS.items()
          if cmd == "" or (cmd in COMMANDS and _exists(COMMANDS[cmd][0])) for args in lists]
 

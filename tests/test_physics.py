@@ -274,6 +274,31 @@ def test_bad_mode_fps_and_seconds_are_refused(fresh18: PhysicsTower) -> None:
     assert fresh18.tower == tower
 
 
+def test_callbacks_that_are_not_functions_are_refused_before_anything_moves(fresh18: PhysicsTower) -> None:
+    before, tower = fresh18.poses(), fresh18.tower
+    with pytest.raises(ValueError, match="on_frame must be a function"):
+        fresh18.extract((0, 0), on_frame=5)
+    with pytest.raises(ValueError, match="on_push must be a function"):
+        fresh18.extract((0, 0), mode="push", on_push="x")
+    with pytest.raises(ValueError, match="on_frame must be a function"):
+        fresh18.settle(0.1, on_frame=[])
+    with pytest.raises(ValueError, match="on_result must be a function"):
+        fresh18.preview([(0, 0)], on_result=1)
+    with pytest.raises(ValueError, match="moves must be a list"):
+        fresh18.preview(5)
+    assert fresh18.tower == tower
+    assert np.array_equal(before[0], fresh18.poses()[0]) and np.array_equal(before[1], fresh18.poses()[1])
+
+
+@pytest.mark.parametrize("tower, seed, words", [
+    (Tower(()), 0, "1 to 150 levels"), (Tower((9,)), 0, "levels of 1 to 3 blocks"),
+    (Tower.initial(151), 0, "1 to 150 levels"), (Tower.initial(3), -1, "seed must be"),
+    (Tower.initial(3), 1.7, "seed must be"), (Tower.initial(3), None, "seed must be")])
+def test_towers_and_seeds_a_world_cannot_be_built_from_are_refused(tower, seed, words: str) -> None:
+    with pytest.raises(ValueError, match=words):
+        PhysicsTower(tower, seed=seed)
+
+
 def test_collapsed_tower_refuses_further_moves() -> None:
     with PhysicsTower.from_tower(FULL18, seed=0) as pt:
         pt.extract((3, 1))

@@ -47,6 +47,7 @@ from typing import Any
 from jenga_viz.app.server import PORT_IN_USE, free_port
 from jenga_viz.benchmarks.procfs import proc_cpu_seconds, proc_status, tree_cpu_seconds, tree_memory
 from jenga_viz.benchmarks.rules import machine
+from jenga_viz.commands.args import seed_type
 
 #: Messages that show a tab the tower moved or its panel changed.
 _ANSWERS = ("SetPositionMessage", "SetOrientationMessage", "SceneNodeUpdateMessage", "GuiUpdateMessage",
@@ -67,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-physics", choices=("rules", "pybullet"), default="rules",
                         help="with --train: what the trainer learns on (serve --train-physics; pybullet runs it "
                              "in a child process)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_type(), default=0)
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
 
 

@@ -25,6 +25,7 @@ from collections import defaultdict
 import numpy as np
 
 from ..tower import Tower, pattern_to_digits
+from jenga_viz.commands.args import seed_type
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tall-levels", type=int, default=40, help="the tall tower's height (default 40)")
     parser.add_argument("--moves", type=int, default=12, help="timed teleport moves (default 12)")
     parser.add_argument("--push-moves", type=int, default=4, help="timed push moves (default 4)")
-    parser.add_argument("--seed", type=int, default=0, help="seed for block variation and move choice")
+    parser.add_argument("--seed", type=seed_type(), default=0, help="seed for block variation and move choice")
 
 
 def _timed_moves(tower: Tower, count: int, mode: str, seed: int) -> tuple[list[float], list[float]]:
@@ -227,6 +228,10 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--{name.replace('_', '-')} must be at least {least}, got {value}")
     if args.levels < 3 or args.tall_levels < 3:
         raise ValueError("--levels and --tall-levels must be at least 3 to have a legal move")
+    from ..physics import MAX_LEVELS
+
+    if max(args.levels, args.tall_levels) > MAX_LEVELS:
+        raise ValueError(f"--levels and --tall-levels must be at most {MAX_LEVELS} (a physics tower's limit)")
     import pybullet
 
     from ..physics import RECIPE

@@ -26,6 +26,7 @@ import time
 from typing import Any
 
 import numpy as np
+from jenga_viz.commands.args import seed_type
 
 DEFAULT_BATCHES = (64, 1024, 4096, 16384)
 
@@ -39,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch", type=int, nargs="+", default=list(DEFAULT_BATCHES),
                         help=f"batch sizes to measure (default {' '.join(map(str, DEFAULT_BATCHES))}); "
                              "the headline figure is the largest")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--seed", type=seed_type(), default=0, help="random seed (default 0)")
 
 
 def machine() -> dict[str, Any]:
@@ -146,8 +147,8 @@ def measure(levels: int = 18, stability: str = "zwick", seconds: float = 1.0, re
     """Run the benchmark and return its figures (medians over ``repeats`` runs)."""
     if isinstance(levels, bool) or not isinstance(levels, int) or levels < 2:
         raise ValueError(f"--levels must be a whole number >= 2, got {levels!r}")
-    if not seconds > 0:
-        raise ValueError(f"--seconds must be positive, got {seconds!r}")
+    if not 0 < seconds <= 3600:
+        raise ValueError(f"--seconds must be more than 0 and at most 3600, got {seconds!r}")
     if repeats < 1:
         raise ValueError(f"--repeats must be >= 1, got {repeats!r}")
     if not batches or any(b < 1 for b in batches):

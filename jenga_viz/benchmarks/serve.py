@@ -31,6 +31,7 @@ from typing import Any
 
 from jenga_viz.benchmarks.load import ServerProcess
 from jenga_viz.benchmarks.procfs import tree_cpu_seconds
+from jenga_viz.commands.args import seed_type
 
 POSE = ("SetPositionMessage", "SetOrientationMessage")
 
@@ -42,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="engine the served game uses (default pybullet)")
     parser.add_argument("--extract", choices=("teleport", "push"), default="teleport")
     parser.add_argument("--moves", type=int, default=8, help="safe moves to time (default 8)")
-    parser.add_argument("--seed", type=int, default=0, help="seed for choosing moves (default 0)")
+    parser.add_argument("--seed", type=seed_type(), default=0, help="seed for choosing moves (default 0)")
 
 
 def _median(xs: list[float]) -> float | None:

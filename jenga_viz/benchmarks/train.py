@@ -83,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
 
     from jenga_viz.agent.train import Trainer, make_config
 
+    if args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
     if args.latency:
         return _latency(args)
     if args.repeats < 1:

@@ -48,11 +48,23 @@ def _sarsa(args: argparse.Namespace) -> tuple[str, list[dict]]:
 def run(args: argparse.Namespace) -> int:
     from jenga_viz.agent.ablation import run_ablation, table_markdown, write_outputs
 
-    for n in args.levels:
-        if not 3 <= n <= 30:
-            raise ValueError(f"--levels: {n} is outside 3..30")
-    if args.seeds < 1 or args.episodes < 1 or args.eval_every < 1:
-        raise ValueError("--seeds, --episodes and --eval-every must be >= 1")
+    for flag, heights in (("--levels", args.levels), ("--sarsa-levels", args.sarsa_levels)):
+        for n in heights:
+            if not 3 <= n <= 30:
+                raise ValueError(f"{flag}: {n} is outside 3..30")
+        if len(set(heights)) != len(heights):
+            raise ValueError(f"{flag} names a height twice: {' '.join(map(str, heights))}")
+    if args.seeds < 1 or args.episodes < 1 or args.eval_every < 1 or args.sarsa_episodes < 1:
+        raise ValueError("--seeds, --episodes, --eval-every and --sarsa-episodes must be >= 1")
+    if args.no_dqn and not args.sarsa:
+        raise ValueError("--no-dqn without --sarsa leaves nothing to run: add --sarsa")
+    # The folder is made (or refused) before the study, not after it has run for an hour.
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a file: name a folder for the table and plots")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"--out {args.out}: cannot make the folder ({exc.strerror or exc})") from None
     summary: dict = {}
     if not args.no_dqn:
         print(f"ablation: {len(args.levels)} heights x 4 settings x {args.seeds} seeds, {args.episodes} games each "
@@ -64,7 +76,6 @@ def run(args: argparse.Namespace) -> int:
         summary["dqn"] = {"wall_s": result["wall_s"], "files": [str(p) for p in paths]}
     if args.sarsa:
         md, rows = _sarsa(args)
-        args.out.mkdir(parents=True, exist_ok=True)
         (args.out / f"sarsa-{args.sarsa_episodes}.md").write_text(md + "\n")
         print(md)
         summary["sarsa"] = rows

@@ -25,3 +25,12 @@ def bounded_int(name: str, lo: int, hi: int) -> Callable[[str], int]:
 def levels_type(lo: int, hi: int) -> Callable[[str], int]:
     """``--levels`` as a whole number of levels in ``lo..hi``."""
     return bounded_int("levels", lo, hi)
+
+
+#: Seeds numpy's generators accept (a negative one is refused naming ``--seed``, not by numpy).
+MAX_SEED = 2**32 - 1
+
+
+def seed_type() -> Callable[[str], int]:
+    """``--seed`` as a whole number in ``0..MAX_SEED``."""
+    return bounded_int("seed", 0, MAX_SEED)

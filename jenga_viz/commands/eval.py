@@ -17,7 +17,11 @@ import json
 import sys
 import time
 from pathlib import Path
+from jenga_viz.commands.args import seed_type
 
+
+#: More games than this is a typo (greedy rules games repeat; a pybullet game takes seconds).
+MAX_GAMES = 10_000
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=("solo", "versus"), default="solo",
@@ -43,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="solo, pybullet: play the best move that the physics preview says stands")
     parser.add_argument("--episodes", type=int, default=1,
                         help="solo: games to play (greedy play on the rules is deterministic; pybullet varies by seed)")
-    parser.add_argument("--seed", type=int, default=0, help="first pybullet seed (solo), evaluator seed (versus)")
+    parser.add_argument("--seed", type=seed_type(), default=0, help="first pybullet seed (solo), evaluator seed (versus)")
     parser.add_argument("--json", action="store_true", help="print JSON")
 
 
@@ -58,8 +62,8 @@ def _versus(args: argparse.Namespace, heights: list[int]) -> int:
     )
 
     check_levels(heights)
-    if args.games < 1:
-        raise ValueError(f"--games must be >= 1, got {args.games}")
+    if not 1 <= args.games <= MAX_GAMES:
+        raise ValueError(f"--games must be from 1 to {MAX_GAMES}, got {args.games}")
     agent = Agent.load(args.checkpoint, kind="versus") if args.checkpoint else Agent.load(kind="versus")
     if args.report:
         table = versus_table(games=args.games, positions=args.positions, levels=heights, seed=args.seed, agent=agent)
@@ -106,8 +110,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.checkpoint is not None and len(heights) > 1:
         raise ValueError("--checkpoint names one agent: give a single --levels with it")
-    if args.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if not 1 <= args.episodes <= MAX_GAMES:
+        raise ValueError(f"--episodes must be from 1 to {MAX_GAMES}, got {args.episodes}")
     results = []
     for levels in heights:
         path = args.checkpoint or default_checkpoint(levels)

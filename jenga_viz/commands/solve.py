@@ -63,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
             for n, r in results.items():
                 print(f"{n:>6}  {r['max_moves']:>9}  {'wins' if r['first_player_wins'] else 'loses'}")
         return 0
+    if len(args.layout.split()) > MAX_LEVELS:  # a typo, or minutes of solving: refused like --levels
+        raise ValueError(f"--layout has {len(args.layout.split())} levels: the solver takes at most {MAX_LEVELS}")
     tower = Tower.from_layout(args.layout, stability="zwick")
     result = analyse(tower)
     if args.json:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from jenga_viz.commands.args import seed_type
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="total environment moves to train for (default: the preset's)")
     parser.add_argument("--eval-every", type=int, default=None,
                         help="validate and write the checkpoint every this many moves")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_type(), default=0)
     parser.add_argument("--lr", type=float, default=None, help="learning rate (default: the preset's)")
     parser.add_argument("--eps-start", type=float, default=None,
                         help="exploration rate when learning starts (default: the preset's; fine-tuning a good "
@@ -95,12 +96,17 @@ def run(args: argparse.Namespace) -> int:
         overrides.update(num_envs=_envs(args, workers), eval_every=args.eval_every or 200,
                          learning_starts=0 if args.init else 500, workers=workers, ray=args.ray)
     cfg = make_config(args.preset, mode, **overrides)
+    _check_outputs(out, metrics, default_name)
     trainer = Trainer(cfg, resume=out if args.resume else None, init=args.init, progress=not args.no_progress)
     summary = trainer.run()
     summary["checkpoint"] = str(out)
     summary["metrics"] = str(metrics)
+    written = out.is_file()
     if args.json:
         print(json.dumps(summary))
+    elif not written:
+        print(f"trained {mode} {summary['steps']} moves, but no checkpoint could be written to {out} "
+              "(see the warnings above)")
     else:
         v = summary["validation"] or {}
         score = (f"greedy {v.get('score')}/{summary['optimum']} moves" if mode == "solo"
@@ -109,7 +115,26 @@ def run(args: argparse.Namespace) -> int:
         print(f"trained {mode} {summary['steps']} moves, {summary['games']} games, {summary['updates']} updates "
               f"in {summary['wall_s']:.1f} s on {args.physics}; {score} on {summary['validated_on']}; "
               f"checkpoint {out}{best}")
-    return 0
+    return 0 if written else 1
+
+
+def _check_outputs(out: Path, metrics: Path, default_name: str) -> None:
+    """``--out`` and ``--metrics`` name two different files whose folders exist or can be made.
+
+    Checked before training starts: a typo found after an hour of training loses it. (A
+    folder that fills up or turns read-only later is a warning, and training goes on.)
+    """
+    for flag, path in (("--out", out), ("--metrics", metrics)):
+        if path.is_dir():
+            raise ValueError(f"{flag} {path} is a folder: name a file in it, e.g. {path / default_name}")
+    if metrics.resolve() == out.resolve():
+        raise ValueError(f"the metrics CSV would be written over the checkpoint {out}: give --out a "
+                         f".safetensors name, or pass --metrics with another file")
+    for flag, path in (("--out", out), ("--metrics", metrics)):
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ValueError(f"{flag} {path}: cannot make its folder {path.parent} ({exc.strerror or exc})") from None
 
 
 #: More towers than this is a typo, not a training run.
