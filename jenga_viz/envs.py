@@ -192,7 +192,7 @@ class _Game:
         """The tower as text, top level first, with level numbers and the rules' marks."""
         t = self.tower
         takeable = t.takeable_levels
-        lines = [f"Jenga: {self.levels} levels, {self.stability} model, {self.moves} "
+        lines = [f"Jenga: {len(t.levels)} levels, {self.stability} model, {self.moves} "
                  f"move{'s' if self.moves != 1 else ''} made, {t.block_count} blocks"]
         for k in range(t.top, -1, -1):
             p = t.levels[k]

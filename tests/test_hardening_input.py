@@ -238,7 +238,7 @@ BAD_ARGS: dict[str, list[list[str]]] = {
               ["--levels"], ["--levels", "1e3"]],
     "play": [["--levels", "x"], ["--levels", "0"], ["--levels", "1"], ["--levels", "-5"],
              ["--stability", "foo"], ["--layout", "abc"], ["--layout", "111 000 111"],
-             ["--levels", "3", "--layout", " ".join(["111"] * 6)], ["--layout"], ["extra"]],
+             ["--layout", " ".join(["111"] * 61)], ["--layout"], ["extra"]],
     "serve": [["--port", "0"], ["--port", "70000"], ["--port", "x"], ["--levels", "2"], ["--levels", "19"],
               ["--levels", "x"], ["--physics", "x"], ["--extract", "x"], ["--checkpoint", "/nonexistent/x.safetensors"],
               ["--physics-cap", "-1"], ["--host", "256.1.1.1"], ["--bogus"]],

@@ -51,6 +51,16 @@ def test_quit_and_end_of_input() -> None:
 def test_bad_arguments_are_one_line_errors() -> None:
     done = play("", "--levels", "1")
     assert done.returncode == 2
-    assert done.stderr.strip().count("\n") == 0 and "levels must be a whole number >= 2" in done.stderr
+    assert done.stderr.strip().count("\n") == 0 and "levels must be from 2 to 60, got 1" in done.stderr
     done = play("", "--levels", "3", "--layout", "111 000 111")
     assert done.returncode == 2 and "could not stand" in done.stderr and "Traceback" not in done.stderr
+    done = play("", "--layout", " ".join(["111"] * 61))
+    assert done.returncode == 2 and "--layout has 61 levels: play shows at most 60" in done.stderr
+
+
+def test_a_layout_taller_than_levels_is_played_at_its_own_height() -> None:
+    done = play("q\n", "--levels", "3", "--layout", " ".join(["111"] * 6))
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("Jenga, 6 levels,") and "Jenga: 6 levels," in done.stdout
+    done = play("q\n", "--layout", "111 111")  # shorter than the default 5: the banner says 2
+    assert done.stdout.startswith("Jenga, 2 levels,") and "The best possible from here is 2 moves" in done.stdout

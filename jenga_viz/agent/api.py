@@ -36,6 +36,8 @@ __all__ = ["Agent", "AgentHolder", "CheckpointError", "SHIPPED_LEVELS", "checkpo
 
 #: Heights with a shipped solo checkpoint.
 SHIPPED_LEVELS = range(3, 19)
+#: Heights ``jenga-viz train`` trains a solo agent for.
+TRAINABLE_LEVELS = range(3, 31)
 #: The starting heights the shipped versus agent plays (trained on 6 to 18).
 VERSUS_LEVELS = range(2, 19)
 
@@ -61,9 +63,11 @@ def default_checkpoint(levels: int | None = None, kind: str = "solo", physics: s
                              f"{VERSUS_LEVELS.start} to {VERSUS_LEVELS.stop - 1} (trained on 6 to 18)")
         return checkpoint_dir() / "versus.safetensors"
     if levels is None or int(levels) not in SHIPPED_LEVELS:
+        # Suggest training only where `train` would accept the height (solo: 3 to 30).
+        hint = (f"; train one with jenga-viz train --levels {levels}"
+                if levels is not None and int(levels) in TRAINABLE_LEVELS else "")
         raise ValueError(f"no shipped agent for {levels} levels: shipped agents cover "
-                         f"{SHIPPED_LEVELS.start} to {SHIPPED_LEVELS.stop - 1}; train one with "
-                         f"jenga-viz train --levels {levels}")
+                         f"{SHIPPED_LEVELS.start} to {SHIPPED_LEVELS.stop - 1}{hint}")
     prefix = "dqn-pybullet-levels" if physics == "pybullet" else "dqn-levels"
     return checkpoint_dir() / f"{prefix}-{int(levels):02d}.safetensors"
 

@@ -209,7 +209,8 @@ class TrainConfig:
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if not 0.0 <= self.eps_end <= self.eps_start <= 1.0:
-            raise ValueError("epsilon must satisfy 0 <= eps_end <= eps_start <= 1")
+            raise ValueError(f"epsilon must satisfy 0 <= eps_end <= eps_start <= 1, got eps_start {self.eps_start} "
+                             f"and eps_end {self.eps_end}")
         if self.total_episodes < 0 or self.eval_every_episodes < 0:
             raise ValueError("total_episodes and eval_every_episodes must be >= 0")
         if self.learning_starts < 0 or self.eps_decay_steps < 1:

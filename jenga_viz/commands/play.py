@@ -31,8 +31,8 @@ MAX_PLAY_LEVELS = 60
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--levels", type=levels_type(1, MAX_PLAY_LEVELS), default=5,
-                        help=f"starting height, 1 to {MAX_PLAY_LEVELS} (default 5; a standard tower is 18)")
+    parser.add_argument("--levels", type=levels_type(2, MAX_PLAY_LEVELS), default=5,
+                        help=f"starting height, 2 to {MAX_PLAY_LEVELS} (default 5; a standard tower is 18)")
     parser.add_argument("--stability", choices=STABILITY_MODELS, default="zwick",
                         help="stability model: zwick (one side block or an empty level topples) "
                              "or com (centre of mass over the support)")
@@ -68,7 +68,8 @@ def play(levels: int, stability: str, layout: str | None, stdin: TextIO, out: Te
     history: list[tuple[int, int]] = []
     positions: list[Tower] = [start]
     best = _optimum(start)
-    out.write(f"Jenga, {levels} levels, {stability} model. Type LEVEL SLOT to pull a block, h for help.\n")
+    out.write(f"Jenga, {len(start.levels)} levels, {stability} model. Type LEVEL SLOT to pull a block, "
+              "h for help.\n")
     if best is not None:
         out.write(f"The best possible from here is {best} moves.\n")
     ending = "you quit"
@@ -130,5 +131,11 @@ def play(levels: int, stability: str, layout: str | None, stdin: TextIO, out: Te
 
 
 def run(args: argparse.Namespace) -> int:
-    play(args.levels, args.stability, args.layout, sys.stdin, sys.stdout)
+    levels = args.levels
+    if args.layout is not None:
+        given = len(args.layout.split())
+        if given > MAX_PLAY_LEVELS:
+            raise ValueError(f"--layout has {given} levels: play shows at most {MAX_PLAY_LEVELS}")
+        levels = max(levels, given)  # room for the position and the blocks it will grow by
+    play(levels, args.stability, args.layout, sys.stdin, sys.stdout)
     return 0

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 from jenga_viz.commands.args import seed_type
 
@@ -66,11 +67,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from jenga_viz.agent.api import checkpoint_dir
+    from jenga_viz.agent.api import TRAINABLE_LEVELS, checkpoint_dir
     from jenga_viz.agent.train import Trainer, make_config
 
     mode = args.mode
-    lo, hi = (3, 30) if mode == "solo" else (2, 18)
+    lo, hi = (TRAINABLE_LEVELS.start, TRAINABLE_LEVELS.stop - 1) if mode == "solo" else (2, 18)
     if not lo <= args.levels <= hi:
         raise ValueError(f"--levels must lie in {lo}..{hi} in {mode} mode, got {args.levels}")
     if args.threads < 1:
@@ -95,7 +96,10 @@ def run(args: argparse.Namespace) -> int:
     if args.physics == "pybullet":  # each move is a simulation: few towers (one per worker), frequent checkpoints
         overrides.update(num_envs=_envs(args, workers), eval_every=args.eval_every or 200,
                          learning_starts=0 if args.init else 500, workers=workers, ray=args.ray)
-    cfg = make_config(args.preset, mode, **overrides)
+    try:
+        cfg = make_config(args.preset, mode, **overrides)
+    except ValueError as exc:  # the config's field names, said as the flags that set them
+        raise ValueError(_as_flags(str(exc))) from None
     _check_outputs(out, metrics, default_name)
     trainer = Trainer(cfg, resume=out if args.resume else None, init=args.init, progress=not args.no_progress)
     summary = trainer.run()
@@ -116,6 +120,15 @@ def run(args: argparse.Namespace) -> int:
               f"in {summary['wall_s']:.1f} s on {args.physics}; {score} on {summary['validated_on']}; "
               f"checkpoint {out}{best}")
     return 0 if written else 1
+
+
+#: TrainConfig field -> the flag that sets it (for messages).
+_FLAGS = {"total_steps": "--steps", "eval_every": "--eval-every", "eps_start": "--eps-start",
+          "eps_end": "--eps-end", "lr": "--lr", "num_envs": "--envs", "workers": "--workers"}
+
+
+def _as_flags(message: str) -> str:
+    return re.sub(r"\b(" + "|".join(_FLAGS) + r")\b", lambda m: _FLAGS[m.group(1)], message)
 
 
 def _check_outputs(out: Path, metrics: Path, default_name: str) -> None:
