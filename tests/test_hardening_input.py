@@ -254,7 +254,16 @@ BAD_ARGS: dict[str, list[list[str]]] = {
 # Added to the lists above: values that used to run for minutes, or fail late with a traceback.
 BAD_ARGS["train"] += [["--levels", "5", "--seed", "-1"]]
 BAD_ARGS["eval"] += [["--levels", "5", "--seed", "-1"], ["--levels", "5", "--episodes", "100000000"],
-                     ["--mode", "versus", "--levels", "6", "--games", "100000000"]]
+                     ["--mode", "versus", "--levels", "6", "--games", "100000000"],
+                     # options the chosen mode would ignore
+                     ["--levels", "5", "--games", "3"], ["--levels", "5", "--report"],
+                     ["--mode", "versus", "--levels", "6", "--checked"],
+                     ["--mode", "versus", "--levels", "6", "--extract", "push"],
+                     ["--mode", "versus", "--levels", "6", "--episodes", "3"],
+                     ["--mode", "versus", "--levels", "6", "--positions", "5"],
+                     ["--mode", "versus", "--levels", "6", "--report", "--positions", "0"],
+                     ["--mode", "versus", "--levels", "6", "--report", "--physics", "pybullet"],
+                     ["--mode", "versus", "--levels", "6", "--start", "winning", "--physics", "pybullet"]]
 BAD_ARGS["solve"] += [["--layout", " ".join(["111"] * 2000)]]
 BAD_ARGS["bench"] += [["train", "--latency", "--threads", "0"], ["rules", "--seconds", "inf"],
                       ["rules", "--seed", "-1"], ["soak", "--every", "0"], ["soak", "--every", "-1"],

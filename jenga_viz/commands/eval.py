@@ -26,27 +26,31 @@ MAX_GAMES = 10_000
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=("solo", "versus"), default="solo",
                         help="solo: the agent vs the optimum (default); versus: the two-player agent vs an opponent")
-    parser.add_argument("--opponent", choices=("random", "random_safe", "solver", "dqn"), default="random",
-                        help="versus: the opponent (solver games start from positions it calls winning for the agent)")
-    parser.add_argument("--games", type=int, default=100, help="versus: games to play (per height with --report "
-                                                                "or --physics pybullet)")
+    parser.add_argument("--opponent", choices=("random", "random_safe", "solver", "dqn"), default=None,
+                        help="versus: the opponent (default random; solver games start from positions it calls "
+                             "winning for the agent)")
+    parser.add_argument("--games", type=int, default=None, help="versus: games to play (default 100; per height "
+                                                                 "with --report or --physics pybullet)")
     parser.add_argument("--start", choices=("initial", "random", "winning"), default=None,
                         help="versus: starting positions (default: winning against the solver, random against "
                              "dqn, else the fresh tower)")
     parser.add_argument("--report", action="store_true",
                         help="versus: the per-height table (value kept, games won against random and the solver)")
-    parser.add_argument("--positions", type=int, default=100, help="versus --report: positions per height")
+    parser.add_argument("--positions", type=int, default=None,
+                        help="versus --report: positions per height (default 100)")
     parser.add_argument("--levels", required=True, help="tower height, or a range such as 3-18")
     parser.add_argument("--checkpoint", type=Path, default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules")
-    parser.add_argument("--extract", choices=("teleport", "push"), default="teleport",
-                        help="solo, pybullet: how blocks come out (pushes are careful unless --no-careful)")
+    parser.add_argument("--extract", choices=("teleport", "push"), default=None,
+                        help="solo, pybullet: how blocks come out (default teleport; pushes are careful unless "
+                             "--no-careful)")
     parser.add_argument("--careful", action=argparse.BooleanOptionalAction, default=None,
                         help="solo, push: stop a push when the tower answers, and try the next choice (default on)")
     parser.add_argument("--checked", action="store_true",
                         help="solo, pybullet: play the best move that the physics preview says stands")
-    parser.add_argument("--episodes", type=int, default=1,
-                        help="solo: games to play (greedy play on the rules is deterministic; pybullet varies by seed)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="solo: games to play (default 1; greedy play on the rules is deterministic; pybullet "
+                             "varies by seed)")
     parser.add_argument("--seed", type=seed_type(), default=0, help="first pybullet seed (solo), evaluator seed (versus)")
     parser.add_argument("--json", action="store_true", help="print JSON")
 
@@ -99,9 +103,43 @@ def _game_progress(levels: int, episodes: int):
     return report
 
 
+#: Options of one mode only, with their defaults (None on the command line = not given).
+SOLO_ONLY = {"extract": "teleport", "careful": None, "checked": False, "episodes": 1}
+VERSUS_ONLY = {"opponent": "random", "games": 100, "start": None, "report": False, "positions": 100}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    """Refuse options the chosen mode would ignore, then fill in the defaults of the rest."""
+    switches = {"checked", "report"}  # store_true: given when True (--no-careful is a given False)
+    given = {name for name in {**SOLO_ONLY, **VERSUS_ONLY}
+             if (getattr(args, name) is True if name in switches else getattr(args, name) is not None)}
+    other, mine = (VERSUS_ONLY, SOLO_ONLY) if args.mode == "solo" else (SOLO_ONLY, VERSUS_ONLY)
+    stray = sorted(_flag(n) for n in given & set(other))
+    if stray:
+        raise ValueError(f"{', '.join(stray)} {'is' if len(stray) == 1 else 'are'} not for --mode {args.mode}: "
+                         f"leave {'it' if len(stray) == 1 else 'them'} out, or use --mode "
+                         f"{'versus' if args.mode == 'solo' else 'solo'}")
+    if args.mode == "versus":
+        if args.positions is not None and not args.report:
+            raise ValueError("--positions is for --report (the per-height table): add --report or leave it out")
+        for name in ("report", "start"):
+            if getattr(args, name) not in (None, False) and args.physics == "pybullet":
+                raise ValueError(f"{_flag(name)} is for the rules engine: leave it out with --physics pybullet")
+    for name, default in mine.items():
+        if getattr(args, name) is None:
+            setattr(args, name, default)
+    if args.mode == "versus" and not 1 <= args.positions <= MAX_GAMES:
+        raise ValueError(f"--positions must be from 1 to {MAX_GAMES}, got {args.positions}")
+
+
 def run(args: argparse.Namespace) -> int:
     from jenga_viz.commands.solve import parse_levels
 
+    _check_options(args)
     heights = parse_levels(args.levels)
     if args.mode == "versus":
         return _versus(args, heights)
