@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="agent checkpoint to load (default: the shipped one for --levels, if any)")
     parser.add_argument("--train", action=argparse.BooleanOptionalAction, default=False,
                         help="train a DQN in the background and load each new checkpoint (default: off)")
-    parser.add_argument("--train-physics", choices=("rules", "pybullet"), default="rules",
+    parser.add_argument("--train-physics", choices=("rules", "pybullet"), default=None,
                         help="what --train learns on: the rules engine, in a thread (default), or pybullet, in a "
                              "child process, validated on pybullet games")
     parser.add_argument("--train-dir", type=Path, default=None,
@@ -50,6 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from jenga_viz.app.server import AppConfig, JengaApp
 
+    if not args.train and (args.train_dir is not None or args.train_physics is not None):
+        raise ValueError("--train-dir and --train-physics set up the background trainer: add --train")
     _limit_malloc_arenas()
     # Hand the interpreter lock round every 0.5 ms, not 5: pybullet stepping and scene updates
     # in physics tabs otherwise keep the websocket loop waiting. bench load, 20 tabs, same quiet
@@ -57,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     app = JengaApp(AppConfig(levels=args.levels, host=args.host, port=args.port, checkpoint=args.checkpoint,
                              train=args.train, train_dir=args.train_dir,
-                             train_physics=args.train_physics, physics=args.physics, extract=args.extract,
+                             train_physics=args.train_physics or "rules", physics=args.physics, extract=args.extract,
                              physics_cap=args.physics_cap))
     app.start()
     print(f"jenga-viz serve: open {app.url} in a browser (Ctrl-C to stop)", flush=True)
