@@ -13,11 +13,13 @@ Recipe (measurements and reasons in ``docs/physics.md``):
   the square root). A plane is the table.
 * **A 10x world with g unchanged.** Lengths are multiplied by ``SCALE`` = 10, masses and
   g are not: statics (which tower stands) are unchanged, motion runs ``sqrt(10)`` times
-  slower, so a 240 Hz step is a 1.3 ms step of the real tower, and Bullet's fixed
+  slower, so a 480 Hz step is a 0.66 ms step of the real tower, and Bullet's fixed
   tolerances become ten times smaller relative to a block. Everything this module
   returns is in real units: metres, seconds of real time, newtons.
 * **Contacts**: rigid bodies in maximal coordinates, ``frictionAnchor`` on, contact and
-  friction ERP 0.5, 20 solver iterations, deterministic pair ordering.
+  friction ERP 0.5, 20 solver iterations, warm start 0.6 (a tall stack carries its load
+  from step to step), deterministic pair ordering. A tower at rest sleeps; every move
+  wakes it. The recipe (:data:`RECIPE`) and why: docs/physics.md.
 
 Collapse (see :meth:`PhysicsTower.settle`): a block other than the one in hand tilts more
 than ``TILT_DEG`` (15 degrees), drops more than half a block height below its rest pose,
