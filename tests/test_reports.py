@@ -58,7 +58,7 @@ def test_bench_physics_reports_timings_the_preview_and_the_agreement(capsys) -> 
     # A 3-level game of safe moves: the rules and the physics agree on every move, and no game of
     # standing moves is longer than the exact optimum (8).
     assert safe["zwick_agreement"] == 1.0 and 0 < safe["game_lengths"][0] <= 8
-    assert r["deep_agreement"]["moves"] == safe["moves"] and r["deep_agreement"]["zwick_agreement"] == 1.0
+    assert r["deep_agreement"] == 1.0  # per move, over the safe and longest-line games
 
 
 def test_eval_versus_against_itself_and_the_per_height_report(capsys) -> None:
