@@ -113,3 +113,25 @@ def test_the_agent_skips_a_move_the_physics_check_rejects(app_factory):
         assert "checking its top choices" not in p.status()
         assert session.moves[-1][0] != (6, 0) and "physics-checked" in session.moves[-1][1]
         assert session.tower.levels[6] == 0b111
+
+
+def test_watch_and_versus_play_the_physics_checked_agent(app_factory):
+    """Watch and the Versus DQN take the same checked move as Agent move (not the raw network's)."""
+    from test_app import versus
+
+    app = app_factory(physics="pybullet", levels=12, extract="push")
+    p, session = connect(app)
+    with p:
+        p.set_value("GuiDropdownMessage", "Mode", "Watch")
+        p.wait_until(lambda: len(session.moves) >= 1, 120)
+        p.set_value("GuiDropdownMessage", "Mode", "Solo")
+        idle(p, session)
+        # The network's first choice (6, 0) is tight in this tower (seed 0): Watch played another.
+        assert session.moves[0][0] != (6, 0) and "physics-checked" in session.moves[0][1]
+    app = app_factory(physics="pybullet", levels=6)
+    p, session = connect(app)
+    with p:
+        versus(p, session, "DQN")
+        p.click_node(block_name(session, (0, 1)))
+        idle(p, session, lambda: "Moves: 2" in p.status(), 120)
+        assert session.moves[0][1] == "you" and "DQN, physics-checked" in session.moves[1][1]
