@@ -378,44 +378,47 @@ def test_watch_mode_plays_on_its_own(make_app):
         p.set_value("GuiDropdownMessage", "Mode", "Solo")
 
 
-class _FakeAgent:
-    """A stand-in DQN for painting tests: Q grows with the level, ties broken by slot."""
+def _expected_q_paint(session) -> tuple[list[tuple[int, int, int]], list[str]]:
+    """What the overlay must show for the session's position, worked out from the loaded agent:
+    each block's colour (legal: red..green by Q over this position's range; else grey) and the top three."""
+    from jenga_viz.app.panels import q_colour
+    from jenga_viz.app.session import fmt_move
+    from jenga_viz.app.scene import GREY
 
-    metadata = {"levels": 6, "step": 123, "validation_score": 7.5}
-
-    def q_values(self, tower):
-        return {m: m[0] + 0.1 * m[1] for m in tower.legal_moves()}
-
-    def best_move(self, tower):
-        q = self.q_values(tower)
-        return max(q, key=q.get)
+    q = session.app.agents.get().agent.q_values(session.tower)
+    lo, hi = min(q.values()), max(q.values())
+    colours = [q_colour((q[tuple(s)] - lo) / (hi - lo)) if tuple(s) in q else GREY
+               for s in session.backend.block_slots()]
+    top = sorted(q.items(), key=lambda kv: -kv[1])[:3]
+    return colours, [f"{i + 1}. {fmt_move(m)}: {v:.3f}" for i, (m, v) in enumerate(top)]
 
 
 def test_q_overlay_paints_legal_blocks_greys_forbidden_and_lists_the_top_three(make_app):
-    from jenga_viz.app.panels import q_colour
     from jenga_viz.app.scene import GREY
 
-    app = make_app()
-    app.agents.swap(_FakeAgent(), "test")
+    app = make_app()  # the shipped 6-level agent
     p, session = connect(app)
     with p:
+        assert not app.agents.get().is_fallback
         p.set_value("GuiCheckboxMessage", "Q-values", True)
         p.wait_until(lambda: any("Top moves (Q)" in t for t in p.markdown()), 10)
-        top = next(t for t in p.markdown() if "Top moves (Q)" in t)
-        assert "1. level 4, slot 2: 4.200" in top and "3. level 4, slot 0: 4.000" in top
+        colours, top = _expected_q_paint(session)
+        shown = next(t for t in p.markdown() if "Top moves (Q)" in t)
+        assert all(line in shown for line in top), (top, shown)
+        assert [session.scene.colour_of(i) for i in range(len(colours))] == colours
         slots = session.backend.block_slots()
-        assert session.scene.colour_of(slots.index((4, 2))) == q_colour(1.0)
-        assert session.scene.colour_of(slots.index((0, 0))) == q_colour(0.0)
         assert session.scene.colour_of(slots.index((5, 0))) == GREY       # the top level: forbidden
         # After a move the top is unfinished, so the level under it turns grey too.
         p.click_node(block_name(session, (0, 1)))
         idle(p, session, lambda: "Moves: 1" in p.status())  # the overlay is repainted after the status
+        colours, top = _expected_q_paint(session)
+        assert [session.scene.colour_of(i) for i in range(len(colours))] == colours
         slots = session.backend.block_slots()
         assert session.scene.colour_of(slots.index((5, 0))) == GREY       # under the unfinished top
         assert session.scene.colour_of(slots.index((6, 0))) == GREY       # the new top
-        assert session.scene.colour_of(slots.index((4, 2))) == q_colour(1.0)
+        assert all(line in next(t for t in p.markdown() if "Top moves (Q)" in t) for line in top)
         p.set_value("GuiCheckboxMessage", "Q-values", False)
-        p.wait_until(lambda: session.scene.colour_of(slots.index((4, 2))) != q_colour(1.0), 5)
+        p.wait_until(lambda: [session.scene.colour_of(i) for i in range(len(colours))] != colours, 5)
         p.wait_until(lambda: not any("Top moves (Q)" in t for t in p.markdown()), 5)  # the list goes too
 
 
@@ -430,7 +433,7 @@ def test_without_a_trained_agent_the_page_says_so_instead_of_showing_q_values(ma
 
 def test_damaged_checkpoint_from_the_trainer_keeps_the_agent_and_says_why(make_app, tmp_path):
     app = make_app()
-    app.agents.swap(_FakeAgent(), "test")
+    before = app.agents.get()
     p, session = connect(app)
     with p:
         bad = tmp_path / "step_000100.safetensors"
@@ -439,7 +442,7 @@ def test_damaged_checkpoint_from_the_trainer_keeps_the_agent_and_says_why(make_a
         app.new_checkpoint(bad, {})
         props = wait_notification(p, "could not be loaded", mark)
         assert "step_000100" in props["body"]
-        assert isinstance(app.agents.get().agent, _FakeAgent)
+        assert app.agents.get() is before
         p.press("Agent move")   # the page still works with the previous agent
         p.wait_until(lambda: "Moves: 1" in p.status(), 10)
         assert session.moves[0][1] == "the agent (DQN)"
