@@ -69,10 +69,14 @@ def idle(session, timeout: float = 30.0) -> None:
     wait_for(lambda: not session.busy.locked(), timeout, "the move to let go of the tab")
 
 
-def open_tab(browser, app):
-    """A new tab on the app, waited on until its tower is built; returns (page, session)."""
+def open_tab(browser, app, frames: list[bytes] | None = None):
+    """A new tab on the app, waited on until its tower is built; returns (page, session).
+    ``frames``: every websocket frame the page receives from the server is appended to it."""
     before = set(app.sessions)
     page = browser.new_page(viewport={"width": 1280, "height": 800})
+    if frames is not None:
+        page.on("websocket", lambda ws: ws.on("framereceived", lambda payload: frames.append(
+            payload if isinstance(payload, bytes) else payload.encode())))
     page.goto(app.url)
     sync_api.expect(page.get_by_text("Blocks:", exact=False).first).to_be_visible(timeout=60_000)
     wait_for(lambda: set(app.sessions) - before, 30, "the new tab's session")
@@ -275,19 +279,16 @@ def push_app():
 def test_a_push_draws_the_pusher_and_shows_the_peak_force(push_app, browser):
     import re
 
-    page, session = open_tab(browser, push_app)
-    seen: list[bool] = []
-    show = session.scene.show_pusher
-
-    def spy(position, wxyz):  # the pusher is drawn while the block moves
-        seen.append(True)
-        show(position, wxyz)
-
-    session.scene.show_pusher = spy
-    click_block(page, session, (6, 2))
+    frames: list[bytes] = []
+    page, session = open_tab(browser, push_app, frames)
+    start = len(frames)
+    click_block(page, session, (6, 1))  # loose in this tower (seed 0): pushed all the way out
+    wait_text(page, "Moves: 1", timeout=60)
     wait_text(page, "Peak force:", timeout=60)
     assert re.search(r"Peak force: \d+\.\d\d N", page.get_by_text("Peak force:", exact=False).first.inner_text())
-    assert len(seen) > 5
+    # The browser was sent the pusher as it moved: its mesh, then pose updates naming it
+    # (viser sends only the latest pose of a node per message window, so this counts windows).
+    assert sum(f.count(b"/pusher") for f in frames[start:]) > 5  # 24 on a quiet machine
     idle(session)
     page.close()
 
