@@ -328,6 +328,12 @@ class Tower:
         arr = np.asarray(board)
         if arr.ndim != 2 or arr.shape[1] != 3:
             raise ValueError(f"board must have shape (H_max, 3), got {arr.shape}")
+        try:
+            binary = bool(np.isin(arr, (0, 1)).all())
+        except TypeError:  # objects numpy cannot compare with numbers
+            binary = False
+        if not binary:
+            raise ValueError("board entries must be 0 (no block) or 1 (a block)")
         levels = [digits_to_pattern("".join(str(int(v)) for v in row)) for row in arr[::-1]]
         while levels and levels[-1] == 0:
             levels.pop()

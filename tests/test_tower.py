@@ -236,6 +236,14 @@ def test_layout_round_trip() -> None:
         assert format_layout(parse_layout(text)) == text
 
 
+@pytest.mark.parametrize("board", [[[2, 2, 2], [1, 1, 1]], [[-1, 1, 1], [1, 1, 1]], [[0.5, 1, 1], [1, 1, 1]],
+                                   [[float("nan"), 1, 1], [1, 1, 1]]])
+def test_a_board_with_entries_other_than_0_and_1_is_refused(board) -> None:
+    # [[2, 2, 2], [1, 1, 1]] used to come back as one level: the row of 2s read as empty.
+    with pytest.raises(ValueError, match="board entries must be 0"):
+        Tower.from_board(np.array(board))
+
+
 def test_board_and_action_index_round_trip() -> None:
     t = play_all(Tower.initial(5), [(0, 0), (1, 1), (0, 2)])
     h = t.h_max
