@@ -246,15 +246,10 @@ class Tower:
         """Why ``move`` is not a legal move here, or ``None`` if it is."""
         if self.collapsed:
             return "the tower has collapsed"
-        # Only sequences: an iterator or a set would unpack here and then fail to index in play().
-        if not isinstance(move, (tuple, list, np.ndarray)):
-            return f"a move is a (level, slot) pair, got {move!r}"
-        try:
-            level, slot = move
-        except (TypeError, ValueError):
-            return f"a move is a (level, slot) pair, got {move!r}"
-        if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in (level, slot)):
-            return f"a move is a pair of whole numbers, got {move!r}"
+        why = move_shape_error(move)
+        if why is not None:
+            return why
+        level, slot = move
         if not 0 <= slot <= 2:
             return f"slot {slot} is out of range: slots are 0, 1 and 2"
         if not 0 <= level <= self.top:
@@ -355,6 +350,9 @@ class Tower:
 
     def ros_block(self, move: Move) -> int:
         """The ROS block number of a present block: reading top to bottom, the first is 0."""
+        why = move_shape_error(move)
+        if why is not None:
+            raise ValueError(why)
         level, slot = move
         if not (0 <= level <= self.top and 0 <= slot <= 2 and self.levels[level] >> slot & 1):
             raise ValueError(f"no block at level {level}, slot {slot}")
@@ -363,6 +361,8 @@ class Tower:
 
     def move_from_ros_block(self, block: int) -> Move:
         """Inverse of :meth:`ros_block`."""
+        if not _whole(block):
+            raise ValueError(f"a ROS block is a whole number, got {block!r}")
         if not 0 <= block < self.block_count:
             raise ValueError(f"ROS block {block} is out of range: this tower has blocks 0 to {self.block_count - 1}")
         for level in range(self.top, -1, -1):
@@ -410,8 +410,30 @@ def levels_to_board(levels: tuple[int, ...], h_max: int) -> np.ndarray:
     return SLOT_BITS[rows]
 
 
+def _whole(value: object) -> bool:
+    """An int or numpy integer (not a bool, a float or anything else)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def move_shape_error(move: object) -> str | None:
+    """Why ``move`` is not a ``(level, slot)`` pair of whole numbers, or None if it is."""
+    # Only sequences: an iterator or a set would unpack and then fail to index later.
+    if not isinstance(move, (tuple, list, np.ndarray)):
+        return f"a move is a (level, slot) pair, got {move!r}"
+    try:
+        level, slot = move
+    except (TypeError, ValueError):
+        return f"a move is a (level, slot) pair, got {move!r}"
+    if not (_whole(level) and _whole(slot)):
+        return f"a move is a pair of whole numbers, got {move!r}"
+    return None
+
+
 def action_index(move: Move, h_max: int) -> int:
     """Flat action index of ``(level, slot)``: ``(H_max - 1 - level) * 3 + slot``."""
+    why = move_shape_error(move)
+    if why is not None:
+        raise ValueError(why)
     level, slot = move
     if not (0 <= level < h_max and 0 <= slot <= 2):
         raise ValueError(f"move {move!r} is outside a board of H_max={h_max}")
@@ -420,6 +442,8 @@ def action_index(move: Move, h_max: int) -> int:
 
 def move_from_action(action: int, h_max: int) -> Move:
     """Inverse of :func:`action_index`."""
+    if not _whole(action):
+        raise ValueError(f"an action is a whole number, got {action!r}")
     if not 0 <= int(action) < 3 * h_max:
         raise ValueError(f"action {action} is out of range 0..{3 * h_max - 1}")
     row, slot = divmod(int(action), 3)

@@ -244,6 +244,19 @@ def test_a_board_with_entries_other_than_0_and_1_is_refused(board) -> None:
         Tower.from_board(np.array(board))
 
 
+@pytest.mark.parametrize("call, words", [
+    (lambda t: t.ros_block((1.5, 0)), "pair of whole numbers"), (lambda t: t.ros_block("ab"), "pair"),
+    (lambda t: t.ros_block(None), "pair"), (lambda t: t.move_from_ros_block("x"), "ROS block is a whole number"),
+    (lambda t: t.move_from_ros_block(1.5), "ROS block is a whole number"),
+    (lambda t: action_index((1.5, 0), 13), "pair of whole numbers"), (lambda t: action_index(None, 13), "pair"),
+    (lambda t: move_from_action(1.7, 13), "action is a whole number"),
+    (lambda t: move_from_action(None, 13), "action is a whole number")])
+def test_move_and_action_conversions_refuse_what_is_not_a_whole_number(call, words: str) -> None:
+    # Floats used to be truncated (or give 31.5), strings and None a TypeError.
+    with pytest.raises(ValueError, match=words):
+        call(Tower.initial(5))
+
+
 def test_board_and_action_index_round_trip() -> None:
     t = play_all(Tower.initial(5), [(0, 0), (1, 1), (0, 2)])
     h = t.h_max
