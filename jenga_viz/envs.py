@@ -53,6 +53,16 @@ def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
     return value
 
 
+
+def _check_options(options: object) -> dict[str, Any]:
+    """``reset``'s options: None or a dict (anything else is a ValueError, before anything changes)."""
+    if options is None:
+        return {}
+    if not isinstance(options, dict):
+        raise ValueError(f"options must be a dict such as {{'layout': '111 111 010'}} or None, "
+                         f"got {type(options).__name__}")
+    return options
+
 class Outcome(NamedTuple):
     """What one action did to a :class:`_Game`."""
 
@@ -319,7 +329,7 @@ class JengaEnv(gymnasium.Env):
     # gymnasium API ----------------------------------------------------------------
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        options = options or {}
+        options = _check_options(options)
         tower = self._game.start_tower(options.get("layout"))  # raises before anything changes
         moves = options.get("moves", 0)
         if isinstance(moves, bool) or not isinstance(moves, (int, np.integer)) or moves < 0:
@@ -429,7 +439,8 @@ class VersusEnv(AECEnv):  # type: ignore[misc,valid-type]
     Both verdicts are :func:`jenga_viz.tower.versus_outcome`'s, the one place the
     two-player end of a game is decided.
     * an illegal action (not in the mask): the player who sent it loses, the board is
-      unchanged and ``infos[agent]["illegal"]`` is True. It never raises.
+      unchanged and ``infos[agent]["illegal"]`` is True; a bad action never raises. (Stepping
+      once the game is over raises ``ValueError``, as PettingZoo's API expects.)
 
     There are no draws and no truncation (the game is finite). ``reset(options={"layout": ...})``
     starts from any playable position, ``player_0`` to move; other option keys are ignored.
@@ -481,7 +492,7 @@ class VersusEnv(AECEnv):  # type: ignore[misc,valid-type]
         return {"observation": self._game.observe(), "action_mask": mask}
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> None:
-        tower = self._game.start_tower((options or {}).get("layout"))
+        tower = self._game.start_tower(_check_options(options).get("layout"))
         self._game.set_tower(tower)
         self.agents = self.possible_agents[:]
         self.rewards = {a: 0 for a in self.agents}

@@ -245,6 +245,13 @@ def test_reset_ignores_unknown_options_and_rejects_bad_moves() -> None:
     env.reset(options={"something": 1})
     with pytest.raises(ValueError, match="moves"):
         env.reset(options={"moves": -1})
+    before = env.tower
+    for bad in ([1, 2], "layout", 5):  # used to be an AttributeError
+        with pytest.raises(ValueError, match="options must be a dict"):
+            env.reset(options=bad)
+        with pytest.raises(ValueError, match="options must be a dict"):
+            versus_env(levels=3).reset(options=bad)
+    assert env.tower == before
 
 
 # --- rendering ---------------------------------------------------------------------
