@@ -51,16 +51,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     chosen = next((a for a in argv if not a.startswith("-")), None)
     chosen = chosen if chosen in COMMANDS else None
+    prefix = f"jenga-viz {chosen}" if chosen else "jenga-viz"
     try:
         parser = _build_parser(chosen)
         args = parser.parse_args(argv)
+        if getattr(args, "target", None):  # bench: name the benchmark too
+            prefix = f"{prefix} {args.target}"
         module = importlib.import_module(COMMANDS[args.command][0])
         return int(module.run(args) or 0)
     except KeyboardInterrupt:
         print("jenga-viz: interrupted", file=sys.stderr)
         return 130
     except (ValueError, OSError) as exc:
-        prefix = f"jenga-viz {chosen}" if chosen else "jenga-viz"
         message = " ".join(str(exc).split())  # one line, whatever the exception held
         print(f"{prefix}: error: {message}", file=sys.stderr)
         return 2

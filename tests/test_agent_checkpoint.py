@@ -239,7 +239,12 @@ def test_resume_continues_step_count_and_epsilon(tmp_path, capsys):
     assert second["epsilon"] <= first["epsilon"]
     # a resume with another architecture is refused
     assert main(args + ["--steps", "2048", "--resume", "--no-heu"]) == 2
-    assert "architecture" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "another architecture" in err and "heu: True vs False" in err and len(err.strip().splitlines()) == 1
+    # ... and one for another height says so (it used to print both architectures whole)
+    other = [a if a != "3" else "4" for a in args]
+    assert main(other + ["--steps", "2048", "--resume"]) == 2
+    assert "was trained for 3 levels, not 4: pass --levels 3" in capsys.readouterr().err
 
 
 def test_train_refuses_resume_without_checkpoint(tmp_path, capsys):

@@ -484,9 +484,15 @@ class Trainer:
         """Load ``path`` into this run; returns whether it held a target network."""
         ck = read_checkpoint(path, kind=self.cfg.mode)
         if ck.net.cfg != self.net.cfg:
-            raise CheckpointError(f"checkpoint {path} has another architecture ({ck.metadata['network']}) than this "
-                                  f"run ({self.net.cfg.to_json()}): use the same --dir/--heu/--preset, or drop "
-                                  f"{'--resume' if counts else '--init'}")
+            theirs, ours = ck.metadata["network"], self.net.cfg.to_json()
+            flag = "--resume" if counts else "--init"
+            if self.cfg.mode == "solo" and theirs.get("levels") != ours.get("levels"):
+                raise CheckpointError(f"checkpoint {path} was trained for {theirs.get('levels')} levels, not "
+                                      f"{ours.get('levels')}: pass --levels {theirs.get('levels')}, or drop {flag}")
+            differ = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+            raise CheckpointError(f"checkpoint {path} has another architecture than this run (differs in "
+                                  f"{', '.join(f'{k}: {theirs.get(k)} vs {ours.get(k)}' for k in differ)}): use the "
+                                  f"same --dir/--heu/--preset, or drop {flag}")
         self.net.load_state_dict(ck.net.state_dict())
         if not counts:
             return False

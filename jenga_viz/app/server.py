@@ -75,7 +75,7 @@ class JengaApp:
         if self.config.checkpoint is not None:
             path = Path(self.config.checkpoint)
             if not path.is_file():
-                raise ValueError(f"--checkpoint {path}: no such file")
+                raise ValueError(f"--checkpoint {path}: " + ("is a folder: name a checkpoint file in it" if path.is_dir() else "no such file"))
             # A checkpoint for another height is refused here, at start-up (one line, exit 2).
             self.agents.load(path, source=path.name, levels=self.config.levels)
             return
