@@ -263,6 +263,8 @@ BAD_ARGS["eval"] += [["--levels", "5", "--seed", "-1"], ["--levels", "5", "--epi
                      ["--mode", "versus", "--levels", "6", "--episodes", "3"],
                      ["--mode", "versus", "--levels", "6", "--positions", "5"],
                      ["--mode", "versus", "--levels", "6", "--report", "--positions", "0"],
+                     ["--mode", "versus", "--levels", "6", "--report", "--opponent", "solver"],
+                     ["--mode", "versus", "--levels", "6", "--report", "--start", "winning"],
                      ["--mode", "versus", "--levels", "6", "--report", "--physics", "pybullet"],
                      ["--mode", "versus", "--levels", "6", "--start", "winning", "--physics", "pybullet"]]
 BAD_ARGS["solve"] += [["--layout", " ".join(["111"] * 2000)]]

@@ -273,7 +273,8 @@ class ProcessPhysicsBackend:
                     if on_result is not None:
                         on_result(tuple(reply[1]), reply[2])
                 elif reply[0] == "preview_done":
-                    self.previews_given_way += cancelled
+                    asked = len(moves) if moves is not None else len(self.tower.legal_moves())
+                    self.previews_given_way += cancelled and len(out) < asked  # it really stopped early
                     return out
                 else:
                     raise self._failure(reply)

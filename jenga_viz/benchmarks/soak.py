@@ -94,8 +94,8 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
         raise ValueError(f"--minutes {minutes}: choose more than 0 and at most 1440")
     if not 1 <= tabs <= 20:
         raise ValueError(f"--tabs {tabs}: choose 1 to 20")
-    if not 0.1 <= every <= minutes * 60:
-        raise ValueError(f"--every {every}: choose 0.1 seconds to the run's length ({minutes * 60:g} s)")
+    if not 0.1 <= every <= 3600:
+        raise ValueError(f"--every {every}: choose 0.1 to 3600 seconds between samples")
     from jenga_viz.app.probe import Probe
     from jenga_viz.app.server import start_on_free_port
 

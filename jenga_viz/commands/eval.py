@@ -126,6 +126,10 @@ def _check_options(args: argparse.Namespace) -> None:
     if args.mode == "versus":
         if args.positions is not None and not args.report:
             raise ValueError("--positions is for --report (the per-height table): add --report or leave it out")
+        for name in ("opponent", "start"):
+            if args.report and getattr(args, name) is not None:
+                raise ValueError(f"{_flag(name)} is not for --report (the table plays random and solver "
+                                 "opponents from its own positions): leave it out")
         for name in ("report", "start"):
             if getattr(args, name) not in (None, False) and args.physics == "pybullet":
                 raise ValueError(f"{_flag(name)} is for the rules engine: leave it out with --physics pybullet")

@@ -10,6 +10,7 @@ full disk or a read-only folder is a warning, and training goes on.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import re
 from pathlib import Path
@@ -100,8 +101,14 @@ def run(args: argparse.Namespace) -> int:
         cfg = make_config(args.preset, mode, **overrides)
     except ValueError as exc:  # the config's field names, said as the flags that set them
         raise ValueError(_as_flags(str(exc))) from None
-    _check_outputs(out, metrics, default_name)
-    trainer = Trainer(cfg, resume=out if args.resume else None, init=args.init, progress=not args.no_progress)
+    made = _check_outputs(out, metrics, default_name)
+    try:
+        trainer = Trainer(cfg, resume=out if args.resume else None, init=args.init, progress=not args.no_progress)
+    except BaseException:
+        for folder in made:  # refused after all: leave no empty folder behind
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
     summary = trainer.run()
     summary["checkpoint"] = str(out)
     summary["metrics"] = str(metrics)
@@ -131,8 +138,9 @@ def _as_flags(message: str) -> str:
     return re.sub(r"\b(" + "|".join(_FLAGS) + r")\b", lambda m: _FLAGS[m.group(1)], message)
 
 
-def _check_outputs(out: Path, metrics: Path, default_name: str) -> None:
-    """``--out`` and ``--metrics`` name two different files whose folders exist or can be made.
+def _check_outputs(out: Path, metrics: Path, default_name: str) -> list[Path]:
+    """``--out`` and ``--metrics`` name two different files whose folders exist or can be made;
+    returns the folders it made, deepest first.
 
     Checked before training starts: a typo found after an hour of training loses it. (A
     folder that fills up or turns read-only later is a warning, and training goes on.)
@@ -143,11 +151,15 @@ def _check_outputs(out: Path, metrics: Path, default_name: str) -> None:
     if metrics.resolve() == out.resolve():
         raise ValueError(f"the metrics CSV would be written over the checkpoint {out}: give --out a "
                          f".safetensors name, or pass --metrics with another file")
+    made: list[Path] = []
     for flag, path in (("--out", out), ("--metrics", metrics)):
+        missing = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise ValueError(f"{flag} {path}: cannot make its folder {path.parent} ({exc.strerror or exc})") from None
+        made.extend(missing)
+    return made
 
 
 #: More towers than this is a typo, not a training run.
