@@ -54,7 +54,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     prefix = f"jenga-viz {chosen}" if chosen else "jenga-viz"
     try:
         parser = _build_parser(chosen)
-        args = parser.parse_args(argv)
+        try:
+            args = parser.parse_args(argv)
+        except UsageError as exc:
+            # Extra words are refused by the top-level parser: point at the subcommand's help.
+            if chosen and str(exc).startswith("unrecognized arguments"):
+                raise UsageError(str(exc).replace("(see jenga-viz --help)", f"(see jenga-viz {chosen} --help)")) from None
+            raise
         if getattr(args, "target", None):  # bench: name the benchmark too
             prefix = f"{prefix} {args.target}"
         module = importlib.import_module(COMMANDS[args.command][0])

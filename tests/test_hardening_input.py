@@ -326,3 +326,8 @@ def test_real_command_bad_input_is_one_line_exit_2() -> None:
         assert done.returncode == 2, done
         assert done.stdout == ""
         assert one_line(done.stderr) and "Traceback" not in done.stderr, done.stderr
+
+
+def test_an_unknown_argument_points_at_the_subcommands_help(capsys) -> None:
+    assert main(["solve", "--levels", "5", "extra"]) == 2
+    assert "unrecognized arguments: extra (see jenga-viz solve --help)" in capsys.readouterr().err
