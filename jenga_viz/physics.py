@@ -844,8 +844,7 @@ class PhysicsTower:
             self._check_open()
             if self.tower.collapsed:
                 raise ValueError("the tower has collapsed: there is nothing to preview")
-            if on_result is not None and not callable(on_result):
-                raise ValueError(f"on_result must be a function or None, got {type(on_result).__name__}")
+            _check_callbacks(on_result=on_result)
             if moves is None:
                 moves = self.tower.legal_moves()
             elif not isinstance(moves, (list, tuple)):
@@ -892,6 +891,11 @@ def _check_fps(fps: float, **callbacks: object) -> None:
     anything moves, so a bad argument leaves the tower as it was)."""
     if not (isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0):
         raise ValueError(f"fps must be a positive number of frames per second, got {fps!r}")
+    _check_callbacks(**callbacks)
+
+
+def _check_callbacks(**callbacks: object) -> None:
+    """Each named callback is None or callable."""
     for name, fn in callbacks.items():
         if fn is not None and not callable(fn):
             raise ValueError(f"{name} must be a function or None, got {type(fn).__name__}")
