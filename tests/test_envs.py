@@ -386,7 +386,6 @@ def test_longest_play_reaches_the_goal_after_the_solvers_optimum(levels: int) ->
 
 # --- physics ---------------------------------------------------------------------------
 
-@pytest.mark.slow
 def test_pybullet_env_matches_rules_encodings() -> None:
     env = JengaEnv(levels=3, physics="pybullet")
     try:
@@ -402,7 +401,6 @@ def test_pybullet_env_matches_rules_encodings() -> None:
         env.close()
 
 
-@pytest.mark.slow
 def test_pybullet_env_passes_the_checker_and_plays_out() -> None:
     env = gymnasium.make("jenga_viz/Jenga-v0", levels=3, physics="pybullet").unwrapped
     try:
