@@ -47,7 +47,7 @@ import numpy as np
 import pybullet as p
 
 from .physics_preview import MovePreview, preview_moves
-from .tower import Move, Tower, place_on_top
+from .tower import Move, Tower, is_whole, place_on_top
 
 # --- block statistics (real units) ----------------------------------------------
 BLOCK_MEAN = (0.07477, 0.02505, 0.01464)  #: length, width, height in metres
@@ -227,7 +227,7 @@ class PhysicsTower:
         if not 1 <= len(tower.levels) <= MAX_LEVELS or any(not 0 < lv <= 0b111 for lv in tower.levels):
             raise ValueError(f"a physics tower has 1 to {MAX_LEVELS} levels of 1 to 3 blocks, got "
                              f"{len(tower.levels)} levels {tower.levels[:8]!r}{'...' if len(tower.levels) > 8 else ''}")
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        if not is_whole(seed) or seed < 0:
             raise ValueError(f"seed must be a whole number >= 0, got {seed!r}")
         self._lock = threading.RLock()
         self._seed = int(seed)

@@ -25,8 +25,9 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
+from .tower import Move, is_whole
+
 log = logging.getLogger(__name__)
-Move = tuple[int, int]
 
 
 class Previewable(Protocol):
@@ -85,7 +86,7 @@ def preview_moves(tower: Previewable, moves: list[Move], mode: str, careful: boo
         raise RuntimeError("previews need the fork start method (Linux or macOS)")
     if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
         raise ValueError(f"workers must be a positive whole number, got {workers!r}")
-    if isinstance(nice, bool) or not isinstance(nice, int) or not 0 <= nice <= 19:
+    if not is_whole(nice) or not 0 <= nice <= 19:
         raise ValueError(f"nice must be a whole number from 0 to 19, got {nice!r}")
     global _TOWER
     out: dict[Move, MovePreview] = {}

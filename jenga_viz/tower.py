@@ -350,9 +350,7 @@ class Tower:
 
     def ros_block(self, move: Move) -> int:
         """The ROS block number of a present block: reading top to bottom, the first is 0."""
-        why = move_shape_error(move)
-        if why is not None:
-            raise ValueError(why)
+        require_move_shape(move)
         level, slot = move
         if not (0 <= level <= self.top and 0 <= slot <= 2 and self.levels[level] >> slot & 1):
             raise ValueError(f"no block at level {level}, slot {slot}")
@@ -361,7 +359,7 @@ class Tower:
 
     def move_from_ros_block(self, block: int) -> Move:
         """Inverse of :meth:`ros_block`."""
-        if not _whole(block):
+        if not is_whole(block):
             raise ValueError(f"a ROS block is a whole number, got {block!r}")
         if not 0 <= block < self.block_count:
             raise ValueError(f"ROS block {block} is out of range: this tower has blocks 0 to {self.block_count - 1}")
@@ -410,7 +408,7 @@ def levels_to_board(levels: tuple[int, ...], h_max: int) -> np.ndarray:
     return SLOT_BITS[rows]
 
 
-def _whole(value: object) -> bool:
+def is_whole(value: object) -> bool:
     """An int or numpy integer (not a bool, a float or anything else)."""
     return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
 
@@ -424,16 +422,21 @@ def move_shape_error(move: object) -> str | None:
         level, slot = move
     except (TypeError, ValueError):
         return f"a move is a (level, slot) pair, got {move!r}"
-    if not (_whole(level) and _whole(slot)):
+    if not (is_whole(level) and is_whole(slot)):
         return f"a move is a pair of whole numbers, got {move!r}"
     return None
 
 
-def action_index(move: Move, h_max: int) -> int:
-    """Flat action index of ``(level, slot)``: ``(H_max - 1 - level) * 3 + slot``."""
+def require_move_shape(move: object) -> None:
+    """``ValueError`` (saying why) unless ``move`` is a ``(level, slot)`` pair of whole numbers."""
     why = move_shape_error(move)
     if why is not None:
         raise ValueError(why)
+
+
+def action_index(move: Move, h_max: int) -> int:
+    """Flat action index of ``(level, slot)``: ``(H_max - 1 - level) * 3 + slot``."""
+    require_move_shape(move)
     level, slot = move
     if not (0 <= level < h_max and 0 <= slot <= 2):
         raise ValueError(f"move {move!r} is outside a board of H_max={h_max}")
@@ -442,7 +445,7 @@ def action_index(move: Move, h_max: int) -> int:
 
 def move_from_action(action: int, h_max: int) -> Move:
     """Inverse of :func:`action_index`."""
-    if not _whole(action):
+    if not is_whole(action):
         raise ValueError(f"an action is a whole number, got {action!r}")
     if not 0 <= int(action) < 3 * h_max:
         raise ValueError(f"action {action} is out of range 0..{3 * h_max - 1}")

@@ -47,11 +47,13 @@ def _sarsa(args: argparse.Namespace) -> tuple[str, list[dict]]:
 
 def run(args: argparse.Namespace) -> int:
     from jenga_viz.agent.ablation import run_ablation, table_markdown, write_outputs
+    from jenga_viz.agent.api import TRAINABLE_LEVELS
 
+    lo, hi = TRAINABLE_LEVELS.start, TRAINABLE_LEVELS.stop - 1
     for flag, heights in (("--levels", args.levels), ("--sarsa-levels", args.sarsa_levels)):
         for n in heights:
-            if not 3 <= n <= 30:
-                raise ValueError(f"{flag}: {n} is outside 3..30")
+            if n not in TRAINABLE_LEVELS:
+                raise ValueError(f"{flag}: {n} is outside {lo}..{hi}")
         if len(set(heights)) != len(heights):
             raise ValueError(f"{flag} names a height twice: {' '.join(map(str, heights))}")
     if args.seeds < 1 or args.episodes < 1 or args.eval_every < 1 or args.sarsa_episodes < 1:

@@ -66,8 +66,6 @@ def _versus(args: argparse.Namespace, heights: list[int]) -> int:
     )
 
     check_levels(heights)
-    if not 1 <= args.games <= MAX_GAMES:
-        raise ValueError(f"--games must be from 1 to {MAX_GAMES}, got {args.games}")
     agent = Agent.load(args.checkpoint, kind="versus") if args.checkpoint else Agent.load(kind="versus")
     if args.report:
         table = versus_table(games=args.games, positions=args.positions, levels=heights, seed=args.seed, agent=agent)
@@ -136,8 +134,9 @@ def _check_options(args: argparse.Namespace) -> None:
     for name, default in mine.items():
         if getattr(args, name) is None:
             setattr(args, name, default)
-    if args.mode == "versus" and not 1 <= args.positions <= MAX_GAMES:
-        raise ValueError(f"--positions must be from 1 to {MAX_GAMES}, got {args.positions}")
+    for name in ("games", "positions") if args.mode == "versus" else ("episodes",):
+        if not 1 <= getattr(args, name) <= MAX_GAMES:
+            raise ValueError(f"{_flag(name)} must be from 1 to {MAX_GAMES}, got {getattr(args, name)}")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -152,8 +151,6 @@ def run(args: argparse.Namespace) -> int:
 
     if args.checkpoint is not None and len(heights) > 1:
         raise ValueError("--checkpoint names one agent: give a single --levels with it")
-    if not 1 <= args.episodes <= MAX_GAMES:
-        raise ValueError(f"--episodes must be from 1 to {MAX_GAMES}, got {args.episodes}")
     results = []
     for levels in heights:
         path = args.checkpoint or default_checkpoint(levels)
