@@ -21,7 +21,8 @@ from jenga_viz.app.engine import physics_available
 from jenga_viz.app.session import GameSession
 from jenga_viz.app.training import TrainerService, TrainingState
 
-__all__ = ["AppConfig", "JengaApp", "free_port", "check_port_free", "start_on_free_port", "PORT_IN_USE"]
+__all__ = ["AppConfig", "JengaApp", "free_port", "check_port_free", "start_on_free_port", "PORT_IN_USE",
+           "PortInUseError"]
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -31,8 +32,13 @@ def free_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
-#: The words every "port taken" refusal contains (callers that pick a port themselves retry on them).
+#: The words every "port taken" refusal contains (a caller that started the server in another
+#: process, and so cannot see the exception's type, retries on them).
 PORT_IN_USE = "is already in use"
+
+
+class PortInUseError(ValueError):
+    """The port asked for is taken: another server, or another program's connection, holds it."""
 
 
 def check_port_free(host: str, port: int) -> None:
@@ -48,7 +54,7 @@ def check_port_free(host: str, port: int) -> None:
             s.bind(addr)
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
-                raise ValueError(f"port {port} on {host} {PORT_IN_USE}: stop the other server "
+                raise PortInUseError(f"port {port} on {host} {PORT_IN_USE}: stop the other server "
                                  f"or pass --port with a free port") from None
             raise ValueError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
 
@@ -206,7 +212,7 @@ class JengaApp:
         server = viser.ViserServer(host=self.config.host, port=self.config.port, label="jenga-viz", verbose=False)
         if server.get_port() != self.config.port:  # viser moved to another port after all
             server.stop()
-            raise ValueError(f"port {self.config.port} on {self.config.host} {PORT_IN_USE}: "
+            raise PortInUseError(f"port {self.config.port} on {self.config.host} {PORT_IN_USE}: "
                              "pass --port with a free port")
         self.server = server
         server.gui.configure_theme(control_width="medium", show_share_button=False, dark_mode=False,
@@ -244,8 +250,6 @@ def start_on_free_port(attempts: int = 5, **config: Any) -> JengaApp:
         app = JengaApp(AppConfig(port=free_port(), **config))
         try:
             return app.start()
-        except ValueError as exc:
+        except PortInUseError:
             app.stop()
-            if PORT_IN_USE not in str(exc):
-                raise
     return JengaApp(AppConfig(port=free_port(), **config)).start()
