@@ -311,6 +311,40 @@ def test_eval_careful_push_on_pybullet_counts_abandoned_pushes(capsys):
     assert res["max_displacement_mm"] < 2.0
 
 
+def test_the_checked_agent_stops_stuck_rather_than_topple_or_nudge_the_tower(capsys):
+    """6 levels, seed 0, careful pushes: after 10 moves every push the preview tries would stop
+    at a tight block or topple. The agent used to play its first choice anyway: four tight
+    blocks nudged, then a push the preview said topples, and the tower fell."""
+    assert main(["eval", "--physics", "pybullet", "--levels", "6", "--episodes", "1", "--extract", "push",
+                 "--checked", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["moves_all"] == [10] and res["stuck_rate"] == 1.0 and res["collapse_rate"] == 0.0
+    # The preview is the move: a checked agent never meets a tight block it did not expect.
+    assert res["abandoned"] == 0.0 and res["max_displacement_mm"] < 1.0
+
+
+def test_a_stuck_choice_names_the_best_push_that_only_stops():
+    from jenga_viz.agent.api import Agent, default_checkpoint
+    from jenga_viz.agent.checked import STUCK, TowerPreviews, checked_move, fails
+    from jenga_viz.physics import PhysicsTower
+
+    agent = Agent.load(default_checkpoint(4), levels=4)
+    with PhysicsTower.from_tower(Tower.initial(4), seed=0) as pt:
+        game = TowerPreviews(pt, mode="push", careful=True)
+        for _ in range(7):  # seed 0: 7 checked moves, then stuck (as eval plays it)
+            choice = checked_move(agent, game)
+            assert not choice.stuck
+            pt.extract(choice.move, mode="push", careful=True)
+        choice = checked_move(agent, game)
+        previews = choice.previews
+    assert choice.stuck and set(previews) == set(pt.tower.legal_moves())
+    assert all(fails(p) for p in previews.values())
+    stops = [m for m, p in previews.items() if p.abandoned and not p.collapsed]
+    ranked = [m for m, _ in sorted(agent.q_values(pt.tower).items(), key=lambda kv: -kv[1])]
+    assert choice.move == min(stops, key=ranked.index) and choice.status().startswith(STUCK)
+    assert f"{len(previews) - sum(p.collapsed for p in previews.values())} careful pushes would stop" in choice.status()
+
+
 def test_eval_checked_needs_pybullet(capsys):
     assert main(["eval", "--levels", "4", "--checked"]) == 2
     err = capsys.readouterr().err.strip()

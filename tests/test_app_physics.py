@@ -14,7 +14,7 @@ import pytest
 
 from jenga_viz.app.panels import RISK_FALLS, RISK_PENDING
 from jenga_viz.app.scene import GREY
-from test_app import block_name, connect, idle
+from test_app import block_name, connect, idle, wait_notification
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -135,3 +135,58 @@ def test_watch_and_versus_play_the_physics_checked_agent(app_factory):
         p.click_node(block_name(session, (0, 1)))
         idle(p, session, lambda: "Moves: 2" in p.status(), 120)
         assert session.moves[0][1] == "you" and "DQN, physics-checked" in session.moves[1][1]
+
+
+def test_a_stuck_checked_agent_says_so_and_leaves_the_tower_alone(app_factory):
+    """4 levels, seed 0, careful pushes: after 7 moves every push would stop or topple. Agent move
+    then plays nothing and says why; Watch ends the game with the same line (then starts anew)."""
+    from jenga_viz.agent.checked import STUCK
+
+    app = app_factory(physics="pybullet", levels=4, extract="push")
+    p, session = connect(app)
+    with p:
+        for k in range(1, 8):
+            p.press("Agent move")
+            idle(p, session, lambda: f"Moves: {k}" in p.status(), 60)
+        tower, poses = session.tower, session.backend.poses()[0].copy()
+        mark = p.mark()
+        p.press("Agent move")
+        notice = wait_notification(p, "The agent is stuck", mark, 60)
+        idle(p, session)
+        assert "no block that comes out cleanly" in notice["body"] and "Try a block yourself" in notice["body"]
+        assert STUCK in p.status() and "Moves: 7" in p.status() and len(session.moves) == 7
+        assert session.tower == tower and not tower.collapsed
+        assert (session.backend.poses()[0] == poses).all()  # not a block nudged
+        p.set_value("GuiDropdownMessage", "Mode", "Watch")
+        p.wait_until(lambda: session.game_over is not None and session.game_over.startswith(STUCK), 60)
+        assert len(session.moves) == 7 and not session.tower.collapsed
+
+
+def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_factory):
+    """Versus on careful pushes: a push of yours that stops at a tight block is no move (the agent
+    used to take its turn all the same); when every push the agent could try would stop or topple,
+    it cannot finish its turn and you win (this layout, seed 0: after you pull (4, 1))."""
+    from test_app import versus
+
+    from jenga_viz.agent.checked import STUCK
+
+    layout = "111 111 011 101 010 010"
+    app = app_factory(physics="pybullet", levels=4, extract="push")
+    p, session = connect(app)
+    with p:
+        versus(p, session, "DQN")
+        p.set_value("GuiTextMessage", "Layout", layout)
+        p.wait_until(lambda: session.panels.layout.value == layout, 5)
+        mark = p.mark()
+        p.press("Import")  # the same 12 blocks as the 4-level tower: wait for the import's own word
+        wait_notification(p, "Position imported", mark, 30)
+        idle(p, session)
+        assert session.tower.layout() == layout
+        p.click_node(block_name(session, (0, 1)))  # tight: stops, and it is still your turn
+        idle(p, session, lambda: "Tight block level 0, slot 1" in p.status(), 60)
+        assert session.moves == [] and session.game_over is None
+        p.click_node(block_name(session, (4, 1)))
+        idle(p, session, lambda: session.game_over is not None, 120)
+        assert [who for _, who in session.moves] == ["you"] and not session.tower.collapsed
+        assert session.game_over.startswith(STUCK) and session.game_over.endswith("you win")
+        assert "you win" in p.status()

@@ -3,8 +3,11 @@
 The seed checked each move in a local simulation before making it; here the check is the
 real simulator. The network ranks the legal moves; :meth:`PhysicsTower.preview` plays the
 top few (in parallel copies of the world) and the first that neither topples the tower
-nor, in careful push mode, is abandoned is played. The agent knows nothing of the
-physics beyond that verdict: the preview answers, the agent reads.
+nor, in careful push mode, is abandoned is played. When no move stands, and a careful
+push would only stop where the rest would topple, the agent is *stuck*: it does not
+topple the tower to move, and it does not nudge blocks the preview has already felt to
+be tight (the preview is the move, so the push would stop just the same). The agent
+knows nothing of the physics beyond that verdict: the preview answers, the agent reads.
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ if TYPE_CHECKING:
 #: costs one preview's wall time (the first choice usually stands, and the move waits for
 #: the round). The move chosen does not depend on it: always the best-ranked that stands.
 TOP = max(2, os.cpu_count() or 1)
+#: How :meth:`CheckedChoice.status` begins when the agent is stuck (the page keys on it).
+STUCK = "The agent is stuck:"
 
 
 class RatesMoves(Protocol):
@@ -57,16 +62,26 @@ class TowerPreviews:
 
 @dataclass(frozen=True)
 class CheckedChoice:
-    """The move to play and why: ``overruled`` when the network's first choice was previewed to fail."""
+    """The move to play and why: ``overruled`` when the network's first choice was previewed to fail.
+
+    ``stuck``: no move stands and a careful push of ``move`` (the best-ranked that would
+    only stop) is all that is left; the agent plays nothing (see the module docstring).
+    """
 
     move: "Move"
     first_choice: "Move"
     overruled: bool
     previews: dict["Move", "MovePreview"]
     rank: int
+    stuck: bool = False
 
     def status(self) -> str:
         """One line for the page: what the check did."""
+        if self.stuck:
+            toppling = sum(p.collapsed for p in self.previews.values())
+            return (f"{STUCK} its physics check found no block that comes out cleanly "
+                    f"({len(self.previews) - toppling} careful pushes would stop at a tight block, "
+                    f"{toppling} would topple the tower).")
         if not self.overruled:
             return ""
         why = self.previews[self.first_choice]
@@ -86,8 +101,9 @@ def checked_move(agent: RatesMoves, game: Previews, top: int = TOP,
     """The highest-ranked legal move (not in ``exclude``) whose preview stands; see the module docstring.
 
     The network's choices are previewed ``top`` at a time, best first. When every legal
-    move fails its preview the network's first choice is played (nothing better exists).
-    Raises ``ValueError`` when no legal move is left to choose from.
+    move fails its preview: ``stuck`` if a careful push would only stop (the best-ranked
+    such push is named), else the network's first choice (every move topples: nothing
+    better exists). Raises ``ValueError`` when no legal move is left to choose from.
     """
     q = agent.q_values(game.tower)
     ranked = [m for m, _ in sorted(q.items(), key=lambda kv: -kv[1]) if m not in exclude]
@@ -100,4 +116,8 @@ def checked_move(agent: RatesMoves, game: Previews, top: int = TOP,
         for rank in range(start, start + len(batch)):
             if not fails(previews[ranked[rank]]):
                 return CheckedChoice(ranked[rank], ranked[0], rank > 0, previews, rank)
+    stops = [rank for rank, m in enumerate(ranked) if previews[m].abandoned and not previews[m].collapsed
+             and previews[m].error is None]
+    if stops:
+        return CheckedChoice(ranked[stops[0]], ranked[0], False, previews, stops[0], stuck=True)
     return CheckedChoice(ranked[0], ranked[0], False, previews, 0)

@@ -26,7 +26,8 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     ``careful=False`` (the page's default): when one stops, the agent tries its next
     choice, and a position where every legal push stops ends the game (``stuck``).
     ``checked``: the agent plays its best move that the physics preview says stands
-    (:func:`jenga_viz.agent.checked.checked_move`). Also returned on pybullet:
+    (:func:`jenga_viz.agent.checked.checked_move`); a position where the preview says every
+    careful push would stop or topple ends the game (``stuck``) untouched. Also returned on pybullet:
     ``abandoned`` pushes, ``overruled`` first choices and ``max_displacement_mm``, the
     largest displacement of a block other than the pulled one by any move.
     """
@@ -66,6 +67,9 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
                 move = ranked[0]
                 if checked:
                     choice = checked_move(agent, previews, exclude=tried)
+                    if choice.stuck:  # every careful push would stop or topple: it does not try them
+                        stuck = True
+                        break
                     move, overruled = choice.move, overruled + choice.overruled
                 result = physical.extract(move, mode=extract, careful=careful)
                 displaced = max(displaced, result.max_displacement_mm)

@@ -22,7 +22,7 @@ from jenga_viz.app import players
 from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES, Backend, MoveOutcome
 from jenga_viz.app.config import AGENT_CHOICES, MAX_LEVELS, MIN_LEVELS, MODES, AppConfig
 from jenga_viz.app.engine import make_backend
-from jenga_viz.agent.checked import checked_move
+from jenga_viz.agent.checked import STUCK, checked_move
 from jenga_viz.app.panels import RISK_PENDING, Panels, legend_html, q_colour, risk_colour, risk_legend_html
 from jenga_viz.physics_preview import MovePreview
 from jenga_viz.app.scene import GREY, TowerScene
@@ -456,8 +456,9 @@ class GameSession:
             if why is not None:
                 self.notify("You can't take that block", f"{why[0].upper()}{why[1:]}.", "red", 5)
                 return
-            self._play(move, "you")
-            if self.mode == "Versus" and not self.game_over:
+            out = self._play(move, "you")
+            # A push that stopped at a tight block is no move: it is still your turn.
+            if self.mode == "Versus" and not self.game_over and out is not None and not out.abandoned:
                 self._opponent_turn()
         finally:
             self.busy.release()
@@ -468,6 +469,10 @@ class GameSession:
         out, checked = self._agent_plays(versus=True)
         if out is None and checked == "no move":
             self.game_over = "The agent has no legal move: you win"
+            self._refresh()
+            return
+        if out is None and checked.startswith(STUCK):
+            self.game_over = f"{checked} It cannot finish its turn: you win"
             self._refresh()
             return
         if out is not None and not out.abandoned:
@@ -482,6 +487,12 @@ class GameSession:
             out, checked = self._agent_plays(versus=self.mode == "Versus")
             if out is None and checked == "no move":
                 self.notify("No move", "There is no legal move left.")
+                return
+            if out is None and checked.startswith(STUCK):
+                self.note = checked
+                self._refresh()
+                why = checked[len(STUCK):].strip()
+                self.notify("The agent is stuck", f"{why[:1].upper()}{why[1:]} Try a block yourself.")
                 return
             if out is not None and checked:
                 self.note = " ".join(filter(None, [self.note, checked]))
@@ -508,7 +519,8 @@ class GameSession:
         In pybullet games the network's best move that the preview says stands is played
         (its top few are previewed in copies of the world); when a careful push is
         abandoned all the same, it tries its next choice. Elsewhere: the greedy move (or
-        the random player / the solver, by ``strength``). ``(None, "no move")``: none legal.
+        the random player / the solver, by ``strength``). ``(None, "no move")``: none legal;
+        ``(None, STUCK...)``: the physics-checked agent is stuck (its line says why).
         """
         strength = strength or (self.strength if versus else "DQN")
         network = self._network(versus, strength)
@@ -523,6 +535,8 @@ class GameSession:
                 except Exception as exc:  # noqa: BLE001 - the world could not be previewed: it is broken
                     self._simulation_failed(exc, self.tower)
                     return None, "rebuilt"
+                if choice.stuck:  # it will not topple the tower, nor nudge blocks it felt were tight
+                    return None, choice.status()
                 move, who, checked = choice.move, "DQN, physics-checked", choice.status()
             elif versus or strength != "DQN":
                 move, who = players.opponent_move(strength, self.agent_info(), self.tower, self.rng,
@@ -737,6 +751,9 @@ class GameSession:
                     out, checked = self._agent_plays(versus=False, strength=self.strength)
                     if out is None and checked == "no move":
                         self.game_over = "No legal move is left"
+                        self._refresh()
+                    elif out is None and checked.startswith(STUCK):
+                        self.game_over = checked
                         self._refresh()
                     elif out is not None and checked:
                         self.note = " ".join(filter(None, [self.note, checked]))
