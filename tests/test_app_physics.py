@@ -158,8 +158,14 @@ def test_a_stuck_checked_agent_says_so_and_leaves_the_tower_alone(app_factory):
         assert session.tower == tower and not tower.collapsed
         assert (session.backend.poses()[0] == poses).all()  # not a block nudged
         p.set_value("GuiDropdownMessage", "Mode", "Watch")
-        p.wait_until(lambda: session.game_over is not None and session.game_over.startswith(STUCK), 60)
-        assert len(session.moves) == 7 and not session.tower.collapsed
+        shown: list[str] = []  # the status as the tab saw it (Watch starts a new game soon after)
+
+        def stuck_shown() -> bool:
+            shown.append(p.status())
+            return f"**{STUCK}" in shown[-1]
+
+        p.wait_until(stuck_shown, 60)
+        assert "Moves: 7" in shown[-1] and "fell" not in shown[-1]
 
 
 def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_factory):
@@ -186,7 +192,32 @@ def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_fac
         idle(p, session, lambda: "Tight block level 0, slot 1" in p.status(), 60)
         assert session.moves == [] and session.game_over is None
         p.click_node(block_name(session, (4, 1)))
-        idle(p, session, lambda: session.game_over is not None, 120)
+        idle(p, session, lambda: "you win" in p.status(), 120)  # what the tab shows, not just the session
         assert [who for _, who in session.moves] == ["you"] and not session.tower.collapsed
         assert session.game_over.startswith(STUCK) and session.game_over.endswith("you win")
-        assert "you win" in p.status()
+
+
+def test_in_versus_an_opponent_whose_pushes_all_stop_says_so_and_it_is_your_turn(app_factory, monkeypatch):
+    """The same position for the random opponent (no physics check): after you pull (4, 1) every
+    push it could try stops at a tight block. With one try allowed, that try stops: the page
+    says so (it used to pass the turn back in silence)."""
+    from test_app import versus
+
+    from jenga_viz.app import session as session_module
+
+    monkeypatch.setattr(session_module, "MAX_AGENT_TRIES", 1)
+    layout = "111 111 011 101 010 010"
+    app = app_factory(physics="pybullet", levels=4, extract="push")
+    p, session = connect(app)
+    with p:
+        versus(p, session, "random")
+        p.set_value("GuiTextMessage", "Layout", layout)
+        p.wait_until(lambda: session.panels.layout.value == layout, 5)
+        mark = p.mark()
+        p.press("Import")
+        wait_notification(p, "Position imported", mark, 30)
+        idle(p, session)
+        p.click_node(block_name(session, (4, 1)))
+        idle(p, session, lambda: "Your turn again" in p.status(), 60)
+        assert "careful pushes all stopped" in p.status() and [who for _, who in session.moves] == ["you"]
+        assert session.game_over is None and not session.tower.collapsed

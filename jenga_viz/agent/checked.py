@@ -79,9 +79,9 @@ class CheckedChoice:
         """One line for the page: what the check did."""
         if self.stuck:
             toppling = sum(p.collapsed for p in self.previews.values())
+            stopping = sum(p.abandoned and not p.collapsed for p in self.previews.values())
             return (f"{STUCK} its physics check found no block that comes out cleanly "
-                    f"({len(self.previews) - toppling} careful pushes would stop at a tight block, "
-                    f"{toppling} would topple the tower).")
+                    f"({stopping} careful pushes would stop at a tight block, {toppling} would topple the tower).")
         if not self.overruled:
             return ""
         why = self.previews[self.first_choice]

@@ -475,7 +475,10 @@ class GameSession:
             self.game_over = f"{checked} It cannot finish its turn: you win"
             self._refresh()
             return
-        if out is not None and not out.abandoned:
+        if out is not None and out.abandoned:  # every push it tried stopped: say so, and it is your turn
+            self.note = f"{checked} Your turn again."
+            self._refresh()
+        elif out is not None:
             self.note = " ".join(filter(None, [self.note, checked, players.value_kept_note(before, self.tower)]))
             self._refresh()
 
