@@ -320,6 +320,28 @@ def versus(p: Probe, session, opponent: str) -> None:
     p.wait_until(lambda: session.mode == "Versus" and session.strength == opponent, 5)
 
 
+def test_page_players_never_retry_a_block_that_stopped():
+    """A tight block is not tried twice in one position: the solver used to push its one best
+    block six times over, and random play could pick the same block again."""
+    from jenga_viz.app import players
+
+    tower = Tower.initial(6)
+    info = players.AgentSlot().for_levels(6)
+    rng = random.Random(0)
+    best, _ = players.perfect_move(tower, rng)
+    again, _ = players.perfect_move(tower, rng, exclude={best})
+    assert again is not None and again != best
+    greedy, who = players.agent_move(info, tower, rng)
+    assert who == "DQN" and greedy == tuple(info.agent.best_move(tower))
+    second, _ = players.agent_move(info, tower, rng, exclude={greedy})
+    assert second == info.agent.ranked_moves(tower)[1][0]
+    legal = set(tower.legal_moves())
+    tried = set(list(legal)[:-1])
+    assert {players.random_move(tower, random.Random(i), tried) for i in range(20)} == legal - tried
+    for strength in ("random", "perfect", "DQN"):  # every legal block tried: nothing is left
+        assert players.opponent_move(strength, info, tower, rng, exclude=legal)[0] is None
+
+
 def test_versus_the_agent_replies_and_a_topple_decides(make_app):
     app = make_app()
     p, session = connect(app)

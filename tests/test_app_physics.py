@@ -221,3 +221,4 @@ def test_in_versus_an_opponent_whose_pushes_all_stop_says_so_and_it_is_your_turn
         idle(p, session, lambda: "Your turn again" in p.status(), 60)
         assert "careful pushes all stopped" in p.status() and [who for _, who in session.moves] == ["you"]
         assert session.game_over is None and not session.tower.collapsed
+

@@ -216,20 +216,26 @@ def q_values(info: AgentInfo, tower: Tower) -> tuple[dict[Move, float] | None, s
     return {(int(k[0]), int(k[1])): float(v) for k, v in q.items()}, ""
 
 
-def random_move(tower: Tower, rng: random.Random) -> Move | None:
-    moves = tower.legal_moves()
+#: Moves a player will not try again in this position (careful pushes that stopped at a tight block).
+Tried = "frozenset[Move] | set[Move]"
+
+
+def random_move(tower: Tower, rng: random.Random, exclude: Tried = frozenset()) -> Move | None:
+    """A random legal move not in ``exclude`` (None when there is none)."""
+    moves = [m for m in tower.legal_moves() if m not in exclude]
     return rng.choice(moves) if moves else None
 
 
-def agent_move(info: AgentInfo, tower: Tower, rng: random.Random) -> tuple[Move | None, str]:
-    """The agent's greedy move (random legal move for the fallback) and who chose it."""
+def agent_move(info: AgentInfo, tower: Tower, rng: random.Random,
+               exclude: Tried = frozenset()) -> tuple[Move | None, str]:
+    """The agent's greedy move not in ``exclude`` (random legal move for the fallback) and who chose it."""
     if info.agent is None:
-        return random_move(tower, rng), "random (no trained agent)"
+        return random_move(tower, rng, exclude), "random (no trained agent)"
     try:
-        move = info.agent.best_move(tower)
+        ranked = [m for m, _ in info.agent.ranked_moves(tower) if m not in exclude]
     except ValueError as exc:
-        return random_move(tower, rng), f"random (the agent cannot play this position: {exc})"
-    return (int(move[0]), int(move[1])), "DQN"
+        return random_move(tower, rng, exclude), f"random (the agent cannot play this position: {exc})"
+    return ((int(ranked[0][0]), int(ranked[0][1])) if ranked else None), "DQN"
 
 
 def solver_analysis(tower: Tower) -> tuple[Any | None, str]:
@@ -248,44 +254,46 @@ def optimum(tower: Tower) -> int | None:
     return None if a is None else int(a.max_moves)
 
 
-def perfect_move(tower: Tower, rng: random.Random) -> tuple[Move | None, str]:
-    """The solver's move for a two-player game: a winning move, else the longest safe one."""
+def perfect_move(tower: Tower, rng: random.Random, exclude: Tried = frozenset()) -> tuple[Move | None, str]:
+    """The solver's move for a two-player game, not in ``exclude``: a winning move, else the longest safe one."""
     a, why = solver_analysis(tower)
     if a is None:
-        return random_move(tower, rng), f"random ({why})"
+        return random_move(tower, rng, exclude), f"random ({why})"
     for pool in (a.winning_moves, a.longest_moves, a.safe_moves):
-        if pool:
-            return tuple(pool[0]), "perfect (solver)"
-    return random_move(tower, rng), "perfect (solver: only toppling moves are left)"
+        left = [tuple(m) for m in pool if tuple(m) not in exclude]
+        if left:
+            return left[0], "perfect (solver)"
+    return random_move(tower, rng, exclude), "perfect (solver: only toppling moves are left)"
 
 
 def versus_dqn_move(versus: tuple[AgentInfo | None, str], info: AgentInfo, tower: Tower,
-                    rng: random.Random) -> tuple[Move | None, str]:
-    """The self-play versus agent's greedy move (``versus``: :meth:`AgentSlot.versus`); the
-    single-player agent where it cannot play."""
+                    rng: random.Random, exclude: Tried = frozenset()) -> tuple[Move | None, str]:
+    """The self-play versus agent's greedy move not in ``exclude`` (``versus``: :meth:`AgentSlot.versus`);
+    the single-player agent where it cannot play."""
     agent_info, why = versus
     if agent_info is not None:
-        move, who = agent_move(agent_info, tower, rng)
+        move, who = agent_move(agent_info, tower, rng, exclude)
         if who == "DQN":
             return move, "versus DQN"
         why = who
-    move, who = agent_move(info, tower, rng)
+    move, who = agent_move(info, tower, rng, exclude)
     return move, f"{who}; {why}"
 
 
 def opponent_move(strength: str, info: AgentInfo, tower: Tower, rng: random.Random,
-                  versus: tuple[AgentInfo | None, str] | None = None) -> tuple[Move | None, str]:
-    """A Versus opponent's move at ``strength`` (``random``, ``DQN`` or ``perfect``).
+                  versus: tuple[AgentInfo | None, str] | None = None,
+                  exclude: Tried = frozenset()) -> tuple[Move | None, str]:
+    """A Versus opponent's move at ``strength`` (``random``, ``DQN`` or ``perfect``), not in ``exclude``.
 
     ``DQN`` is the self-play versus agent when ``versus`` is given, else the single-player one."""
     if strength == "random":
-        return random_move(tower, rng), "random"
+        return random_move(tower, rng, exclude), "random"
     if strength == "perfect":
-        return perfect_move(tower, rng)
+        return perfect_move(tower, rng, exclude)
     if strength == "DQN":
         if versus is not None:
-            return versus_dqn_move(versus, info, tower, rng)
-        return agent_move(info, tower, rng)
+            return versus_dqn_move(versus, info, tower, rng, exclude)
+        return agent_move(info, tower, rng, exclude)
     raise ValueError(f"unknown strength {strength!r}: choose one of {', '.join(STRENGTHS)}")
 
 

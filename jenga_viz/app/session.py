@@ -543,11 +543,13 @@ class GameSession:
                 move, who, checked = choice.move, "DQN, physics-checked", choice.status()
             elif versus or strength != "DQN":
                 move, who = players.opponent_move(strength, self.agent_info(), self.tower, self.rng,
-                                                  self.app.agents.versus() if versus else None)
+                                                  self.app.agents.versus() if versus else None, self._abandoned)
                 checked = ""
             else:
-                move, who = players.agent_move(self.agent_info(), self.tower, self.rng)
+                move, who = players.agent_move(self.agent_info(), self.tower, self.rng, self._abandoned)
                 checked = ""
+            if move is None and self._abandoned:  # every legal push here has stopped at a tight block
+                return None, f"{STUCK} every block it could pull has stopped at a tight block."
             if move is None:
                 return None, "no move"
             out = self._play(move, f"the agent ({who})")
