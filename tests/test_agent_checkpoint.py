@@ -311,16 +311,16 @@ def test_eval_careful_push_on_pybullet_counts_abandoned_pushes(capsys):
     assert res["max_displacement_mm"] < 2.0
 
 
-def test_the_checked_agent_stops_stuck_rather_than_topple_or_nudge_the_tower(capsys):
+def test_a_stuck_checked_agent_feels_its_way_rather_than_topple_the_tower(capsys):
     """6 levels, seed 0, careful pushes: after 10 moves every push the preview tries would stop
     at a tight block or topple. The agent used to play its first choice anyway: four tight
-    blocks nudged, then a push the preview said topples, and the tower fell."""
+    blocks nudged, then a push the preview said topples, and the tower fell. Now it tries only
+    the pushes that would stop, each previewed again first; none comes out, and it is stuck."""
     assert main(["eval", "--physics", "pybullet", "--levels", "6", "--episodes", "1", "--extract", "push",
                  "--checked", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["moves_all"] == [10] and res["stuck_rate"] == 1.0 and res["collapse_rate"] == 0.0
-    # The preview is the move: a checked agent never meets a tight block it did not expect.
-    assert res["abandoned"] == 0.0 and res["max_displacement_mm"] < 1.0
+    assert res["abandoned"] == 13.0 and res["max_displacement_mm"] < 2.0  # the tight blocks it felt
 
 
 def test_a_stuck_choice_names_the_best_push_that_only_stops():
@@ -341,7 +341,8 @@ def test_a_stuck_choice_names_the_best_push_that_only_stops():
     assert all(fails(p) for p in previews.values())
     stops = [m for m, p in previews.items() if p.abandoned and not p.collapsed]
     ranked = [m for m, _ in sorted(agent.q_values(pt.tower).items(), key=lambda kv: -kv[1])]
-    assert choice.move == min(stops, key=ranked.index) and choice.status().startswith(STUCK)
+    assert choice.stops == tuple(sorted(stops, key=ranked.index)) and choice.move == choice.stops[0]
+    assert choice.status().startswith(STUCK)
     assert f"{len(previews) - sum(p.collapsed for p in previews.values())} careful pushes would stop" in choice.status()
 
 

@@ -137,9 +137,10 @@ def test_watch_and_versus_play_the_physics_checked_agent(app_factory):
         assert session.moves[0][1] == "you" and "DQN, physics-checked" in session.moves[1][1]
 
 
-def test_a_stuck_checked_agent_says_so_and_leaves_the_tower_alone(app_factory):
+def test_a_stuck_checked_agent_feels_its_way_and_then_says_so(app_factory):
     """4 levels, seed 0, careful pushes: after 7 moves every push would stop or topple. Agent move
-    then plays nothing and says why; Watch ends the game with the same line (then starts anew)."""
+    then tries the pushes that only stop (six a press), none comes out, and it says it is stuck;
+    Watch ends the game with that line (then starts anew). Nothing toppled, no move was made."""
     from jenga_viz.agent.checked import STUCK
 
     app = app_factory(physics="pybullet", levels=4, extract="push")
@@ -148,15 +149,17 @@ def test_a_stuck_checked_agent_says_so_and_leaves_the_tower_alone(app_factory):
         for k in range(1, 8):
             p.press("Agent move")
             idle(p, session, lambda: f"Moves: {k}" in p.status(), 60)
-        tower, poses = session.tower, session.backend.poses()[0].copy()
+        tower = session.tower
+        p.press("Agent move")  # six tight blocks felt, none came out yet
+        idle(p, session, lambda: "6 tight blocks felt" in p.status(), 120)
+        assert len(session._abandoned) == 6
         mark = p.mark()
-        p.press("Agent move")
-        notice = wait_notification(p, "The agent is stuck", mark, 60)
+        p.press("Agent move")  # the rest: none comes out
+        notice = wait_notification(p, "The agent is stuck", mark, 120)
         idle(p, session)
-        assert "no block that comes out cleanly" in notice["body"] and "Try a block yourself" in notice["body"]
+        assert "no block that comes out cleanly" in notice["body"] and "none came out" in notice["body"]
         assert STUCK in p.status() and "Moves: 7" in p.status() and len(session.moves) == 7
         assert session.tower == tower and not tower.collapsed
-        assert (session.backend.poses()[0] == poses).all()  # not a block nudged
         p.set_value("GuiDropdownMessage", "Mode", "Watch")
         shown: list[str] = []  # the status as the tab saw it (Watch starts a new game soon after)
 
@@ -171,7 +174,8 @@ def test_a_stuck_checked_agent_says_so_and_leaves_the_tower_alone(app_factory):
 def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_factory):
     """Versus on careful pushes: a push of yours that stops at a tight block is no move (the agent
     used to take its turn all the same); when every push the agent could try would stop or topple,
-    it cannot finish its turn and you win (this layout, seed 0: after you pull (4, 1))."""
+    it feels each one that would only stop, none comes out, it cannot finish its turn and you win
+    (this layout, seed 0: after you pull (4, 1), all 8 would stop)."""
     from test_app import versus
 
     from jenga_viz.agent.checked import STUCK
@@ -195,6 +199,8 @@ def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_fac
         idle(p, session, lambda: "you win" in p.status(), 120)  # what the tab shows, not just the session
         assert [who for _, who in session.moves] == ["you"] and not session.tower.collapsed
         assert session.game_over.startswith(STUCK) and session.game_over.endswith("you win")
+        # It felt 7 of the 8 (after the nudges, its fresh preview said (4, 2) would now topple).
+        assert len(session._abandoned) == 7 and "it tried 7 of them" in session.game_over
 
 
 def test_in_versus_an_opponent_whose_pushes_all_stop_says_so_and_it_is_your_turn(app_factory, monkeypatch):

@@ -4,17 +4,19 @@ The seed checked each move in a local simulation before making it; here the chec
 real simulator. The network ranks the legal moves; :meth:`PhysicsTower.preview` plays the
 top few (in parallel copies of the world) and the first that neither topples the tower
 nor, in careful push mode, is abandoned is played. When no move stands, and a careful
-push would only stop where the rest would topple, the agent is *stuck*: it does not
-topple the tower to move, and it does not nudge blocks the preview has already felt to
-be tight (the preview is the move, so the push would stop just the same). The agent
-knows nothing of the physics beyond that verdict: the preview answers, the agent reads.
+push would only stop where the rest would topple, the agent is *stuck*: it never topples
+the tower to move. It feels its way instead (:func:`feel_for_a_move`): it tries, best
+first, the pushes that would only stop, each previewed again just before (a try that
+stops nudges the tower, and can free another block; one that would now topple is
+skipped), until one comes out or none is left. The agent knows nothing of the physics
+beyond those verdicts: the preview answers, the agent reads.
 """
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Callable, Literal, Protocol
 
 if TYPE_CHECKING:
     from ..physics import PhysicsTower
@@ -64,8 +66,8 @@ class TowerPreviews:
 class CheckedChoice:
     """The move to play and why: ``overruled`` when the network's first choice was previewed to fail.
 
-    ``stuck``: no move stands and a careful push of ``move`` (the best-ranked that would
-    only stop) is all that is left; the agent plays nothing (see the module docstring).
+    ``stuck``: no move stands and careful pushes that would only stop are all that is
+    left: ``stops``, best first (``move`` is the first); see :func:`feel_for_a_move`.
     """
 
     move: "Move"
@@ -74,6 +76,7 @@ class CheckedChoice:
     previews: dict["Move", "MovePreview"]
     rank: int
     stuck: bool = False
+    stops: tuple["Move", ...] = ()
 
     def status(self) -> str:
         """One line for the page: what the check did."""
@@ -119,5 +122,34 @@ def checked_move(agent: RatesMoves, game: Previews, top: int = TOP,
     stops = [rank for rank, m in enumerate(ranked) if previews[m].abandoned and not previews[m].collapsed
              and previews[m].error is None]
     if stops:
-        return CheckedChoice(ranked[stops[0]], ranked[0], False, previews, stops[0], stuck=True)
+        return CheckedChoice(ranked[stops[0]], ranked[0], False, previews, stops[0], stuck=True,
+                             stops=tuple(ranked[rank] for rank in stops))
     return CheckedChoice(ranked[0], ranked[0], False, previews, 0)
+
+
+def feel_for_a_move(game: Previews, stops: tuple["Move", ...] | list["Move"], play: Callable[["Move"], Any],
+                    limit: int | None = None) -> tuple["Move | None", Any, int]:
+    """A stuck agent's way out: careful pushes of ``stops`` (best first), each previewed just before.
+
+    A push whose fresh preview says it would topple is skipped; any other is played with
+    ``play(move)`` (it returns the move's outcome, with ``abandoned`` and ``collapsed``, or
+    None when it could not be played). A push that stops nudges the tower, which can free a
+    block further down the list. Stops at the first push that comes out (or fells the tower:
+    only a preview that failed can let that happen), after ``limit`` pushes that stopped, or
+    at the end of the list. Returns ``(move, outcome, pushes that stopped)``; ``move`` is
+    None when none came out.
+    """
+    stopped = 0
+    for move in stops:
+        if limit is not None and stopped >= limit:
+            break
+        fresh = game.preview([move])[move]
+        if fresh.collapsed or fresh.error is not None:
+            continue
+        outcome = play(move)
+        if outcome is None:
+            break
+        if not outcome.abandoned or outcome.collapsed:
+            return move, outcome, stopped
+        stopped += 1
+    return None, None, stopped

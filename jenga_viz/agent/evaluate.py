@@ -26,8 +26,10 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     ``careful=False`` (the page's default): when one stops, the agent tries its next
     choice, and a position where every legal push stops ends the game (``stuck``).
     ``checked``: the agent plays its best move that the physics preview says stands
-    (:func:`jenga_viz.agent.checked.checked_move`); a position where the preview says every
-    careful push would stop or topple ends the game (``stuck``) untouched. Also returned on pybullet:
+    (:func:`jenga_viz.agent.checked.checked_move`); where the preview says every careful push
+    would stop or topple it feels its way (:func:`~jenga_viz.agent.checked.feel_for_a_move`:
+    the pushes that would only stop, best first; those count as ``abandoned``) and the game ends
+    ``stuck`` when none comes out. Also returned on pybullet:
     ``abandoned`` pushes, ``overruled`` first choices and ``max_displacement_mm``, the
     largest displacement of a block other than the pulled one by any move.
     """
@@ -38,19 +40,26 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     careful = extract == "push" if careful is None else bool(careful) and extract == "push"
     tower = Tower.initial(levels, stability)
     physical = None
+    displaced = 0.0
     if physics == "pybullet":
-        from jenga_viz.agent.checked import TowerPreviews, checked_move
+        from jenga_viz.agent.checked import TowerPreviews, checked_move, feel_for_a_move
         from jenga_viz.physics import PhysicsTower
 
         physical = PhysicsTower.from_tower(tower, seed=seed)
         previews = TowerPreviews(physical, extract, careful)  # type: ignore[arg-type]
+
+        def push(m: tuple[int, int]):
+            """Play ``m`` on the tower, keeping the largest displacement of another block."""
+            nonlocal displaced
+            result = physical.extract(m, mode=extract, careful=careful)
+            displaced = max(displaced, result.max_displacement_mm)
+            return result
     elif physics != "rules":
         raise ValueError(f"physics must be 'rules' or 'pybullet', got {physics!r}")
     elif checked or extract != "teleport":
         raise ValueError("--checked and --extract push need --physics pybullet")
     moves = optimal = abandoned = overruled = 0
     collapsed = stuck = False
-    displaced = 0.0
     tried: set[tuple[int, int]] = set()  # pushes that stopped in this position
     try:
         best = max_moves(tower)
@@ -64,15 +73,18 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
                 if not ranked:
                     stuck = True
                     break
-                move = ranked[0]
+                move, result = ranked[0], None
                 if checked:
                     choice = checked_move(agent, previews, exclude=tried)
-                    if choice.stuck:  # every careful push would stop or topple: it does not try them
-                        stuck = True
-                        break
                     move, overruled = choice.move, overruled + choice.overruled
-                result = physical.extract(move, mode=extract, careful=careful)
-                displaced = max(displaced, result.max_displacement_mm)
+                    if choice.stuck:  # nothing stands: it feels its way through the pushes that only stop
+                        move, result, stopped = feel_for_a_move(previews, choice.stops, push)
+                        abandoned += stopped
+                        if move is None:
+                            stuck = True
+                            break
+                if result is None:
+                    result = push(move)
                 if result.abandoned and not result.collapsed:
                     abandoned += 1
                     tried.add(move)

@@ -22,7 +22,7 @@ from jenga_viz.app import players
 from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES, Backend, MoveOutcome
 from jenga_viz.app.config import AGENT_CHOICES, MAX_LEVELS, MIN_LEVELS, MODES, AppConfig
 from jenga_viz.app.engine import make_backend
-from jenga_viz.agent.checked import STUCK, checked_move
+from jenga_viz.agent.checked import STUCK, CheckedChoice, checked_move, feel_for_a_move
 from jenga_viz.app.panels import RISK_PENDING, Panels, legend_html, q_colour, risk_colour, risk_legend_html
 from jenga_viz.physics_preview import MovePreview
 from jenga_viz.app.scene import GREY, TowerScene
@@ -32,6 +32,8 @@ from jenga_viz.tower import Move, Tower, versus_outcome
 DISPLAY_FPS = 30.0
 #: An agent whose careful push stopped tries its next choice, this many moves at most.
 MAX_AGENT_TRIES = 6
+#: What the page says when every legal push in this position has stopped at a tight block.
+ALL_STOPPED = f"{STUCK} every block it could pull has stopped at a tight block."
 SPEED_MIN, SPEED_MAX = 0.25, 4.0
 
 
@@ -533,13 +535,13 @@ class GameSession:
                 self._say_meanwhile("The agent is checking its top choices in the physics before it moves…")
                 try:
                     choice = checked_move(network, self.backend, exclude=self._abandoned)
-                except ValueError:
-                    return None, "no move"
+                except ValueError:  # no legal move, or every one has stopped at a tight block
+                    return None, ALL_STOPPED if self._abandoned else "no move"
                 except Exception as exc:  # noqa: BLE001 - the world could not be previewed: it is broken
                     self._simulation_failed(exc, self.tower)
                     return None, "rebuilt"
-                if choice.stuck:  # it will not topple the tower, nor nudge blocks it felt were tight
-                    return None, choice.status()
+                if choice.stuck:  # it will not topple the tower: it feels its way through the tight blocks
+                    return self._feel_for_a_move(choice)
                 move, who, checked = choice.move, "DQN, physics-checked", choice.status()
             elif versus or strength != "DQN":
                 move, who = players.opponent_move(strength, self.agent_info(), self.tower, self.rng,
@@ -549,13 +551,40 @@ class GameSession:
                 move, who = players.agent_move(self.agent_info(), self.tower, self.rng, self._abandoned)
                 checked = ""
             if move is None and self._abandoned:  # every legal push here has stopped at a tight block
-                return None, f"{STUCK} every block it could pull has stopped at a tight block."
+                return None, ALL_STOPPED
             if move is None:
                 return None, "no move"
             out = self._play(move, f"the agent ({who})")
             if out is None or not out.abandoned:
                 return out, checked
         return out, "The agent's careful pushes all stopped: no block would come out cleanly."
+
+    def _feel_for_a_move(self, choice: CheckedChoice) -> tuple[MoveOutcome | None, str]:
+        """The stuck physics-checked agent tries the pushes that would only stop (each previewed
+        again first), at most :data:`MAX_AGENT_TRIES` per press (in Versus until its turn is done:
+        a turn cannot be passed); see :func:`feel_for_a_move`."""
+        played: list[MoveOutcome | None] = []
+
+        def push(move: Move) -> MoveOutcome | None:
+            played.append(self._play(move, "the agent (DQN, physics-checked)"))
+            return played[-1]
+
+        try:
+            limit = None if self.mode == "Versus" else MAX_AGENT_TRIES
+            move, out, stopped = feel_for_a_move(self.backend, choice.stops, push, limit=limit)
+        except Exception as exc:  # noqa: BLE001 - the world could not be previewed: it is broken
+            self._simulation_failed(exc, self.tower)
+            return None, "rebuilt"
+        if move is not None:
+            return out, (f"The physics check found no block that comes out cleanly, so the agent felt its way: "
+                         f"{stopped} careful push{'es' if stopped != 1 else ''} stopped before "
+                         f"{fmt_move(move)} came out.")
+        if played and played[-1] is None:  # the simulation failed (and was rebuilt) during a push
+            return None, "rebuilt"
+        if limit is not None and stopped >= limit:  # more to try: the next press (or Watch's next turn) goes on
+            return played[-1], (f"The agent's careful pushes all stopped ({stopped} tight blocks felt): "
+                                "no block came out cleanly yet.")
+        return None, f"{choice.status()[:-1]}; it tried {stopped} of them and none came out."
 
     # overlays ---------------------------------------------------------------------
     def set_q_overlay(self, on: bool) -> None:
