@@ -171,27 +171,36 @@ def test_a_stuck_checked_agent_feels_its_way_and_then_says_so(app_factory):
         assert "Moves: 7" in shown[-1] and "fell" not in shown[-1]
 
 
+#: Careful pushes, seed 0: after (4, 1) every push of the mover's would stop at a tight block.
+TIGHT_LAYOUT = "111 111 011 101 010 010"
+
+
+def versus_on(app_factory, opponent: str, layout: str):
+    """A tab playing Versus against ``opponent`` from ``layout`` (pybullet, careful pushes)."""
+    from test_app import versus
+
+    app = app_factory(physics="pybullet", levels=4, extract="push")
+    p, session = connect(app)
+    versus(p, session, opponent)
+    p.set_value("GuiTextMessage", "Layout", layout)
+    p.wait_until(lambda: session.panels.layout.value == layout, 5)
+    mark = p.mark()
+    p.press("Import")  # the same 12 blocks as the 4-level tower: wait for the import's own word
+    wait_notification(p, "Position imported", mark, 30)
+    idle(p, session)
+    assert session.tower.layout() == layout
+    return p, session
+
+
 def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_factory):
     """Versus on careful pushes: a push of yours that stops at a tight block is no move (the agent
     used to take its turn all the same); when every push the agent could try would stop or topple,
     it feels each one that would only stop, none comes out, it cannot finish its turn and you win
     (this layout, seed 0: after you pull (4, 1), all 8 would stop)."""
-    from test_app import versus
-
     from jenga_viz.agent.checked import STUCK
 
-    layout = "111 111 011 101 010 010"
-    app = app_factory(physics="pybullet", levels=4, extract="push")
-    p, session = connect(app)
+    p, session = versus_on(app_factory, "DQN", TIGHT_LAYOUT)
     with p:
-        versus(p, session, "DQN")
-        p.set_value("GuiTextMessage", "Layout", layout)
-        p.wait_until(lambda: session.panels.layout.value == layout, 5)
-        mark = p.mark()
-        p.press("Import")  # the same 12 blocks as the 4-level tower: wait for the import's own word
-        wait_notification(p, "Position imported", mark, 30)
-        idle(p, session)
-        assert session.tower.layout() == layout
         p.click_node(block_name(session, (0, 1)))  # tight: stops, and it is still your turn
         idle(p, session, lambda: "Tight block level 0, slot 1" in p.status(), 60)
         assert session.moves == [] and session.game_over is None
@@ -207,22 +216,11 @@ def test_in_versus_an_opponent_whose_pushes_all_stop_says_so_and_it_is_your_turn
     """The same position for the random opponent (no physics check): after you pull (4, 1) every
     push it could try stops at a tight block. With one try allowed, that try stops: the page
     says so (it used to pass the turn back in silence)."""
-    from test_app import versus
-
     from jenga_viz.app import session as session_module
 
     monkeypatch.setattr(session_module, "MAX_AGENT_TRIES", 1)
-    layout = "111 111 011 101 010 010"
-    app = app_factory(physics="pybullet", levels=4, extract="push")
-    p, session = connect(app)
+    p, session = versus_on(app_factory, "random", TIGHT_LAYOUT)
     with p:
-        versus(p, session, "random")
-        p.set_value("GuiTextMessage", "Layout", layout)
-        p.wait_until(lambda: session.panels.layout.value == layout, 5)
-        mark = p.mark()
-        p.press("Import")
-        wait_notification(p, "Position imported", mark, 30)
-        idle(p, session)
         p.click_node(block_name(session, (4, 1)))
         idle(p, session, lambda: "Your turn again" in p.status(), 60)
         assert "careful pushes all stopped" in p.status() and [who for _, who in session.moves] == ["you"]
