@@ -311,21 +311,21 @@ def test_eval_careful_push_on_pybullet_counts_abandoned_pushes(capsys):
     assert res["max_displacement_mm"] < 2.0
 
 
-def test_a_stuck_checked_agent_feels_its_way_rather_than_topple_the_tower(capsys):
+def test_a_stuck_checked_agent_tries_tight_blocks_rather_than_topple_the_tower(capsys):
     """6 levels, seed 0, careful pushes: after 10 moves every push the preview tries would stop
     at a tight block or topple. The agent used to play its first choice anyway: four tight
     blocks nudged, then a push the preview said topples, and the tower fell. Now it tries only
-    the pushes that would stop, each previewed again first; none comes out, and it is stuck."""
+    pushes that would stop; when only toppling ones are left it is stuck."""
     assert main(["eval", "--physics", "pybullet", "--levels", "6", "--episodes", "1", "--extract", "push",
                  "--checked", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["moves_all"] == [10] and res["stuck_rate"] == 1.0 and res["collapse_rate"] == 0.0
-    assert res["abandoned"] == 13.0 and res["max_displacement_mm"] < 2.0  # the tight blocks it felt
+    assert res["abandoned"] == 8.0 and res["max_displacement_mm"] < 2.0  # the tight blocks it tried
 
 
 def test_a_stuck_choice_names_the_best_push_that_only_stops():
     from jenga_viz.agent.api import Agent, default_checkpoint
-    from jenga_viz.agent.checked import STUCK, TowerPreviews, checked_move, fails
+    from jenga_viz.agent.checked import TowerPreviews, checked_move, fails
     from jenga_viz.physics import PhysicsTower
 
     agent = Agent.load(default_checkpoint(4), levels=4)
@@ -341,8 +341,8 @@ def test_a_stuck_choice_names_the_best_push_that_only_stops():
     assert all(fails(p) for p in previews.values())
     stops = [m for m, p in previews.items() if p.abandoned and not p.collapsed]
     ranked = [m for m, _ in sorted(agent.q_values(pt.tower).items(), key=lambda kv: -kv[1])]
-    assert choice.stops == tuple(sorted(stops, key=ranked.index)) and choice.move == choice.stops[0]
-    assert choice.status().startswith(STUCK)
+    assert choice.move == min(stops, key=ranked.index) and not choice.topples
+    assert choice.status().endswith(f"the agent tried {choice.move}, which would only stop.")
     assert f"{len(previews) - sum(p.collapsed for p in previews.values())} careful pushes would stop" in choice.status()
 
 

@@ -137,11 +137,11 @@ def test_watch_and_versus_play_the_physics_checked_agent(app_factory):
         assert session.moves[0][1] == "you" and "DQN, physics-checked" in session.moves[1][1]
 
 
-def test_a_stuck_checked_agent_feels_its_way_and_then_says_so(app_factory):
-    """4 levels, seed 0, careful pushes: after 7 moves every push would stop or topple. Agent move
-    then tries the pushes that only stop (six a press), none comes out, and it says it is stuck;
-    Watch ends the game with that line (then starts anew). Nothing toppled, no move was made."""
-    from jenga_viz.agent.checked import STUCK
+def test_a_stuck_checked_agent_tries_tight_blocks_and_then_says_so(app_factory):
+    """4 levels, seed 0, careful pushes: after 7 moves no push stands. Agent move then tries the
+    pushes its preview says would only stop (six a press), never one that topples; none comes
+    out, and it says it is stuck. Watch ends the game with that line (then starts anew)."""
+    from jenga_viz.app.session import ALL_STOPPED
 
     app = app_factory(physics="pybullet", levels=4, extract="push")
     p, session = connect(app)
@@ -150,22 +150,22 @@ def test_a_stuck_checked_agent_feels_its_way_and_then_says_so(app_factory):
             p.press("Agent move")
             idle(p, session, lambda: f"Moves: {k}" in p.status(), 60)
         tower = session.tower
-        p.press("Agent move")  # six tight blocks felt, none came out yet
-        idle(p, session, lambda: "6 tight blocks felt" in p.status(), 120)
+        p.press("Agent move")  # six tight blocks tried, none came out
+        idle(p, session, lambda: "careful pushes all stopped" in p.status(), 120)
         assert len(session._abandoned) == 6
         mark = p.mark()
-        p.press("Agent move")  # the rest: none comes out
+        p.press("Agent move")  # the rest
         notice = wait_notification(p, "The agent is stuck", mark, 120)
         idle(p, session)
-        assert "no block that comes out cleanly" in notice["body"] and "none came out" in notice["body"]
-        assert STUCK in p.status() and "Moves: 7" in p.status() and len(session.moves) == 7
+        assert "stopped at a tight block" in notice["body"] and len(session._abandoned) == 8
+        assert ALL_STOPPED in p.status() and "Moves: 7" in p.status() and len(session.moves) == 7
         assert session.tower == tower and not tower.collapsed
         p.set_value("GuiDropdownMessage", "Mode", "Watch")
         shown: list[str] = []  # the status as the tab saw it (Watch starts a new game soon after)
 
         def stuck_shown() -> bool:
             shown.append(p.status())
-            return f"**{STUCK}" in shown[-1]
+            return f"**{ALL_STOPPED}" in shown[-1]
 
         p.wait_until(stuck_shown, 60)
         assert "Moves: 7" in shown[-1] and "fell" not in shown[-1]
@@ -192,24 +192,24 @@ def versus_on(app_factory, opponent: str, layout: str):
     return p, session
 
 
-def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_factory):
+def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_factory, monkeypatch):
     """Versus on careful pushes: a push of yours that stops at a tight block is no move (the agent
-    used to take its turn all the same); when every push the agent could try would stop or topple,
-    it feels each one that would only stop, none comes out, it cannot finish its turn and you win
-    (this layout, seed 0: after you pull (4, 1), all 8 would stop)."""
-    from jenga_viz.agent.checked import STUCK
+    used to take its turn all the same); when every push the agent tries stops, it cannot finish
+    its turn and you win (this layout, seed 0: after you pull (4, 1), all 8 stop; tries are not
+    capped at six here, so the turn is played out)."""
+    from jenga_viz.app import session as session_module
 
+    monkeypatch.setattr(session_module, "MAX_AGENT_TRIES", 20)
     p, session = versus_on(app_factory, "DQN", TIGHT_LAYOUT)
     with p:
         p.click_node(block_name(session, (0, 1)))  # tight: stops, and it is still your turn
         idle(p, session, lambda: "Tight block level 0, slot 1" in p.status(), 60)
         assert session.moves == [] and session.game_over is None
         p.click_node(block_name(session, (4, 1)))
-        idle(p, session, lambda: "you win" in p.status(), 120)  # what the tab shows, not just the session
+        idle(p, session, lambda: "you win" in p.status(), 180)  # what the tab shows, not just the session
         assert [who for _, who in session.moves] == ["you"] and not session.tower.collapsed
-        assert session.game_over.startswith(STUCK) and session.game_over.endswith("you win")
-        # It felt 7 of the 8 (after the nudges, its fresh preview said (4, 2) would now topple).
-        assert len(session._abandoned) == 7 and "it tried 7 of them" in session.game_over
+        assert session.game_over == f"{session_module.ALL_STOPPED} It cannot finish its turn: you win"
+        assert len(session._abandoned) == 8  # it tried every one
 
 
 def test_in_versus_an_opponent_whose_pushes_all_stop_says_so_and_it_is_your_turn(app_factory, monkeypatch):

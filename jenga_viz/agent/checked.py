@@ -5,18 +5,19 @@ real simulator. The network ranks the legal moves; :meth:`PhysicsTower.preview` 
 top few (in parallel copies of the world) and the first that neither topples the tower
 nor, in careful push mode, is abandoned is played. When no move stands, and a careful
 push would only stop where the rest would topple, the agent is *stuck*: it never topples
-the tower to move. It feels its way instead (:func:`feel_for_a_move`): it tries, best
-first, the pushes that would only stop, each previewed again just before (a try that
-stops nudges the tower, and can free another block; one that would now topple is
-skipped), until one comes out or none is left. The agent knows nothing of the physics
-beyond those verdicts: the preview answers, the agent reads.
+the tower to move. It tries the best-ranked push that would only stop instead: that push
+stops, the block is put back, and the tower is nudged, which can free another block; the
+caller then checks again without it (``exclude``), until a move comes out or every push
+has been tried (when only toppling moves are left besides those, the caller stops: the
+agent is stuck for good). The agent knows nothing of the physics beyond those verdicts: the
+preview answers, the agent reads.
 """
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable, Literal, Protocol
+from typing import TYPE_CHECKING, Literal, Protocol
 
 if TYPE_CHECKING:
     from ..physics import PhysicsTower
@@ -27,8 +28,6 @@ if TYPE_CHECKING:
 #: costs one preview's wall time (the first choice usually stands, and the move waits for
 #: the round). The move chosen does not depend on it: always the best-ranked that stands.
 TOP = max(2, os.cpu_count() or 1)
-#: How :meth:`CheckedChoice.status` begins when the agent is stuck (the page keys on it).
-STUCK = "The agent is stuck:"
 
 
 class RatesMoves(Protocol):
@@ -66,8 +65,8 @@ class TowerPreviews:
 class CheckedChoice:
     """The move to play and why: ``overruled`` when the network's first choice was previewed to fail.
 
-    ``stuck``: no move stands and careful pushes that would only stop are all that is
-    left: ``stops``, best first (``move`` is the first); see :func:`feel_for_a_move`.
+    ``stuck``: no move stands, and ``move`` is the best-ranked careful push that would
+    only stop (trying it nudges the tower: see the module docstring).
     """
 
     move: "Move"
@@ -76,15 +75,20 @@ class CheckedChoice:
     previews: dict["Move", "MovePreview"]
     rank: int
     stuck: bool = False
-    stops: tuple["Move", ...] = ()
+
+    @property
+    def topples(self) -> bool:
+        """The move's preview topples the tower: so does every other move's (not ``exclude``'s)."""
+        return self.previews[self.move].collapsed
 
     def status(self) -> str:
         """One line for the page: what the check did."""
         if self.stuck:
             toppling = sum(p.collapsed for p in self.previews.values())
             stopping = sum(p.abandoned and not p.collapsed for p in self.previews.values())
-            return (f"{STUCK} its physics check found no block that comes out cleanly "
-                    f"({stopping} careful pushes would stop at a tight block, {toppling} would topple the tower).")
+            return (f"The physics check found no block that comes out cleanly ({stopping} careful pushes "
+                    f"would stop at a tight block, {toppling} would topple the tower): the agent tried "
+                    f"{self.move}, which would only stop.")
         if not self.overruled:
             return ""
         why = self.previews[self.first_choice]
@@ -104,8 +108,8 @@ def checked_move(agent: RatesMoves, game: Previews, top: int = TOP,
     """The highest-ranked legal move (not in ``exclude``) whose preview stands; see the module docstring.
 
     The network's choices are previewed ``top`` at a time, best first. When every legal
-    move fails its preview: ``stuck`` if a careful push would only stop (the best-ranked
-    such push is named), else the network's first choice (every move topples: nothing
+    move fails its preview: ``stuck``, with the best-ranked careful push that would only
+    stop, if there is one; else the network's first choice (every move topples: nothing
     better exists). Raises ``ValueError`` when no legal move is left to choose from.
     """
     q = agent.q_values(game.tower)
@@ -122,34 +126,6 @@ def checked_move(agent: RatesMoves, game: Previews, top: int = TOP,
     stops = [rank for rank, m in enumerate(ranked) if previews[m].abandoned and not previews[m].collapsed
              and previews[m].error is None]
     if stops:
-        return CheckedChoice(ranked[stops[0]], ranked[0], False, previews, stops[0], stuck=True,
-                             stops=tuple(ranked[rank] for rank in stops))
+        return CheckedChoice(ranked[stops[0]], ranked[0], False, previews, stops[0], stuck=True)
     return CheckedChoice(ranked[0], ranked[0], False, previews, 0)
 
-
-def feel_for_a_move(game: Previews, stops: tuple["Move", ...] | list["Move"], play: Callable[["Move"], Any],
-                    limit: int | None = None) -> tuple["Move | None", Any, int]:
-    """A stuck agent's way out: careful pushes of ``stops`` (best first), each previewed just before.
-
-    A push whose fresh preview says it would topple is skipped; any other is played with
-    ``play(move)`` (it returns the move's outcome, with ``abandoned`` and ``collapsed``, or
-    None when it could not be played). A push that stops nudges the tower, which can free a
-    block further down the list. Stops at the first push that comes out (or fells the tower:
-    only a preview that failed can let that happen), after ``limit`` pushes that stopped, or
-    at the end of the list. Returns ``(move, outcome, pushes that stopped)``; ``move`` is
-    None when none came out.
-    """
-    stopped = 0
-    for move in stops:
-        if limit is not None and stopped >= limit:
-            break
-        fresh = game.preview([move])[move]
-        if fresh.collapsed or fresh.error is not None:
-            continue
-        outcome = play(move)
-        if outcome is None:
-            break
-        if not outcome.abandoned or outcome.collapsed:
-            return move, outcome, stopped
-        stopped += 1
-    return None, None, stopped

@@ -26,10 +26,10 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     ``careful=False`` (the page's default): when one stops, the agent tries its next
     choice, and a position where every legal push stops ends the game (``stuck``).
     ``checked``: the agent plays its best move that the physics preview says stands
-    (:func:`jenga_viz.agent.checked.checked_move`); where the preview says every careful push
-    would stop or topple it feels its way (:func:`~jenga_viz.agent.checked.feel_for_a_move`:
-    the pushes that would only stop, best first; those count as ``abandoned``) and the game ends
-    ``stuck`` when none comes out. Also returned on pybullet:
+    (:func:`jenga_viz.agent.checked.checked_move`); when none stands it tries its best push
+    that would only stop (never one that topples while such a push is left), and checks again;
+    when only toppling moves are left besides the pushes that stopped, the game ends ``stuck``.
+    Also returned on pybullet:
     ``abandoned`` pushes, ``overruled`` first choices and ``max_displacement_mm``, the
     largest displacement of a block other than the pulled one by any move.
     """
@@ -40,26 +40,19 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     careful = extract == "push" if careful is None else bool(careful) and extract == "push"
     tower = Tower.initial(levels, stability)
     physical = None
-    displaced = 0.0
     if physics == "pybullet":
-        from jenga_viz.agent.checked import TowerPreviews, checked_move, feel_for_a_move
+        from jenga_viz.agent.checked import TowerPreviews, checked_move
         from jenga_viz.physics import PhysicsTower
 
         physical = PhysicsTower.from_tower(tower, seed=seed)
         previews = TowerPreviews(physical, extract, careful)  # type: ignore[arg-type]
-
-        def push(m: tuple[int, int]):
-            """Play ``m`` on the tower, keeping the largest displacement of another block."""
-            nonlocal displaced
-            result = physical.extract(m, mode=extract, careful=careful)
-            displaced = max(displaced, result.max_displacement_mm)
-            return result
     elif physics != "rules":
         raise ValueError(f"physics must be 'rules' or 'pybullet', got {physics!r}")
     elif checked or extract != "teleport":
         raise ValueError("--checked and --extract push need --physics pybullet")
     moves = optimal = abandoned = overruled = 0
     collapsed = stuck = False
+    displaced = 0.0
     tried: set[tuple[int, int]] = set()  # pushes that stopped in this position
     try:
         best = max_moves(tower)
@@ -73,18 +66,15 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
                 if not ranked:
                     stuck = True
                     break
-                move, result = ranked[0], None
+                move = ranked[0]
                 if checked:
                     choice = checked_move(agent, previews, exclude=tried)
+                    if choice.topples and tried:  # only toppling moves besides the tight blocks tried
+                        stuck = True
+                        break
                     move, overruled = choice.move, overruled + choice.overruled
-                    if choice.stuck:  # nothing stands: it feels its way through the pushes that only stop
-                        move, result, stopped = feel_for_a_move(previews, choice.stops, push)
-                        abandoned += stopped
-                        if move is None:
-                            stuck = True
-                            break
-                if result is None:
-                    result = push(move)
+                result = physical.extract(move, mode=extract, careful=careful)
+                displaced = max(displaced, result.max_displacement_mm)
                 if result.abandoned and not result.collapsed:
                     abandoned += 1
                     tried.add(move)

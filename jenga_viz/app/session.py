@@ -22,7 +22,7 @@ from jenga_viz.app import players
 from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES, Backend, MoveOutcome
 from jenga_viz.app.config import AGENT_CHOICES, MAX_LEVELS, MIN_LEVELS, MODES, AppConfig
 from jenga_viz.app.engine import make_backend
-from jenga_viz.agent.checked import STUCK, CheckedChoice, checked_move, feel_for_a_move
+from jenga_viz.agent.checked import checked_move
 from jenga_viz.app.panels import RISK_PENDING, Panels, legend_html, q_colour, risk_colour, risk_legend_html
 from jenga_viz.physics_preview import MovePreview
 from jenga_viz.app.scene import GREY, TowerScene
@@ -33,7 +33,7 @@ DISPLAY_FPS = 30.0
 #: An agent whose careful push stopped tries its next choice, this many moves at most.
 MAX_AGENT_TRIES = 6
 #: What the page says when every legal push in this position has stopped at a tight block.
-ALL_STOPPED = f"{STUCK} every block it could pull has stopped at a tight block."
+ALL_STOPPED = "The agent is stuck: every block it could pull has stopped at a tight block."
 SPEED_MIN, SPEED_MAX = 0.25, 4.0
 
 
@@ -473,7 +473,7 @@ class GameSession:
             self.game_over = "The agent has no legal move: you win"
             self._refresh()
             return
-        if out is None and checked.startswith(STUCK):
+        if out is None and checked == ALL_STOPPED:
             self.game_over = f"{checked} It cannot finish its turn: you win"
             self._refresh()
             return
@@ -493,11 +493,11 @@ class GameSession:
             if out is None and checked == "no move":
                 self.notify("No move", "There is no legal move left.")
                 return
-            if out is None and checked.startswith(STUCK):
+            if out is None and checked == ALL_STOPPED:
                 self.note = checked
                 self._refresh()
-                why = checked[len(STUCK):].strip()
-                self.notify("The agent is stuck", f"{why[:1].upper()}{why[1:]} Try a block yourself.")
+                self.notify("The agent is stuck", "Every block it could pull has stopped at a tight block. "
+                            "Try a block yourself.")
                 return
             if out is not None and checked:
                 self.note = " ".join(filter(None, [self.note, checked]))
@@ -525,7 +525,7 @@ class GameSession:
         (its top few are previewed in copies of the world); when a careful push is
         abandoned all the same, it tries its next choice. Elsewhere: the greedy move (or
         the random player / the solver, by ``strength``). ``(None, "no move")``: none legal;
-        ``(None, STUCK...)``: the physics-checked agent is stuck (its line says why).
+        ``(None, ALL_STOPPED)``: every push it could try here has stopped (or the rest would topple).
         """
         strength = strength or (self.strength if versus else "DQN")
         network = self._network(versus, strength)
@@ -540,8 +540,9 @@ class GameSession:
                 except Exception as exc:  # noqa: BLE001 - the world could not be previewed: it is broken
                     self._simulation_failed(exc, self.tower)
                     return None, "rebuilt"
-                if choice.stuck:  # it will not topple the tower: it feels its way through the tight blocks
-                    return self._feel_for_a_move(choice)
+                if choice.topples and self._abandoned:  # the rest would topple: it will not
+                    return None, ALL_STOPPED
+                # Stuck: its best push that would only stop (a nudge that can free a block), never a topple.
                 move, who, checked = choice.move, "DQN, physics-checked", choice.status()
             elif versus or strength != "DQN":
                 move, who = players.opponent_move(strength, self.agent_info(), self.tower, self.rng,
@@ -558,33 +559,6 @@ class GameSession:
             if out is None or not out.abandoned:
                 return out, checked
         return out, "The agent's careful pushes all stopped: no block would come out cleanly."
-
-    def _feel_for_a_move(self, choice: CheckedChoice) -> tuple[MoveOutcome | None, str]:
-        """The stuck physics-checked agent tries the pushes that would only stop (each previewed
-        again first), at most :data:`MAX_AGENT_TRIES` per press (in Versus until its turn is done:
-        a turn cannot be passed); see :func:`feel_for_a_move`."""
-        played: list[MoveOutcome | None] = []
-
-        def push(move: Move) -> MoveOutcome | None:
-            played.append(self._play(move, "the agent (DQN, physics-checked)"))
-            return played[-1]
-
-        try:
-            limit = None if self.mode == "Versus" else MAX_AGENT_TRIES
-            move, out, stopped = feel_for_a_move(self.backend, choice.stops, push, limit=limit)
-        except Exception as exc:  # noqa: BLE001 - the world could not be previewed: it is broken
-            self._simulation_failed(exc, self.tower)
-            return None, "rebuilt"
-        if move is not None:
-            return out, (f"The physics check found no block that comes out cleanly, so the agent felt its way: "
-                         f"{stopped} careful push{'es' if stopped != 1 else ''} stopped before "
-                         f"{fmt_move(move)} came out.")
-        if played and played[-1] is None:  # the simulation failed (and was rebuilt) during a push
-            return None, "rebuilt"
-        if limit is not None and stopped >= limit:  # more to try: the next press (or Watch's next turn) goes on
-            return played[-1], (f"The agent's careful pushes all stopped ({stopped} tight blocks felt): "
-                                "no block came out cleanly yet.")
-        return None, f"{choice.status()[:-1]}; it tried {stopped} of them and none came out."
 
     # overlays ---------------------------------------------------------------------
     def set_q_overlay(self, on: bool) -> None:
@@ -786,7 +760,7 @@ class GameSession:
                     if out is None and checked == "no move":
                         self.game_over = "No legal move is left"
                         self._refresh()
-                    elif out is None and checked.startswith(STUCK):
+                    elif out is None and checked == ALL_STOPPED:
                         self.game_over = checked
                         self._refresh()
                     elif out is not None and checked:
