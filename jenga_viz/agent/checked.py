@@ -128,4 +128,3 @@ def checked_move(agent: RatesMoves, game: Previews, top: int = TOP,
     if stops:
         return CheckedChoice(ranked[stops[0]], ranked[0], False, previews, stops[0], stuck=True)
     return CheckedChoice(ranked[0], ranked[0], False, previews, 0)
-

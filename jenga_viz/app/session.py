@@ -32,8 +32,8 @@ from jenga_viz.tower import Move, Tower, versus_outcome
 DISPLAY_FPS = 30.0
 #: An agent whose careful push stopped tries its next choice, this many moves at most.
 MAX_AGENT_TRIES = 6
-#: What the page says when every legal push in this position has stopped at a tight block.
-ALL_STOPPED = "The agent is stuck: every block it could pull has stopped at a tight block."
+#: What the page says when every legal push in this position has stopped at a tight block (or would topple).
+ALL_STOPPED = "The agent is stuck: every block it could pull has stopped at a tight block or would topple the tower."
 SPEED_MIN, SPEED_MAX = 0.25, 4.0
 
 
@@ -496,8 +496,8 @@ class GameSession:
             if out is None and checked == ALL_STOPPED:
                 self.note = checked
                 self._refresh()
-                self.notify("The agent is stuck", "Every block it could pull has stopped at a tight block. "
-                            "Try a block yourself.")
+                self.notify("The agent is stuck", "Every block it could pull has stopped at a tight block or "
+                            "would topple the tower. Try a block yourself.")
                 return
             if out is not None and checked:
                 self.note = " ".join(filter(None, [self.note, checked]))
