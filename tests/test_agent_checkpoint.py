@@ -311,6 +311,7 @@ def test_eval_careful_push_on_pybullet_counts_abandoned_pushes(capsys):
     assert res["max_displacement_mm"] < 2.0
 
 
+@pytest.mark.slow  # 35 s: a 6-level careful-push game played out, previews of every move at its end
 def test_a_stuck_checked_agent_tries_tight_blocks_rather_than_topple_the_tower(capsys):
     """6 levels, seed 0, careful pushes: after 10 moves every push the preview tries would stop
     at a tight block or topple. The agent used to play its first choice anyway: four tight
