@@ -342,7 +342,7 @@ def test_a_stuck_choice_names_the_best_push_that_only_stops():
     assert all(fails(p) for p in previews.values())
     stops = [m for m, p in previews.items() if p.abandoned and not p.collapsed]
     ranked = [m for m, _ in sorted(agent.q_values(pt.tower).items(), key=lambda kv: -kv[1])]
-    assert choice.move == min(stops, key=ranked.index) and not choice.topples
+    assert choice.move == min(stops, key=ranked.index) and not choice.exhausted
     assert choice.status().endswith(f"the agent tried {choice.move}, which would only stop.")
     assert f"{len(previews) - sum(p.collapsed for p in previews.values())} careful pushes would stop" in choice.status()
 

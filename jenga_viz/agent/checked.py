@@ -8,8 +8,8 @@ push would only stop where the rest would topple, the agent is *stuck*: it never
 the tower to move. It tries the best-ranked push that would only stop instead: that push
 stops, the block is put back, and the tower is nudged, which can free another block; the
 caller then checks again without it (``exclude``), until a move comes out or every push
-has been tried (when only toppling moves are left besides those, the caller stops: the
-agent is stuck for good). The agent knows nothing of the physics beyond those verdicts: the
+has been tried (when only toppling moves are left besides those, ``exhausted`` tells the
+caller to stop: the agent is stuck for good). The agent knows nothing of the physics beyond those verdicts: the
 preview answers, the agent reads.
 """
 
@@ -66,7 +66,8 @@ class CheckedChoice:
     """The move to play and why: ``overruled`` when the network's first choice was previewed to fail.
 
     ``stuck``: no move stands, and ``move`` is the best-ranked careful push that would
-    only stop (trying it nudges the tower: see the module docstring).
+    only stop (trying it nudges the tower: see the module docstring). ``exhausted``: only
+    toppling moves are left besides the ``exclude``d (tried) ones: the agent stops there.
     """
 
     move: "Move"
@@ -75,11 +76,7 @@ class CheckedChoice:
     previews: dict["Move", "MovePreview"]
     rank: int
     stuck: bool = False
-
-    @property
-    def topples(self) -> bool:
-        """The move's preview topples the tower: so does every other move's (not ``exclude``'s)."""
-        return self.previews[self.move].collapsed
+    exhausted: bool = False
 
     def status(self) -> str:
         """One line for the page: what the check did."""
@@ -127,4 +124,4 @@ def checked_move(agent: RatesMoves, game: Previews, top: int = TOP,
              and previews[m].error is None]
     if stops:
         return CheckedChoice(ranked[stops[0]], ranked[0], False, previews, stops[0], stuck=True)
-    return CheckedChoice(ranked[0], ranked[0], False, previews, 0)
+    return CheckedChoice(ranked[0], ranked[0], False, previews, 0, exhausted=bool(exclude))

@@ -69,7 +69,7 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
                 move = ranked[0]
                 if checked:
                     choice = checked_move(agent, previews, exclude=tried)
-                    if choice.topples and tried:  # only toppling moves besides the tight blocks tried
+                    if choice.exhausted:  # only toppling moves besides the tight blocks tried
                         stuck = True
                         break
                     move, overruled = choice.move, overruled + choice.overruled

@@ -540,7 +540,7 @@ class GameSession:
                 except Exception as exc:  # noqa: BLE001 - the world could not be previewed: it is broken
                     self._simulation_failed(exc, self.tower)
                     return None, "rebuilt"
-                if choice.topples and self._abandoned:  # the rest would topple: it will not
+                if choice.exhausted:  # the rest would topple: it will not
                     return None, ALL_STOPPED
                 # Stuck: its best push that would only stop (a nudge that can free a block), never a topple.
                 move, who, checked = choice.move, "DQN, physics-checked", choice.status()
