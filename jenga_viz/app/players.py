@@ -21,7 +21,7 @@ import random
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import AbstractSet, Any
 
 from jenga_viz.tower import Move, Tower
 
@@ -217,7 +217,7 @@ def q_values(info: AgentInfo, tower: Tower) -> tuple[dict[Move, float] | None, s
 
 
 #: Moves a player will not try again in this position (careful pushes that stopped at a tight block).
-Tried = "frozenset[Move] | set[Move]"
+Tried = AbstractSet[Move]
 
 
 def random_move(tower: Tower, rng: random.Random, exclude: Tried = frozenset()) -> Move | None:
