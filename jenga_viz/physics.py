@@ -20,6 +20,9 @@ Recipe (measurements and reasons in ``docs/physics.md``):
   friction ERP 0.5, 20 solver iterations, warm start 0.6 (a tall stack carries its load
   from step to step), deterministic pair ordering. A tower at rest sleeps; every move
   wakes it. The recipe (:data:`RECIPE`) and why: docs/physics.md.
+* **Moves**: ``teleport`` (the seed's), ``push`` (a fingertip slides the block out at
+  50 mm/s, and can stop carefully when the tower answers) and ``tap`` (the same fingertip
+  at 2 m/s: too quick for friction to drag the blocks above along).
 
 Collapse (see :meth:`PhysicsTower.settle`): a block other than the one in hand tilts more
 than ``TILT_DEG`` (15 degrees), drops more than half a block height below its rest pose,
@@ -46,7 +49,7 @@ from typing import Callable, Literal
 import numpy as np
 import pybullet as p
 
-from .physics_preview import MovePreview, preview_moves
+from .physics_preview import ExtractMode, MovePreview, check_extract_mode, preview_moves
 from .tower import Move, Tower, is_whole, place_on_top
 
 # --- block statistics (real units) ----------------------------------------------
@@ -132,6 +135,11 @@ ABSURD_M = 5.0  #: a pose farther than this from the tower's foot means the simu
 
 # --- push (real units) ----------------------------------------------------------
 PUSH_SPEED = 0.05  #: m/s, steady pusher speed along the block's long axis
+#: m/s, a tap: the block flicked out in about 20 ms. Friction on the block's top face can
+#: speed the tower above it up by at most mu g, so in time t it drags that part at most
+#: mu g t^2 / 2 (under a millimetre here, against 30 mm and more at PUSH_SPEED); measured
+#: speeds in docs/physics.md (*Tap*).
+TAP_SPEED = 2.0
 PUSH_MAX_FORCE = 50.0  #: N, the pusher's strength
 PUSH_BEYOND = 0.004  #: m the block's centre is pushed past the tower's side before the hand takes it ...
 HAND_MARGIN = 0.001  #: ... or, sooner, when its centre is this close to its support's far edge
@@ -557,7 +565,7 @@ class PhysicsTower:
             self._positions_orns()  # the explosion guard
             return frames
 
-    def extract(self, move: Move, mode: Literal["teleport", "push"] = "teleport",
+    def extract(self, move: Move, mode: ExtractMode = "teleport",
                 on_frame: FrameCallback | None = None, fps: float = 30.0, careful: bool = False,
                 on_push: PushCallback | None = None) -> ExtractResult:
         """Pull ``move`` = ``(level, slot)`` out and place it on top, as the rules say.
@@ -566,18 +574,16 @@ class PhysicsTower:
         simulated standing without it, then it is dropped onto the top. ``push``: a
         pusher drives the block out along its long axis at 50 mm/s while the tower reacts
         through friction, recording the peak push force; once clear the block is placed
-        on top. ``careful=True`` (push only) stops as soon as the tower answers: another
-        block moved more than 1 mm or turned more than 2 degrees, or the force passed
-        :data:`CAREFUL_FORCE_N`; the block is left, nudged, in its slot, the rules state
-        does not change and the result says ``abandoned``. ``on_frame(positions, wxyz)``
+        on top. ``tap``: the same push at :data:`TAP_SPEED` (2 m/s), a flick too quick for
+        friction to drag the tower above the block along. ``careful=True`` (push only) stops
+        as soon as the tower answers: another block moved more than 1 mm or turned more than
+        2 degrees, or the force passed :data:`CAREFUL_FORCE_N`; the block is put back in its
+        slot, the rules state does not change and the result says ``abandoned``. ``on_frame(positions, wxyz)``
         is called every ``1/fps`` simulated seconds; during a push ``on_push(position,
         wxyz, force_n)`` gets the pusher's pose and the force at the same times.
         Illegal moves raise ``ValueError`` and change nothing.
         """
-        if mode not in ("teleport", "push"):
-            raise ValueError(f"unknown extract mode {mode!r}: choose 'teleport' or 'push'")
-        if careful and mode != "push":
-            raise ValueError("careful=True is for push moves: a teleport cannot feel the tower")
+        check_extract_mode(mode, careful)
         _check_fps(fps, on_frame=on_frame, on_push=on_push)
         with self._lock:
             self._check_open()
@@ -591,8 +597,9 @@ class PhysicsTower:
             before = self._rest[0].copy(), self._rest[1].copy()
             removed = list(self.tower.levels)
             removed[level] &= ~(1 << slot)
-            if mode == "push":
-                push = self._push(index, on_frame, fps, careful, on_push)
+            if mode in ("push", "tap"):
+                speed = TAP_SPEED if mode == "tap" else PUSH_SPEED
+                push = self._push(index, on_frame, fps, careful, on_push, speed=speed)
             else:
                 push = _PushOutcome(SettleResult(False, 0.0), 0.0, 0.0, None)
             hold = push.result
@@ -702,8 +709,9 @@ class PhysicsTower:
         return width / 2 * math.cos(turn) + length / 2 * math.sin(turn)
 
     def _push(self, index: int, on_frame: FrameCallback | None, fps: float, careful: bool = False,
-              on_push: PushCallback | None = None, back_by: float | None = None) -> "_PushOutcome":
-        """Push body ``index`` out along its long axis (see :meth:`extract`) and retract the pusher.
+              on_push: PushCallback | None = None, back_by: float | None = None,
+              speed: float = PUSH_SPEED) -> "_PushOutcome":
+        """Push body ``index`` out along its long axis at ``speed`` m/s (see :meth:`extract`) and retract the pusher.
 
         ``back_by``: instead push it back into its slot by that many metres, from its other
         end (after an abandoned careful push; never taken by the hand). The caller makes that
@@ -727,7 +735,7 @@ class PhysicsTower:
         p.resetBaseVelocity(pusher, (0, 0, 0), (0, 0, 0), physicsClientId=c)
         distance = self._hand_takes_at(index, pos, orn, axis) if back_by is None else back_by
         r = self._recipe
-        per_step = PUSH_SPEED * r.real_dt
+        per_step = speed * r.real_dt
         total_steps = int(math.ceil((distance + 0.002) / per_step))  # the pusher lags its target a little
         grace = r.steps(0.1)
         window = r.steps(FORCE_SECONDS)
@@ -820,7 +828,7 @@ class PhysicsTower:
         return self._pusher, self._pusher_constraint
 
     # preview ----------------------------------------------------------------------
-    def preview(self, moves: list[Move] | None = None, mode: Literal["teleport", "push"] = "teleport",
+    def preview(self, moves: list[Move] | None = None, mode: ExtractMode = "teleport",
                 careful: bool = False, workers: int | None = None,
                 on_result: Callable[[Move, MovePreview], None] | None = None,
                 cancelled: Callable[[], bool] | None = None, nice: int = 0) -> dict[Move, MovePreview]:
@@ -836,10 +844,7 @@ class PhysicsTower:
         priority by that much. An illegal move, or a collapsed or closed tower, raises ``ValueError``
         and changes nothing. See :mod:`jenga_viz.physics_preview`.
         """
-        if mode not in ("teleport", "push"):
-            raise ValueError(f"unknown extract mode {mode!r}: choose 'teleport' or 'push'")
-        if careful and mode != "push":
-            raise ValueError("careful=True is for push moves: a teleport cannot feel the tower")
+        check_extract_mode(mode, careful)
         with self._lock:
             self._check_open()
             if self.tower.collapsed:

@@ -23,11 +23,25 @@ import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Literal, Protocol
 
 from .tower import Move, is_whole
 
 log = logging.getLogger(__name__)
+
+#: How a block comes out (:meth:`~jenga_viz.physics.PhysicsTower.extract`): lifted out at
+#: once, pushed steadily (the only one that can be careful), or tapped out in a flick.
+ExtractMode = Literal["teleport", "push", "tap"]
+EXTRACT_MODES: tuple[str, ...] = ("teleport", "push", "tap")
+
+
+def check_extract_mode(mode: object, careful: bool) -> None:
+    """Raise ``ValueError`` unless ``mode`` is one of :data:`EXTRACT_MODES` and ``careful`` fits it."""
+    if mode not in EXTRACT_MODES:
+        raise ValueError(f"unknown extract mode {mode!r}: choose {', '.join(map(repr, EXTRACT_MODES))}")
+    if careful and mode != "push":
+        why = "a teleport cannot feel the tower" if mode == "teleport" else "a tap is over before the tower answers"
+        raise ValueError(f"careful=True is for push moves: {why}")
 
 
 class Previewable(Protocol):

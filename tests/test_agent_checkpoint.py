@@ -311,6 +311,28 @@ def test_eval_careful_push_on_pybullet_counts_abandoned_pushes(capsys):
     assert res["max_displacement_mm"] < 2.0
 
 
+def test_eval_tap_on_pybullet_plays_the_optimum_and_refuses_careful(capsys):
+    assert main(["eval", "--physics", "pybullet", "--levels", "5", "--episodes", "2", "--extract", "tap",
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["extract"] == "tap" and res["careful"] is False and res["seeds"] == [0, 1]
+    # Taps get out the blocks a push would stop at: both games go to the optimum.
+    assert res["moves_all"] == [20, 20] == [res["optimum"]] * 2 and res["collapse_rate"] == 0.0
+    assert res["abandoned"] == 0.0 and res["max_displacement_mm"] < 3.0
+    for extract in ("tap", "teleport"):
+        assert main(["eval", "--physics", "pybullet", "--levels", "5", "--extract", extract, "--careful"]) == 2
+        assert "--careful is for --extract push" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # ~60 s: 98 taps on a tower that grows to 50 levels
+def test_an_18_level_tap_game_goes_to_the_optimum(capsys):
+    """Slow pushes stop (careful) or drag the tower at the tight blocks: 31 moves checked,
+    17 plain. Taps get them out: seed 0 plays the rules optimum to the end."""
+    assert main(["eval", "--physics", "pybullet", "--levels", "18", "--extract", "tap", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["moves_all"] == [98] and res["collapse_rate"] == 0.0 and res["optimal_move_rate"] == 1.0
+
+
 @pytest.mark.slow  # 35 s: a 6-level careful-push game played out, previews of every move at its end
 def test_a_stuck_checked_agent_tries_tight_blocks_rather_than_topple_the_tower(capsys):
     """6 levels, seed 0, careful pushes: after 10 moves every push the preview tries would stop

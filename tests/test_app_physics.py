@@ -94,6 +94,31 @@ def test_a_push_shows_the_force_and_a_tight_block_is_stopped(app_factory):
         assert any(re.fullmatch(r"Peak force: \d+\.\d\d N", t) for t in p.markdown())
 
 
+def test_a_tight_block_a_careful_push_stopped_at_comes_out_with_a_tap(app_factory):
+    # 12 levels, seed 0: (6, 0) is tight (above). The page says a tap may do; a tap does.
+    app = app_factory(physics="pybullet", levels=12, extract="push")
+    p, session = connect(app)
+    with p:
+        p.click_node(block_name(session, (6, 0)))
+        p.wait_until(lambda: "Tight block" in p.status(), 30)
+        idle(p, session)
+        assert "or tap it (Extraction: tap)" in p.status()
+        p.set_value("GuiDropdownMessage", "Extraction", "tap")
+        p.wait_until(lambda: session.extract == "tap", 10)
+        p.click_node(block_name(session, (6, 0)))
+        p.wait_until(lambda: "Moves: 1" in p.status(), 30)
+        idle(p, session)
+        assert session.tower.levels[6] == 0b110 and not session.game_over
+        assert "pybullet (tap)" in p.status()
+        assert any(re.fullmatch(r"Peak force: \d+\.\d\d N", t) for t in p.markdown())
+        # The checked agent previews taps: its first choice now is one a tap gets out.
+        first = max(session.agent_info().agent.q_values(session.tower).items(), key=lambda kv: kv[1])[0]
+        p.press("Agent move")
+        p.wait_until(lambda: "Moves: 2" in p.status(), 120)
+        idle(p, session)
+        assert session.moves[-1][0] == first and "physics-checked" in session.moves[-1][1]
+
+
 def test_the_agent_skips_a_move_the_physics_check_rejects(app_factory):
     # The shipped 12-level agent's first choice is (6, 0): tight in this tower (seed 0).
     app = app_factory(physics="pybullet", levels=12, extract="push")

@@ -206,8 +206,44 @@ def test_push_reports_the_pusher_and_the_force_as_it_moves() -> None:
 
 def test_careful_is_only_for_pushes() -> None:
     with PhysicsTower.from_tower(Tower.initial(6), seed=0) as pt:
+        before = pt.poses()[0]
         with pytest.raises(ValueError, match="careful"):
             pt.extract((1, 1), mode="teleport", careful=True)
+        with pytest.raises(ValueError, match="a tap is over before the tower answers"):
+            pt.extract((1, 1), mode="tap", careful=True)
+        with pytest.raises(ValueError, match="'teleport', 'push', 'tap'"):
+            pt.extract((1, 1), mode="flick")
+        with pytest.raises(ValueError, match="careful"):
+            pt.preview([(1, 1)], mode="tap", careful=True)
+        assert pt.tower == Tower.initial(6) and np.array_equal(pt.poses()[0], before)
+
+
+# --- taps ------------------------------------------------------------------------------------
+
+def test_a_tap_gets_out_the_tight_block_a_careful_push_stopped_at() -> None:
+    # Seed 0, 12 levels: (6, 0) carries the level above (a plain push drags the tower 33 mm,
+    # a careful one stops). Flicked out at 2 m/s, friction has ~20 ms to drag that level along.
+    with PhysicsTower.from_tower(Tower.initial(12), seed=0) as pt:
+        assert pt.extract((6, 0), mode="push", careful=True).abandoned
+        tapped = pt.extract((6, 0), mode="tap")
+        assert not tapped.collapsed and not tapped.abandoned, tapped.reason
+        assert tapped.placed == (12, 0) and pt.tower.levels[6] == 0b110
+        assert tapped.max_displacement_mm < 2.0
+        assert tapped.peak_force_n > 0.0 and tapped.pushed_mm > 30.0
+
+
+def test_taps_leave_a_fresh_tower_where_slow_pushes_drag_it() -> None:
+    # Every legal block of a fresh 6-level tower, each from the untouched tower (seed 0):
+    # plain pushes at 50 mm/s topple it or drag another block 5 mm or more (7 of 15, the
+    # tight blocks); taps topple nothing and leave every other block within 2.5 mm.
+    with PhysicsTower.from_tower(Tower.initial(6), seed=0) as pt:
+        pushes = pt.preview(mode="push")
+        taps = pt.preview(mode="tap")
+    assert set(pushes) == set(taps) == set(Tower.initial(6).legal_moves())
+    assert not any(p.collapsed for p in taps.values())
+    assert max(p.max_displacement_mm for p in taps.values()) < 2.5
+    dragged = [m for m, p in pushes.items() if p.collapsed or p.max_displacement_mm > 5.0]
+    assert len(dragged) >= len(pushes) // 3, dragged
 
 
 def test_the_checked_move_does_not_depend_on_how_many_are_previewed_at_once():

@@ -47,7 +47,8 @@ def test_bench_physics_reports_timings_the_preview_and_the_agreement(capsys) -> 
                  "--tall-levels", "4", "--moves", "1", "--push-moves", "1", "--json"]) == 0
     r = _json(capsys)
     assert r["recipe"] == "wood" and r["levels"] == 3 and r["tall_levels"] == 4
-    for key in ("teleport_move_s", "tall_teleport_move_s", "push_move_s", "sim_per_wall_30fps", "preview_all_s"):
+    for key in ("teleport_move_s", "tall_teleport_move_s", "push_move_s", "tap_move_s", "sim_per_wall_30fps",
+                "preview_all_s"):
         assert r[key] > 0, key
     assert r["preview"]["moves"] == len(Tower.initial(3).legal_moves()) and r["preview"]["toppling"] == 0
     legal, safe = r["agreement"]

@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
     from ..physics import PhysicsTower
-    from ..physics_preview import MovePreview
+    from ..physics_preview import ExtractMode, MovePreview
     from ..tower import Move, Tower
 
 #: How many of the network's choices are previewed at a time: one per core, so a round
@@ -50,7 +50,7 @@ class TowerPreviews:
     """:class:`Previews` for a :class:`~jenga_viz.physics.PhysicsTower`, moves played as ``mode`` (and ``careful``)."""
 
     physics: "PhysicsTower"
-    mode: Literal["teleport", "push"] = "teleport"
+    mode: "ExtractMode" = "teleport"
     careful: bool = False
 
     @property

@@ -7,6 +7,7 @@ from typing import Callable
 import numpy as np
 
 from jenga_viz.agent.api import Agent
+from jenga_viz.physics_preview import EXTRACT_MODES
 from jenga_viz.tower import Tower, stability_failure
 
 __all__ = ["evaluate", "play_game"]
@@ -22,7 +23,8 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     ``max_moves`` is exactly one less than before). On pybullet the rules pick the legal
     moves and the solver judges them on the rules state; pybullet decides whether it fell.
 
-    On pybullet, ``extract`` is ``teleport`` or ``push``; pushes are careful unless
+    On pybullet, ``extract`` is ``teleport``, ``push`` or ``tap`` (a push at 2 m/s, never
+    careful); pushes are careful unless
     ``careful=False`` (the page's default): when one stops, the agent tries its next
     choice, and a position where every legal push stops ends the game (``stuck``).
     ``checked``: the agent plays its best move that the physics preview says stands
@@ -35,8 +37,8 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     """
     from jenga_viz.solver import max_moves
 
-    if extract not in ("teleport", "push"):
-        raise ValueError(f"extract must be 'teleport' or 'push', got {extract!r}")
+    if extract not in EXTRACT_MODES:
+        raise ValueError(f"extract must be one of {', '.join(EXTRACT_MODES)}, got {extract!r}")
     careful = extract == "push" if careful is None else bool(careful) and extract == "push"
     tower = Tower.initial(levels, stability)
     physical = None
@@ -49,7 +51,7 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     elif physics != "rules":
         raise ValueError(f"physics must be 'rules' or 'pybullet', got {physics!r}")
     elif checked or extract != "teleport":
-        raise ValueError("--checked and --extract push need --physics pybullet")
+        raise ValueError("--checked and --extract push or tap need --physics pybullet")
     moves = optimal = abandoned = overruled = 0
     collapsed = stuck = False
     displaced = 0.0

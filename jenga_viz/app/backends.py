@@ -21,7 +21,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from jenga_viz.app import geometry as geo
-from jenga_viz.physics_preview import MovePreview
+from jenga_viz.physics_preview import EXTRACT_MODES, MovePreview
 from jenga_viz.tower import Move, Tower, place_on_top
 
 FrameSink = Callable[[np.ndarray, np.ndarray], None]
@@ -31,7 +31,6 @@ PushSink = Callable[[np.ndarray, np.ndarray, float], None]
 PreviewSink = Callable[[Move, MovePreview], None]
 PHYSICS = "pybullet"
 RULES = "rules"
-EXTRACT_MODES = ("teleport", "push")
 #: How long a fall keeps playing after the simulation calls the collapse (real seconds).
 FALL_SECONDS = 1.6
 #: How long the page shows the hand pulling a teleported block out (real seconds).

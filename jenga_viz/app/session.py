@@ -357,7 +357,7 @@ class GameSession:
         if out.abandoned:
             # The tower answered: no move was made (the rules state is unchanged), the block is nudged.
             self._abandoned.add(move)
-            self.note = f"Tight block {fmt_move(move)}: {out.abandoned}. Try another."
+            self.note = f"Tight block {fmt_move(move)}: {out.abandoned}. Try another, or tap it (Extraction: tap)."
             self._new_position()
             self._refresh()
             return out
@@ -400,7 +400,7 @@ class GameSession:
         self._push = (at, q, force)
 
     def _push_move(self) -> bool:
-        return self.backend.name == PHYSICS and self.extract == "push"
+        return self.backend.name == PHYSICS and self.extract in ("push", "tap")
 
     def _new_position(self) -> None:
         """The position changed (a move, a nudge, a new game): older previews are void."""

@@ -3,7 +3,7 @@
 Figures (medians, wall seconds on this machine):
 
 * ``teleport_move_s``: one teleport move including its settle on the 18-level tower (goal <= 0.25 s);
-* ``push_move_s``: the same for a push move;
+* ``push_move_s``: the same for a push move; ``tap_move_s`` for a tap (``--push-moves`` of each);
 * ``sim_per_wall_30fps``: simulated seconds per wall second while producing 30 frames/s
   (above 1 the web app can play a move out in real time);
 * the agreement study: ``--games`` random legal games (uniform over the rules' legal
@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--levels", type=int, default=18, help="tower height (default 18)")
     parser.add_argument("--tall-levels", type=int, default=40, help="the tall tower's height (default 40)")
     parser.add_argument("--moves", type=int, default=12, help="timed teleport moves (default 12)")
-    parser.add_argument("--push-moves", type=int, default=4, help="timed push moves (default 4)")
+    parser.add_argument("--push-moves", type=int, default=4, help="timed push moves, and as many taps (default 4)")
     parser.add_argument("--seed", type=seed_type(), default=0, help="seed for block variation and move choice")
 
 
@@ -242,6 +242,7 @@ def run(args: argparse.Namespace) -> int:
     teleport, teleport_cpu = _timed_moves(Tower.initial(args.levels), args.moves, "teleport", args.seed)
     tall_teleport, tall_teleport_cpu = _timed_moves(tall, args.moves, "teleport", args.seed)
     push, push_cpu = _timed_moves(Tower.initial(args.levels), args.push_moves, "push", args.seed)
+    tap, tap_cpu = _timed_moves(Tower.initial(args.levels), args.push_moves, "tap", args.seed)
     frames = _frames_rate(tall, args.seed)
     preview = _preview_time(Tower.initial(args.levels), args.seed)
     studies = [agreement_study(n, args.levels, args.seed, policy)
@@ -263,6 +264,9 @@ def run(args: argparse.Namespace) -> int:
         "push_move_s": statistics.median(push),
         "push_move_s_all": push,
         "push_move_cpu_s": statistics.median(push_cpu),
+        "tap_move_s": statistics.median(tap),
+        "tap_move_s_all": tap,
+        "tap_move_cpu_s": statistics.median(tap_cpu),
         "sim_per_wall_30fps": frames["moves"]["sim_per_wall"],
         "sim_per_wall_30fps_awake": frames["awake"]["sim_per_wall"],
         "frames": frames,
@@ -283,6 +287,8 @@ def run(args: argparse.Namespace) -> int:
           f"(goal <= 0.5 s); CPU {out['tall_teleport_move_cpu_s']:.3f} s")
     print(f"push move incl. settle: median {out['push_move_s']:.3f} s over {len(push)} moves; "
           f"CPU {out['push_move_cpu_s']:.3f} s")
+    print(f"tap move incl. settle: median {out['tap_move_s']:.3f} s over {len(tap)} moves; "
+          f"CPU {out['tap_move_cpu_s']:.3f} s")
     print(f"simulated s per wall s at 30 frames/s, {args.tall_levels} levels: {out['sim_per_wall_30fps']:.2f} playing "
           f"moves (goal >= 1), {out['sim_per_wall_30fps_awake']:.2f} with every block awake")
     print(f"preview of all {preview['moves']} legal moves ({args.levels} levels, {preview['workers']} workers): "

@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 from jenga_viz.commands.args import seed_type
+from jenga_viz.physics_preview import EXTRACT_MODES
 
 
 #: More games than this is a typo (greedy rules games repeat; a pybullet game takes seconds).
@@ -41,9 +42,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--levels", required=True, help="tower height, or a range such as 3-18")
     parser.add_argument("--checkpoint", type=Path, default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules")
-    parser.add_argument("--extract", choices=("teleport", "push"), default=None,
-                        help="solo, pybullet: how blocks come out (default teleport; pushes are careful unless "
-                             "--no-careful)")
+    parser.add_argument("--extract", choices=EXTRACT_MODES, default=None,
+                        help="solo, pybullet: how blocks come out (default teleport; push: a slow push, careful "
+                             "unless --no-careful; tap: a quick push at 2 m/s)")
     parser.add_argument("--careful", action=argparse.BooleanOptionalAction, default=None,
                         help="solo, push: stop a push when the tower answers, and try the next choice (default on)")
     parser.add_argument("--checked", action="store_true",
@@ -131,6 +132,9 @@ def _check_options(args: argparse.Namespace) -> None:
         for name in ("report", "start"):
             if getattr(args, name) not in (None, False) and args.physics == "pybullet":
                 raise ValueError(f"{_flag(name)} is for the rules engine: leave it out with --physics pybullet")
+    if args.mode == "solo" and args.careful is not None and args.extract != "push":
+        raise ValueError(f"--{'' if args.careful else 'no-'}careful is for --extract push (a teleport cannot feel "
+                         "the tower, and a tap is over before it answers): leave it out")
     for name, default in mine.items():
         if getattr(args, name) is None:
             setattr(args, name, default)
