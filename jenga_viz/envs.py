@@ -17,6 +17,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from jenga_viz.physics_preview import EXTRACT_MODES
 from jenga_viz.tower import (
     SLOT_BITS,
     STABILITY_MODELS,
@@ -280,6 +281,9 @@ class JengaEnv(gymnasium.Env):
     * ``render_mode`` (None | "ansi"): "ansi" makes :meth:`render` return the tower as text.
     * ``physics_seed_variation`` (bool, default True): pybullet only, per-block size and
       friction variation (seeded from ``reset(seed=...)``).
+    * ``extract`` ("teleport" | "push" | "tap", default "teleport"): pybullet only, how a
+      block comes out (:meth:`jenga_viz.physics.PhysicsTower.extract`): lifted out, pushed
+      at 50 mm/s (tight blocks drag the tower), or tapped out at 2 m/s.
 
     ``info`` always holds ``action_mask``, ``moves``, ``illegal``, ``goal``, ``fell`` and
     ``reason``; the position itself is ``env.unwrapped.tower`` (``.layout()`` for its notation).
@@ -292,9 +296,13 @@ class JengaEnv(gymnasium.Env):
 
     def __init__(self, levels: int = 18, stability: str = "zwick", physics: str = "rules",
                  reward: str | Any = "local", observation: str = "occupancy",
-                 render_mode: str | None = None, physics_seed_variation: bool = True) -> None:
+                 render_mode: str | None = None, physics_seed_variation: bool = True,
+                 extract: str = "teleport") -> None:
         self._game = _Game(levels, stability, observation)
         self.physics = _check_choice("physics", physics, PHYSICS)
+        self.extract = _check_choice("extract mode", extract, EXTRACT_MODES)
+        if physics == "rules" and extract != "teleport":
+            raise ValueError(f"extract={extract!r} is for physics='pybullet': the rules engine has no blocks to push")
         self._rules = physics == "rules"
         self.reward_config = reward_config(reward)
         if render_mode is not None:
@@ -386,7 +394,7 @@ class JengaEnv(gymnasium.Env):
             return Outcome(True, True, False, reason)
         move = game.move_of(action)
         before = game.tower
-        result = self._sim.extract(move)
+        result = self._sim.extract(move, mode=self.extract)
         # PhysicsTower keeps its rules state in step with the simulation's verdict: the
         # block is placed when the tower stood, and collapsed is the physics' call.
         after = self._sim.tower

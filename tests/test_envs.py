@@ -419,3 +419,23 @@ def test_pybullet_env_passes_the_checker_and_plays_out() -> None:
         assert term and (r == -10.0) == info["fell"] and (r == 10.0) == info["goal"]
     finally:
         env.close()
+
+def test_pybullet_env_taps_blocks_out_and_refuses_a_bad_extract_mode() -> None:
+    from jenga_viz.agent.api import Agent, default_checkpoint
+
+    with pytest.raises(ValueError, match="unknown extract mode 'flick'"):
+        JengaEnv(levels=3, physics="pybullet", extract="flick")
+    with pytest.raises(ValueError, match="is for physics='pybullet'"):
+        JengaEnv(levels=3, extract="tap")
+    agent = Agent.load(default_checkpoint(5), levels=5)
+    env = gymnasium.make("jenga_viz/Jenga-v0", levels=5, physics="pybullet", extract="tap").unwrapped
+    try:
+        _, info = env.reset(seed=0)
+        for _ in range(25):  # the shipped agent, every block tapped out: the optimum (20), then the goal
+            _, r, term, _, info = env.step(action_index(agent.best_move(env.tower), env.h_max))
+            if term:
+                break
+        assert term and info["goal"] and not info["fell"] and info["moves"] == 20 and r == 10.0
+    finally:
+        env.close()
+
