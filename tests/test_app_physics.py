@@ -103,8 +103,11 @@ def test_a_tight_block_a_careful_push_stopped_at_comes_out_with_a_tap(app_factor
         p.wait_until(lambda: "Tight block" in p.status(), 30)
         idle(p, session)
         assert "or tap it (Extraction: tap)" in p.status()
+        assert not session.panels.careful.disabled
         p.set_value("GuiDropdownMessage", "Extraction", "tap")
         p.wait_until(lambda: session.extract == "tap", 10)
+        idle(p, session)
+        assert session.panels.careful.disabled  # a tap cannot stop halfway
         p.click_node(block_name(session, (6, 0)))
         p.wait_until(lambda: "Moves: 1" in p.status(), 30)
         idle(p, session)

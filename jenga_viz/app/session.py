@@ -265,6 +265,7 @@ class GameSession:
         self.panels.status.content = self._status_text()
         self.panels.layout.value = t.layout()
         self.panels.undo.disabled = not self.history
+        self.panels.careful.disabled = self.extract != "push"  # a teleport or a tap cannot stop halfway
         self.scene.follow_tower(t.height)
         if self.q_overlay:
             self._paint_q()
