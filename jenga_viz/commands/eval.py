@@ -169,8 +169,9 @@ def run(args: argparse.Namespace) -> int:
                   f"moves (optimum {res['optimum']}); collapse rate {res['collapse_rate']:.2f}; "
                   f"optimal moves {100 * res['optimal_move_rate']:.1f}% [{args.physics}, {args.episodes} games]"
                   + (f"; {res['extract']}{' careful' if res['careful'] else ''}{', checked' if res['checked'] else ''}"
-                     f": abandoned pushes {res['abandoned']:.1f}/game, largest displacement of another block "
-                     f"{res['max_displacement_mm']:.1f} mm" if args.physics == "pybullet" else ""))
+                     + (f": abandoned pushes {res['abandoned']:.1f}/game," if res["extract"] == "push" else ":")
+                     + f" largest displacement of another block {res['max_displacement_mm']:.1f} mm"
+                     if args.physics == "pybullet" else ""))
     if args.json:
         print(json.dumps(results[0] if len(results) == 1 else results))
     return 0
