@@ -60,6 +60,20 @@ def test_bench_physics_reports_timings_the_preview_and_the_agreement(capsys) -> 
     # standing moves is longer than the exact optimum (8).
     assert safe["zwick_agreement"] == 1.0 and 0 < safe["game_lengths"][0] <= 8
     assert r["deep_agreement"] == 1.0  # per move, over the safe and longest-line games
+    assert legal["extract"] == safe["extract"] == "teleport"
+
+
+def test_the_agreement_study_plays_its_games_with_taps() -> None:
+    from jenga_viz.benchmarks.physics import agreement_study
+
+    study = agreement_study(1, 5, 0, "longest", "tap")
+    # Along the solver's longest line every tap stands (the 5-level optimum, 20 moves); then
+    # only toppling moves are left, and pybullet topples the 21st too: every move agreed.
+    assert study["extract"] == "tap" and study["game_lengths"] == [21]
+    assert study["confusion"]["zwick"] == {"rules_stood_physics_stood": 20, "rules_fell_physics_fell": 1}
+    assert study["zwick_agreement"] == study["com_agreement"] == 1.0
+    with pytest.raises(ValueError, match="unknown extract mode"):
+        agreement_study(1, 3, 0, "safe", "flick")
 
 
 def test_eval_versus_against_itself_and_the_per_height_report(capsys) -> None:

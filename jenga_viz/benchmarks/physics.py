@@ -24,6 +24,7 @@ from collections import defaultdict
 
 import numpy as np
 
+from ..physics_preview import EXTRACT_MODES
 from ..tower import Tower, pattern_to_digits
 from jenga_viz.commands.args import seed_type
 
@@ -40,6 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--moves", type=int, default=12, help="timed teleport moves (default 12)")
     parser.add_argument("--push-moves", type=int, default=4, help="timed push moves, and as many taps (default 4)")
     parser.add_argument("--seed", type=seed_type(), default=0, help="seed for block variation and move choice")
+    parser.add_argument("--extract", choices=EXTRACT_MODES, default="teleport",
+                        help="how the agreement study's games take blocks out (default teleport; push is a plain push)")
 
 
 def _timed_moves(tower: Tower, count: int, mode: str, seed: int) -> tuple[list[float], list[float]]:
@@ -140,8 +143,10 @@ def _band(height: int) -> str | None:
     return next((label for label, lo, hi in HEIGHT_BANDS if lo <= height <= hi), None)
 
 
-def agreement_study(games: int, levels: int, seed: int, policy: str = "legal") -> dict:
+def agreement_study(games: int, levels: int, seed: int, policy: str = "legal", extract: str = "teleport") -> dict:
     """Play ``games`` random games in pybullet; judge every move by the zwick and com rules too.
+
+    Every move is played as ``extract`` (``teleport``, a plain ``push`` or a ``tap``).
 
     ``policy="legal"`` picks uniformly among the rules' legal moves (toppling ones
     included), so games are short; ``"safe"`` picks among zwick-safe moves while there are
@@ -182,7 +187,7 @@ def agreement_study(games: int, levels: int, seed: int, policy: str = "legal") -
                 height = len(pt.tower.levels)
                 verdicts = {m: Tower(pt.tower.levels, m).play(move).collapsed for m in agree}
                 before = pt.tower.layout()
-                result = pt.extract(move)
+                result = pt.extract(move, mode=extract)
                 if any(v != result.collapsed for v in verdicts.values()) and len(disagreements) < 12:
                     disagreements.append({"layout": before, "move": list(move), "pybullet_fell": result.collapsed,
                                           "zwick_fell": verdicts["zwick"], "com_fell": verdicts["com"],
@@ -210,7 +215,7 @@ def agreement_study(games: int, levels: int, seed: int, policy: str = "legal") -
                     "zwick_agreement": r["zwick_agree"] / r["moves"], "com_agreement": r["com_agree"] / r["moves"]}
                 for k, r in sorted(table.items())}
 
-    return {"policy": policy, "games": games, "moves": moves, "wall_seconds": wall,
+    return {"policy": policy, "extract": extract, "games": games, "moves": moves, "wall_seconds": wall,
             "mean_game_length": statistics.fmean(game_lengths) if game_lengths else 0.0,
             "game_lengths": game_lengths,
             "zwick_agreement": agree["zwick"] / moves if moves else float("nan"),
@@ -245,7 +250,7 @@ def run(args: argparse.Namespace) -> int:
     tap, tap_cpu = _timed_moves(Tower.initial(args.levels), args.push_moves, "tap", args.seed)
     frames = _frames_rate(tall, args.seed)
     preview = _preview_time(Tower.initial(args.levels), args.seed)
-    studies = [agreement_study(n, args.levels, args.seed, policy)
+    studies = [agreement_study(n, args.levels, args.seed, policy, args.extract)
                for n, policy in ((args.games, "legal"), (args.safe_games, "safe"), (args.longest_games, "longest"))
                if n]
     deep = [s for s in studies if s["policy"] != "legal"]
@@ -295,7 +300,7 @@ def run(args: argparse.Namespace) -> int:
           f"median {preview['wall_s']:.2f} s (goal <= 1 s); {preview['one_worker_s_per_move']:.3f} s per move "
           f"in one worker")
     for study in studies:
-        print(f"agreement over {study['games']} {study['policy']}-move games, {study['moves']} moves "
+        print(f"agreement over {study['games']} {study['policy']}-move games ({study['extract']}), {study['moves']} moves "
               f"({study['wall_seconds']:.0f} s): zwick {study['zwick_agreement']:.1%}, com {study['com_agreement']:.1%}")
         for title, table in (("level left", study["per_pattern_left"]), ("height", study["per_height_band"])):
             print(f"{title:>10} {'moves':>6} {'pybullet fell':>13} {'zwick agrees':>12} {'com agrees':>10}")
