@@ -742,14 +742,14 @@ class PhysicsTower:
         frame_every = r.steps_per_second / fps
         others = np.arange(len(self._bodies)) != index
         forces: list[float] = []
-        state = {"peak": 0.0, "moved": 0.0, "abandoned": None, "next_frame": 0.0}
+        state = {"peak": 0.0, "moved": 0.0, "abandoned": None, "next_frame": 0.0, "force": 0.0}
 
         def drive(step: int) -> bool:
             target = begin + axis * per_step * min(step, total_steps)
             p.changeConstraint(cid, jointChildPivot=(target * self._scale).tolist(), jointChildFrameOrientation=porn,
                                maxForce=PUSH_MAX_FORCE, physicsClientId=c)
             forces.append(sum(cp[9] for cp in p.getContactPoints(pusher, b, physicsClientId=c)))
-            force = sum(forces[-window:]) / len(forces[-window:])
+            state["force"] = force = sum(forces[-window:]) / len(forces[-window:])
             if len(forces) >= window:
                 state["peak"] = max(state["peak"], force)
             x, _ = p.getBasePositionAndOrientation(b, physicsClientId=c)
@@ -770,6 +770,9 @@ class PhysicsTower:
         drive(0)
         result, _ = self._run((total_steps + grace + 1) * r.real_dt, index, on_frame, fps, per_step=drive,
                               early_stop=False)
+        if on_push is not None:  # where the push ended: a tap is over before its second frame
+            at, q = p.getBasePositionAndOrientation(pusher, physicsClientId=c)
+            on_push(np.array(at) / self._scale, np.array([q[3], q[0], q[1], q[2]]), state["force"])
         # The pusher goes back out of the way (a careful player's finger comes off the block).
         p.setCollisionFilterPair(pusher, b, -1, -1, 0, physicsClientId=c)
         p.resetBasePositionAndOrientation(pusher, (0, 0, -10 * self._scale), porn, physicsClientId=c)

@@ -95,31 +95,33 @@ def test_a_push_shows_the_force_and_a_tight_block_is_stopped(app_factory):
 
 
 def test_a_tight_block_a_careful_push_stopped_at_comes_out_with_a_tap(app_factory):
-    # 12 levels, seed 0: (6, 0) is tight (above). The page says a tap may do; a tap does.
+    # 12 levels, seed 0: (6, 0) is tight (above) and the shipped agent's first choice.
     app = app_factory(physics="pybullet", levels=12, extract="push")
     p, session = connect(app)
     with p:
         p.click_node(block_name(session, (6, 0)))
         p.wait_until(lambda: "Tight block" in p.status(), 30)
         idle(p, session)
-        assert "or tap it (Extraction: tap)" in p.status()
-        assert not session.panels.careful.disabled
+        assert "or tap it (Extraction: tap)" in p.status() and not session.panels.careful.disabled
         p.set_value("GuiDropdownMessage", "Extraction", "tap")
         p.wait_until(lambda: session.extract == "tap", 10)
         idle(p, session)
         assert session.panels.careful.disabled  # a tap cannot stop halfway
-        p.click_node(block_name(session, (6, 0)))
-        p.wait_until(lambda: "Moves: 1" in p.status(), 30)
-        idle(p, session)
-        assert session.tower.levels[6] == 0b110 and not session.game_over
-        assert "pybullet (tap)" in p.status()
-        assert any(re.fullmatch(r"Peak force: \d+\.\d\d N", t) for t in p.markdown())
-        # The checked agent previews taps: its first choice now is one a tap gets out.
-        first = max(session.agent_info().agent.q_values(session.tower).items(), key=lambda kv: kv[1])[0]
+        # The agent, checking taps now, takes the block the push stopped at: a tap gets it out.
         p.press("Agent move")
-        p.wait_until(lambda: "Moves: 2" in p.status(), 120)
+        p.wait_until(lambda: "Moves: 1" in p.status(), 120)
         idle(p, session)
-        assert session.moves[-1][0] == first and "physics-checked" in session.moves[-1][1]
+        assert session.moves[-1][0] == (6, 0) and "physics-checked" in session.moves[-1][1]
+        assert "overruled" not in p.status() and session.tower.levels[6] == 0b110
+        # (6, 2) stops a careful push too in this tower (above); tapped by hand, it comes out.
+        p.click_node(block_name(session, (6, 2)))
+        p.wait_until(lambda: "Moves: 2" in p.status(), 30)
+        idle(p, session)
+        assert session.tower.levels[6] == 0b010 and not session.game_over and "pybullet (tap)" in p.status()
+        assert any(re.fullmatch(r"Peak force: \d+\.\d\d N", t) for t in p.markdown())
+        p.set_value("GuiCheckboxMessage", "Risk", True)
+        p.wait_until(lambda: re.fullmatch(r"Preview: \d+ of \d+ moves topple", risk_line(p)) is not None, 60)
+        assert "would stop" not in session.panels.risk_legend.content  # a tap never stops
 
 
 def test_the_agent_skips_a_move_the_physics_check_rejects(app_factory):

@@ -628,7 +628,7 @@ class GameSession:
             else:
                 colours.append(RISK_PENDING if move in legal and got is None else GREY)
         self.scene.set_colours(colours)
-        push = self._push_move() and self.careful
+        push = self.extract == "push" and self.careful  # only a careful push can stop at a tight block
         if self.game_over:
             line = "Preview: the game is over."
         else:
@@ -842,6 +842,7 @@ class GameSession:
         with self.busy:  # the backend is not touched mid-move
             if hasattr(self.backend, "extract_mode"):
                 self.backend.extract_mode = mode
+            self._abandoned = set()  # a block a careful push stopped at may come out another way
         self._new_position()  # a push previews differently from a teleport
         self._refresh()
 
@@ -854,6 +855,7 @@ class GameSession:
         with self.busy:  # the backend is not touched mid-move
             if hasattr(self.backend, "careful"):
                 self.backend.careful = careful
+            self._abandoned = set()  # pushed through, a block that stopped comes out
         self._new_position()
         self._refresh()
 

@@ -88,14 +88,15 @@ def _versus(args: argparse.Namespace, heights: list[int]) -> int:
     return 0
 
 
-def _game_progress(levels: int, episodes: int):
+def _game_progress(levels: int, episodes: int, extract: str):
     """A per-game progress line on stderr (stdout stays clean for --json): pybullet games take minutes."""
     start = time.perf_counter()
 
     def report(index: int, seed: int, game: dict) -> None:
         end = "collapsed" if game["collapsed"] else ("stuck" if game.get("stuck") else "stood")
+        pushes = f"{game['abandoned']} abandoned pushes, " if extract == "push" else ""
         print(f"[{levels} levels] game {index + 1}/{episodes} (seed {seed}): {game['moves']} moves, {end}; "
-              f"{game['abandoned']} abandoned pushes, {game['overruled']} overruled, largest displacement of "
+              f"{pushes}{game['overruled']} overruled, largest displacement of "
               f"another block {game['max_displacement_mm']:.1f} mm ({time.perf_counter() - start:.0f} s)",
               file=sys.stderr, flush=True)
 
@@ -161,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
         agent = Agent.load(path, levels=levels, kind="solo")
         res = evaluate(agent, levels, episodes=args.episodes, physics=args.physics, seed=args.seed,
                        extract=args.extract, careful=args.careful, checked=args.checked,
-                       on_game=_game_progress(levels, args.episodes) if args.physics == "pybullet" else None)
+                       on_game=_game_progress(levels, args.episodes, args.extract) if args.physics == "pybullet" else None)
         res["checkpoint"] = str(path)
         results.append(res)
         if not args.json:
