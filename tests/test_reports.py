@@ -51,6 +51,7 @@ def test_bench_physics_reports_timings_the_preview_and_the_agreement(capsys) -> 
                 "preview_all_s"):
         assert r[key] > 0, key
     assert r["preview"]["moves"] == len(Tower.initial(3).legal_moves()) and r["preview"]["toppling"] == 0
+    assert r["preview"]["tap_wall_s"] > 0
     legal, safe = r["agreement"]
     assert (legal["policy"], safe["policy"]) == ("legal", "safe")
     for study in (legal, safe):

@@ -116,7 +116,8 @@ def _frames_rate(tower: Tower, seed: int, moves: int = 6, fps: float = 30.0) -> 
 
 
 def _preview_time(tower: Tower, seed: int, repeats: int = 3) -> dict:
-    """Wall seconds to preview every legal move of ``tower`` (one worker per core), and per move in one process."""
+    """Wall seconds to preview every legal move of ``tower`` (one worker per core), and per move in one process;
+    ``tap_wall_s``: every legal move previewed as a tap, once (what the page's Risk overlay costs with taps)."""
     from ..physics import PhysicsTower
 
     walls = []
@@ -130,8 +131,11 @@ def _preview_time(tower: Tower, seed: int, repeats: int = 3) -> dict:
         start = time.perf_counter()
         pt.preview(pt.tower.legal_moves()[:6], workers=1)
         one = (time.perf_counter() - start) / 6
+        start = time.perf_counter()
+        pt.preview(mode="tap")
+        tap = time.perf_counter() - start
     return {"moves": moves, "toppling": toppling, "wall_s": statistics.median(walls), "wall_s_all": walls,
-            "workers": os.cpu_count(), "one_worker_s_per_move": one}
+            "workers": os.cpu_count(), "one_worker_s_per_move": one, "tap_wall_s": tap}
 
 
 #: Height bands of the deep agreement study: (label, lowest, highest) tower height in levels.
@@ -298,7 +302,7 @@ def run(args: argparse.Namespace) -> int:
           f"moves (goal >= 1), {out['sim_per_wall_30fps_awake']:.2f} with every block awake")
     print(f"preview of all {preview['moves']} legal moves ({args.levels} levels, {preview['workers']} workers): "
           f"median {preview['wall_s']:.2f} s (goal <= 1 s); {preview['one_worker_s_per_move']:.3f} s per move "
-          f"in one worker")
+          f"in one worker; as taps {preview['tap_wall_s']:.2f} s")
     for study in studies:
         print(f"agreement over {study['games']} {study['policy']}-move games ({study['extract']}), {study['moves']} moves "
               f"({study['wall_seconds']:.0f} s): zwick {study['zwick_agreement']:.1%}, com {study['com_agreement']:.1%}")
