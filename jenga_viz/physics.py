@@ -138,7 +138,7 @@ PUSH_SPEED = 0.05  #: m/s, steady pusher speed along the block's long axis
 #: m/s, a tap: the block flicked out in about 20 ms. Friction on the block's top face can
 #: speed the tower above it up by at most mu g, so in time t it drags that part at most
 #: mu g t^2 / 2 (under a millimetre here, against 30 mm and more at PUSH_SPEED); measured
-#: speeds in docs/physics.md (*Tap*).
+#: speeds in docs/physics.md (*Moves*, the tap).
 TAP_SPEED = 2.0
 PUSH_MAX_FORCE = 50.0  #: N, the pusher's strength
 PUSH_BEYOND = 0.004  #: m the block's centre is pushed past the tower's side before the hand takes it ...
