@@ -222,14 +222,14 @@ def versus_on(app_factory, opponent: str, layout: str):
     return p, session
 
 
-def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_factory, monkeypatch):
+def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_factory):
     """Versus on careful pushes: a push of yours that stops at a tight block is no move (the agent
     used to take its turn all the same); when every push the agent tries stops, it cannot finish
-    its turn and you win (this layout, seed 0: after you pull (4, 1), all 8 stop; tries are not
-    capped at six here, so the turn is played out)."""
+    its turn and you win (this layout, seed 0: after you pull (4, 1), all 8 stop; the agent's
+    turn is not capped at Agent move's six tries, so it is played out)."""
     from jenga_viz.app import session as session_module
 
-    monkeypatch.setattr(session_module, "MAX_AGENT_TRIES", 20)
+    assert session_module.MAX_AGENT_TRIES < 8  # the cap that Agent move has and the turn must not
     p, session = versus_on(app_factory, "DQN", TIGHT_LAYOUT)
     with p:
         p.click_node(block_name(session, (0, 1)))  # tight: stops, and it is still your turn
@@ -242,17 +242,18 @@ def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_fac
         assert len(session._abandoned) == 8  # it tried every one
 
 
-def test_in_versus_an_opponent_whose_pushes_all_stop_says_so_and_it_is_your_turn(app_factory, monkeypatch):
+def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_factory, monkeypatch):
     """The same position for the random opponent (no physics check): after you pull (4, 1) every
-    push it could try stops at a tight block. With one try allowed, that try stops: the page
-    says so (it used to pass the turn back in silence)."""
+    push it could try stops at a tight block. There is no pass in Jenga: even with Agent move's
+    cap at one try, the opponent's turn goes on through all 8 and, stuck, it loses (it used to
+    pass the turn back after six stopped pushes: "Your turn again")."""
     from jenga_viz.app import session as session_module
 
     monkeypatch.setattr(session_module, "MAX_AGENT_TRIES", 1)
     p, session = versus_on(app_factory, "random", TIGHT_LAYOUT)
     with p:
         p.click_node(block_name(session, (4, 1)))
-        idle(p, session, lambda: "Your turn again" in p.status(), 60)
-        assert "careful pushes all stopped" in p.status() and [who for _, who in session.moves] == ["you"]
-        assert session.game_over is None and not session.tower.collapsed
-
+        idle(p, session, lambda: "you win" in p.status(), 120)
+        assert "Your turn again" not in p.status() and [who for _, who in session.moves] == ["you"]
+        assert session.game_over == f"{session_module.ALL_STOPPED} It cannot finish its turn: you win"
+        assert len(session._abandoned) == 8 and not session.tower.collapsed

@@ -30,7 +30,9 @@ from jenga_viz.app.training import TrainingState
 from jenga_viz.tower import Move, Tower, versus_outcome
 
 DISPLAY_FPS = 30.0
-#: An agent whose careful push stopped tries its next choice, this many moves at most.
+#: An agent whose careful push stopped tries its next choice, this many moves at most a press of
+#: Agent move (the page answers in seconds; press again for more). The Versus opponent's own turn
+#: is not capped: it cannot pass, so it tries until a block comes out or none is left to try.
 MAX_AGENT_TRIES = 6
 #: What the page says when every legal push in this position has stopped at a tight block (or would topple).
 ALL_STOPPED = "The agent is stuck: every block it could pull has stopped at a tight block or would topple the tower."
@@ -469,7 +471,8 @@ class GameSession:
     def _opponent_turn(self) -> None:
         """The agent's turn in Versus; the status then says whether it kept a winning position."""
         before = self.tower
-        out, checked = self._agent_plays(versus=True)
+        # No pass in Jenga: the turn goes on until a block comes out, or none is left to try.
+        out, checked = self._agent_plays(versus=True, tries=None)
         if out is None and checked == "no move":
             self.game_over = "The agent has no legal move: you win"
             self._refresh()
@@ -478,10 +481,7 @@ class GameSession:
             self.game_over = f"{checked} It cannot finish its turn: you win"
             self._refresh()
             return
-        if out is not None and out.abandoned:  # every push it tried stopped: say so, and it is your turn
-            self.note = f"{checked} Your turn again."
-            self._refresh()
-        elif out is not None:
+        if out is not None:
             self.note = " ".join(filter(None, [self.note, checked, players.value_kept_note(before, self.tower)]))
             self._refresh()
 
@@ -519,18 +519,21 @@ class GameSession:
                 return info.agent
         return self.agent_info().agent
 
-    def _agent_plays(self, versus: bool, strength: str | None = None) -> tuple[MoveOutcome | None, str]:
+    def _agent_plays(self, versus: bool, strength: str | None = None,
+                     tries: int | None = MAX_AGENT_TRIES) -> tuple[MoveOutcome | None, str]:
         """The agent's move, played; caller holds ``busy``. Returns the outcome and what the physics check did.
 
         In pybullet games the network's best move that the preview says stands is played
         (its top few are previewed in copies of the world); when a careful push is
-        abandoned all the same, it tries its next choice. Elsewhere: the greedy move (or
+        abandoned all the same, it tries its next choice, ``tries`` moves at most (None: until
+        one comes out or every legal one has stopped). Elsewhere: the greedy move (or
         the random player / the solver, by ``strength``). ``(None, "no move")``: none legal;
         ``(None, ALL_STOPPED)``: every push it could try here has stopped (or the rest would topple).
         """
         strength = strength or (self.strength if versus else "DQN")
         network = self._network(versus, strength)
-        for _ in range(MAX_AGENT_TRIES):
+        # A stopped push joins _abandoned and is never tried again here, so the legal moves bound the tries.
+        for _ in range(len(self.tower.legal_moves()) + 1 if tries is None else tries):
             if network is not None and self.backend.name == PHYSICS:
                 # Previews take a few tenths of a second: say so at once, so the click is answered.
                 self._say_meanwhile("The agent is checking its top choices in the physics before it moves…")
