@@ -8,6 +8,7 @@ says topples; the tower grows out of the picture.
 
 from __future__ import annotations
 
+import json
 import re
 
 import pytest
@@ -252,8 +253,18 @@ def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_fa
     monkeypatch.setattr(session_module, "MAX_AGENT_TRIES", 1)
     p, session = versus_on(app_factory, "random", TIGHT_LAYOUT)
     with p:
+        mark = p.mark()
         p.click_node(block_name(session, (4, 1)))
         idle(p, session, lambda: "you win" in p.status(), 120)
+        # Every status the tab was sent while it tried said how far it had got (not "Try another" to you).
+        sent = [json.dumps(r.message) for r in p.received[mark:] if r.message["type"] == "GuiUpdateMessage"]
+        tries = [int(n) for text in sent for n in re.findall(r"for the agent \(random\): .*? It tries another "
+                                                                 r"\((\d+) stopped", text)]
+        # (viser may drop a status the next one overwrites at once, as the game's end does the 8th)
+        seen = sorted(set(tries))
+        assert seen[0] == 1 and len(seen) >= 4 and seen[-1] <= 8, tries
+        assert not any("Try another" in text for text in sent)
         assert "Your turn again" not in p.status() and [who for _, who in session.moves] == ["you"]
         assert session.game_over == f"{session_module.ALL_STOPPED} It cannot finish its turn: you win"
         assert len(session._abandoned) == 8 and not session.tower.collapsed
+        assert "8 careful pushes stopped at tight blocks in this position." in p.status()

@@ -360,7 +360,11 @@ class GameSession:
         if out.abandoned:
             # The tower answered: no move was made (the rules state is unchanged), the block is nudged.
             self._abandoned.add(move)
-            self.note = f"Tight block {fmt_move(move)}: {out.abandoned}. Try another, or tap it (Extraction: tap)."
+            if who == "you":
+                self.note = f"Tight block {fmt_move(move)}: {out.abandoned}. Try another, or tap it (Extraction: tap)."
+            else:  # the agent's turn goes on: say how far it has got, not what the user should do
+                self.note = (f"Tight block {fmt_move(move)} for {who}: {out.abandoned}. "
+                             f"It tries another ({len(self._abandoned)} stopped in this position so far).")
             self._new_position()
             self._refresh()
             return out
@@ -479,6 +483,7 @@ class GameSession:
             return
         if out is None and checked == ALL_STOPPED:
             self.game_over = f"{checked} It cannot finish its turn: you win"
+            self.note = f"{len(self._abandoned)} careful pushes stopped at tight blocks in this position."
             self._refresh()
             return
         if out is not None:
