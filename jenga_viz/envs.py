@@ -281,9 +281,10 @@ class JengaEnv(gymnasium.Env):
     * ``render_mode`` (None | "ansi"): "ansi" makes :meth:`render` return the tower as text.
     * ``physics_seed_variation`` (bool, default True): pybullet only, per-block size and
       friction variation (seeded from ``reset(seed=...)``).
-    * ``extract`` ("teleport" | "push" | "tap", default "teleport"): pybullet only, how a
+    * ``extract`` ("teleport" | "push" | "tap" | "feel", default "teleport"): pybullet only, how a
       block comes out (:meth:`jenga_viz.physics.PhysicsTower.extract`): lifted out, pushed
-      at 50 mm/s (tight blocks drag the tower), or tapped out at 2 m/s.
+      at 50 mm/s (tight blocks drag the tower), tapped out at 2 m/s, or felt (a careful
+      push, and a tap when it stops).
 
     ``info`` always holds ``action_mask``, ``moves``, ``illegal``, ``goal``, ``fell`` and
     ``reason``; the position itself is ``env.unwrapped.tower`` (``.layout()`` for its notation).

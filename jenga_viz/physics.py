@@ -40,6 +40,7 @@ same verdicts and poses bit for bit (on the same machine and pybullet build).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -171,6 +172,7 @@ class ExtractResult:
     careful push stopped because the tower answered (the block stays in its slot, the
     rules state is unchanged); ``pushed_mm`` is how far the block was pushed.
     ``max_displacement_mm`` is the largest displacement of any other block by the move.
+    ``tapped``: a feel move whose careful push stopped, so the block was tapped out.
     """
 
     collapsed: bool
@@ -185,6 +187,7 @@ class ExtractResult:
     abandoned: bool = False
     pushed_mm: float = 0.0
     max_displacement_mm: float = 0.0
+    tapped: bool = False
 
 
 @dataclass(frozen=True)
@@ -575,7 +578,9 @@ class PhysicsTower:
         pusher drives the block out along its long axis at 50 mm/s while the tower reacts
         through friction, recording the peak push force; once clear the block is placed
         on top. ``tap``: the same push at :data:`TAP_SPEED` (2 m/s), a flick too quick for
-        friction to drag the tower above the block along. ``careful=True`` (push only) stops
+        friction to drag the tower above the block along. ``feel``: a careful push, and when
+        it stops, a tap from the slot it was put back in (a skilled player's feel, then flick;
+        the result says ``tapped``). ``careful=True`` (push only) stops
         as soon as the tower answers: another block moved more than 1 mm or turned more than
         2 degrees, or the force passed :data:`CAREFUL_FORCE_N`; the block is put back in its
         slot, the rules state does not change and the result says ``abandoned``. ``on_frame(positions, wxyz)``
@@ -590,6 +595,8 @@ class PhysicsTower:
             why = self.tower.forbidden_reason(move)
             if why is not None:
                 raise ValueError(f"illegal move {move!r}: {why}")
+            if mode == "feel":
+                return self._feel(move, on_frame, fps, on_push)
             level, slot = int(move[0]), int(move[1])
             start = time.perf_counter()
             rules_collapsed = self.tower.play((level, slot)).collapsed
@@ -597,7 +604,7 @@ class PhysicsTower:
             before = self._rest[0].copy(), self._rest[1].copy()
             removed = list(self.tower.levels)
             removed[level] &= ~(1 << slot)
-            if mode in ("push", "tap"):
+            if mode != "teleport":  # push or tap (feel is played by _feel)
                 speed = TAP_SPEED if mode == "tap" else PUSH_SPEED
                 push = self._push(index, on_frame, fps, careful, on_push, speed=speed)
             else:
@@ -637,6 +644,13 @@ class PhysicsTower:
     def _result(self, collapsed: bool, index: int, before: tuple[np.ndarray, np.ndarray], push: "_PushOutcome",
                 sim: float, start: float, rules_collapsed: bool, reason: str | None, placed: Move | None,
                 drift: float, abandoned: bool = False) -> ExtractResult:
+        moved, displaced = self._moved_since(before, index)
+        return ExtractResult(collapsed, moved, float(push.peak_force_n), sim,
+                             time.perf_counter() - start, rules_collapsed, reason, placed, drift,
+                             abandoned, push.pushed_m * 1e3, displaced)
+
+    def _moved_since(self, before: tuple[np.ndarray, np.ndarray], index: int) -> tuple[tuple[int, ...], float]:
+        """The bodies other than ``index`` that moved or turned since the poses ``before``, and the largest move (mm)."""
         pos, orn = self._positions_orns()
         others = np.arange(len(self._bodies)) != index
         dist = np.linalg.norm(pos - before[0], axis=1)
@@ -644,9 +658,27 @@ class PhysicsTower:
         angle = np.degrees(2 * np.arccos(dot))
         moved = np.flatnonzero(others & ((dist > MOVED_M) | (angle > MOVED_DEG)))
         displaced = float(dist[others].max() * 1e3) if others.any() else 0.0
-        return ExtractResult(collapsed, tuple(int(i) for i in moved), float(push.peak_force_n), sim,
-                             time.perf_counter() - start, rules_collapsed, reason, placed, drift,
-                             abandoned, push.pushed_m * 1e3, displaced)
+        return tuple(int(i) for i in moved), displaced
+
+    def _feel(self, move: Move, on_frame: FrameCallback | None, fps: float,
+              on_push: PushCallback | None) -> ExtractResult:
+        """``mode="feel"``: a careful push; when the tower answers, the block is put back in its
+        slot (as after any careful push that stops) and tapped out from there. The result
+        covers both: the larger force, the time and distance of both, and what moved since
+        before the push. (Tapping from where the push stopped, without putting it back, was
+        measured and dropped: 5.9 mm of displacement against 2.7 mm, docs/physics.md.)"""
+        index = self._slots.index((int(move[0]), int(move[1])))
+        before = self._rest[0].copy(), self._rest[1].copy()
+        felt = self.extract(move, "push", on_frame, fps, careful=True, on_push=on_push)
+        if not felt.abandoned or felt.collapsed:
+            return felt
+        tapped = self.extract(move, "tap", on_frame, fps, on_push=on_push)
+        moved, displaced = self._moved_since(before, index)
+        return dataclasses.replace(
+            tapped, moved_blocks=moved, max_displacement_mm=displaced, tapped=True,
+            peak_force_n=max(felt.peak_force_n, tapped.peak_force_n),
+            sim_seconds=felt.sim_seconds + tapped.sim_seconds, wall_seconds=felt.wall_seconds + tapped.wall_seconds,
+            max_drift_mm=max(felt.max_drift_mm, tapped.max_drift_mm), pushed_mm=felt.pushed_mm + tapped.pushed_mm)
 
     # moving blocks ----------------------------------------------------------------
     def _place(self, index: int, target: Move, placed_levels: tuple[int, ...]) -> None:

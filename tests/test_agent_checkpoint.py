@@ -319,9 +319,21 @@ def test_eval_tap_on_pybullet_plays_the_optimum_and_refuses_careful(capsys):
     # Taps get out the blocks a push would stop at: both games go to the optimum.
     assert res["moves_all"] == [20, 20] == [res["optimum"]] * 2 and res["collapse_rate"] == 0.0
     assert res["abandoned"] == 0.0 and res["max_displacement_mm"] < 3.0
-    for extract in ("tap", "teleport"):
+    for extract in ("tap", "teleport", "feel"):
         assert main(["eval", "--physics", "pybullet", "--levels", "5", "--extract", extract, "--careful"]) == 2
         assert "--careful is for --extract push" in capsys.readouterr().err
+
+
+def test_eval_feel_taps_the_blocks_a_careful_push_stops_at(capsys):
+    """5 levels, seed 0: careful pushes alone are stuck after 11 moves (29 stopped). Felt, each
+    block that stops is tapped out: the game goes to the optimum, and the line says how many."""
+    assert main(["eval", "--physics", "pybullet", "--levels", "5", "--extract", "feel", "--json"]) == 0
+    out = capsys.readouterr()
+    res = json.loads(out.out)
+    assert res["extract"] == "feel" and res["careful"] is False and res["stuck_rate"] == 0.0
+    assert res["moves_all"] == [20] == [res["optimum"]] and res["abandoned"] == 0.0
+    assert res["tapped"] >= 1 and f"{int(res['tapped'])} felt tight and tapped" in out.err
+    assert res["max_displacement_mm"] < 4.0
 
 
 @pytest.mark.slow  # ~60 s: 98 taps on a tower that grows to 50 levels

@@ -585,7 +585,9 @@ def test_a_checkpoint_write_that_fails_is_a_warning_and_training_goes_on(make_ap
                                  for t in p.markdown()), 60)
         assert app.trainer.running and app.trainer.error is None
         p.press("Agent move")
-        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
+        # (30 s, not 10: the trainer shares this process; with the machine's two cores busy beside it
+        # this test failed once, which of its waits was not recorded)
+        p.wait_until(lambda: "Moves: 1" in p.status(), 30)
 
 
 def test_switching_engine_mid_game_keeps_the_position(make_app):

@@ -125,6 +125,25 @@ def test_a_tight_block_a_careful_push_stopped_at_comes_out_with_a_tap(app_factor
         assert "would stop" not in session.panels.risk_legend.content  # a tap never stops
 
 
+def test_feel_extraction_taps_out_a_block_its_careful_push_stopped_at(app_factory):
+    # 12 levels, seed 0: (6, 0) is tight (above). With Extraction: feel one click does what the
+    # test above does by hand: the careful push stops, the block goes back, and it is tapped out.
+    app = app_factory(physics="pybullet", levels=12, extract="feel")
+    p, session = connect(app)
+    with p:
+        assert session.panels.careful.disabled  # feel is careful already
+        p.click_node(block_name(session, (6, 0)))
+        p.wait_until(lambda: "Moves: 1" in p.status(), 60)
+        idle(p, session)
+        assert "Tight block: the careful push stopped, so it was tapped out." in p.status()
+        assert "pybullet (feel)" in p.status() and session.tower.levels[6] == 0b110
+        assert any(re.fullmatch(r"Peak force: \d+\.\d\d N", t) for t in p.markdown())
+        p.click_node(block_name(session, (1, 0)))  # loose: the careful push runs through, no tap
+        p.wait_until(lambda: "Moves: 2" in p.status(), 60)
+        idle(p, session)
+        assert "tapped out" not in p.status() and session.tower.levels[1] == 0b110
+
+
 def test_the_agent_skips_a_move_the_physics_check_rejects(app_factory):
     # The shipped 12-level agent's first choice is (6, 0): tight in this tower (seed 0).
     app = app_factory(physics="pybullet", levels=12, extract="push")

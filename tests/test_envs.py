@@ -420,7 +420,8 @@ def test_pybullet_env_passes_the_checker_and_plays_out() -> None:
     finally:
         env.close()
 
-def test_pybullet_env_taps_blocks_out_and_refuses_a_bad_extract_mode() -> None:
+@pytest.mark.parametrize("extract", ["tap", "feel"])
+def test_pybullet_env_taps_blocks_out_and_refuses_a_bad_extract_mode(extract: str) -> None:
     from jenga_viz.agent.api import Agent, default_checkpoint
 
     with pytest.raises(ValueError, match="unknown extract mode 'flick'"):
@@ -428,10 +429,11 @@ def test_pybullet_env_taps_blocks_out_and_refuses_a_bad_extract_mode() -> None:
     with pytest.raises(ValueError, match="is for physics='pybullet'"):
         JengaEnv(levels=3, extract="tap")
     agent = Agent.load(default_checkpoint(5), levels=5)
-    env = gymnasium.make("jenga_viz/Jenga-v0", levels=5, physics="pybullet", extract="tap").unwrapped
+    env = gymnasium.make("jenga_viz/Jenga-v0", levels=5, physics="pybullet", extract=extract).unwrapped
     try:
         _, info = env.reset(seed=0)
-        for _ in range(25):  # the shipped agent, every block tapped out: the optimum (20), then the goal
+        # The shipped agent, every block tapped out (felt: the tight ones): the optimum (20), then the goal.
+        for _ in range(25):
             _, r, term, _, info = env.step(action_index(agent.best_move(env.tower), env.h_max))
             if term:
                 break

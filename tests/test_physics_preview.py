@@ -7,6 +7,7 @@ anyway, or gives up on a block that would have come out.
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 import os
 import signal
@@ -211,6 +212,8 @@ def test_careful_is_only_for_pushes() -> None:
             pt.extract((1, 1), mode="teleport", careful=True)
         with pytest.raises(ValueError, match="a tap is over before the tower answers"):
             pt.extract((1, 1), mode="tap", careful=True)
+        with pytest.raises(ValueError, match="a feel move is careful already"):
+            pt.extract((1, 1), mode="feel", careful=True)
         with pytest.raises(ValueError, match="'teleport', 'push', 'tap'"):
             pt.extract((1, 1), mode="flick")
         with pytest.raises(ValueError, match="careful"):
@@ -230,6 +233,32 @@ def test_a_tap_gets_out_the_tight_block_a_careful_push_stopped_at() -> None:
         assert tapped.placed == (12, 0) and pt.tower.levels[6] == 0b110
         assert tapped.max_displacement_mm < 2.0
         assert tapped.peak_force_n > 0.0 and tapped.pushed_mm > 30.0
+
+
+def test_a_feel_move_is_a_careful_push_and_a_tap_when_it_stops() -> None:
+    # Seed 0, 12 levels: (6, 0) is tight (above). Felt, it is the careful push that stops
+    # and then the tap, bit for bit as on a twin that plays the two itself.
+    twins = [PhysicsTower.from_tower(Tower.initial(12), seed=0) for _ in range(2)]
+    with twins[0] as pt, twins[1] as twin:
+        felt = pt.extract((6, 0), mode="feel")
+        pushed = twin.extract((6, 0), mode="push", careful=True)
+        tapped = twin.extract((6, 0), mode="tap")
+        assert pushed.abandoned and felt.tapped and not felt.abandoned and not felt.collapsed, felt.reason
+        assert felt.placed == tapped.placed == (12, 0) and pt.tower == twin.tower
+        assert np.array_equal(pt.poses()[0], twin.poses()[0]) and np.array_equal(pt.poses()[1], twin.poses()[1])
+        assert felt.peak_force_n == max(pushed.peak_force_n, tapped.peak_force_n)
+        assert felt.sim_seconds == pytest.approx(pushed.sim_seconds + tapped.sim_seconds)
+        assert felt.pushed_mm == pytest.approx(pushed.pushed_mm + tapped.pushed_mm)
+        # Measured from before the push: the nudge of the stopped push counts too (2.7 mm).
+        assert tapped.max_displacement_mm <= felt.max_displacement_mm < 4.0
+    # Seed 2: (6, 0) is loose, the careful push runs through, and nothing is tapped.
+    twins = [PhysicsTower.from_tower(Tower.initial(12), seed=2) for _ in range(2)]
+    with twins[0] as pt, twins[1] as twin:
+        felt = pt.extract((6, 0), mode="feel")
+        pushed = twin.extract((6, 0), mode="push", careful=True)
+        assert not felt.tapped and felt.placed == (12, 0)
+        assert dataclasses.replace(felt, wall_seconds=0.0) == dataclasses.replace(pushed, wall_seconds=0.0)
+        assert np.array_equal(pt.poses()[0], twin.poses()[0])
 
 
 def test_taps_leave_a_fresh_tower_where_slow_pushes_drag_it() -> None:

@@ -23,8 +23,8 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     ``max_moves`` is exactly one less than before). On pybullet the rules pick the legal
     moves and the solver judges them on the rules state; pybullet decides whether it fell.
 
-    On pybullet, ``extract`` is ``teleport``, ``push`` or ``tap`` (a push at 2 m/s, never
-    careful); pushes are careful unless
+    On pybullet, ``extract`` is ``teleport``, ``push``, ``tap`` (a push at 2 m/s, never
+    careful) or ``feel`` (a careful push, then a tap when it stops); pushes are careful unless
     ``careful=False`` (the page's default): when one stops, the agent tries its next
     choice, and a position where every legal push stops ends the game (``stuck``).
     ``checked``: the agent plays its best move that the physics preview says stands
@@ -32,8 +32,9 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     that would only stop (never one that topples while such a push is left), and checks again;
     when only toppling moves are left besides the pushes that stopped, the game ends ``stuck``.
     Also returned on pybullet:
-    ``abandoned`` pushes, ``overruled`` first choices and ``max_displacement_mm``, the
-    largest displacement of a block other than the pulled one by any move.
+    ``abandoned`` pushes, ``overruled`` first choices, ``tapped`` (feel moves whose push
+    stopped, so the block was tapped out) and ``max_displacement_mm``, the largest
+    displacement of a block other than the pulled one by any move.
     """
     from jenga_viz.solver import max_moves
 
@@ -51,8 +52,8 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     elif physics != "rules":
         raise ValueError(f"physics must be 'rules' or 'pybullet', got {physics!r}")
     elif checked or extract != "teleport":
-        raise ValueError("--checked and --extract push or tap need --physics pybullet")
-    moves = optimal = abandoned = overruled = 0
+        raise ValueError("--checked and --extract push, tap or feel need --physics pybullet")
+    moves = optimal = abandoned = overruled = tapped = 0
     collapsed = stuck = False
     displaced = 0.0
     tried: set[tuple[int, int]] = set()  # pushes that stopped in this position
@@ -77,6 +78,7 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
                     move, overruled = choice.move, overruled + choice.overruled
                 result = physical.extract(move, mode=extract, careful=careful)
                 displaced = max(displaced, result.max_displacement_mm)
+                tapped += result.tapped
                 if result.abandoned and not result.collapsed:
                     abandoned += 1
                     tried.add(move)
@@ -97,7 +99,8 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
             physical.close()
     out = {"moves": moves, "collapsed": collapsed, "optimal": optimal}
     if physical is not None:
-        out.update(abandoned=abandoned, overruled=overruled, stuck=stuck, max_displacement_mm=displaced)
+        out.update(abandoned=abandoned, overruled=overruled, tapped=tapped, stuck=stuck,
+                   max_displacement_mm=displaced)
     return out
 
 
@@ -106,7 +109,7 @@ def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules
              on_game: Callable[[int, int, dict], None] | None = None) -> dict:
     """``{"levels", "episodes", "mean_moves", "max_moves", "min_moves", "optimum", "collapse_rate",
     "optimal_move_rate"}`` over ``episodes`` greedy games (seeds ``seed .. seed + episodes - 1`` on pybullet);
-    on pybullet also ``extract``, ``checked``, ``moves_all``, ``abandoned`` (mean per game), ``overruled``,
+    on pybullet also ``extract``, ``checked``, ``moves_all``, ``abandoned`` (mean per game), ``overruled``, ``tapped``,
     ``stuck_rate`` and ``max_displacement_mm`` (see :func:`play_game`). ``on_game(index, seed, game)``
     is called after each game (pybullet games take minutes: the CLI prints progress with it)."""
     from jenga_viz.solver import max_moves
@@ -139,6 +142,7 @@ def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules
             "seeds": [seed + i for i in range(episodes)], "moves_all": [int(m) for m in moves],
             "abandoned": float(np.mean([g["abandoned"] for g in games])),
             "overruled": float(np.mean([g["overruled"] for g in games])),
+            "tapped": float(np.mean([g["tapped"] for g in games])),
             "stuck_rate": float(np.mean([g["stuck"] for g in games])),
             "max_displacement_mm": float(max(g["max_displacement_mm"] for g in games))}
            if physics == "pybullet" else {}),

@@ -257,6 +257,8 @@ class PhysicsBackend:
             note = "the simulation toppled where the rules model says the tower stands"
         elif rules_fell and not result.collapsed:
             note = "the rules model says this move topples the tower; the simulation kept it standing"
+        if result.tapped:
+            note = " ".join(filter(None, ["Tight block: the careful push stopped, so it was tapped out.", note]))
         if result.collapsed:
             frames += self._fall(on_frame, fps)
         # The physics decides whether the tower stood.

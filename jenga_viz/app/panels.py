@@ -108,7 +108,8 @@ class Panels:
                                                  "Switching keeps the position (the tower is rebuilt)")
             self.extract = gui.add_dropdown("Extraction", EXTRACT_MODES, initial_value=extract,
                                             hint="teleport: the block leaves at once; push: a pusher slides it out "
-                                                 "slowly (it can feel the tower); tap: a quick flick (2 m/s)")
+                                                 "slowly (it can feel the tower); tap: a quick flick (2 m/s); "
+                                                 "feel: a careful push, and a flick when it stops")
             self.careful = gui.add_checkbox("Careful push", True,
                                             hint="A push stops as soon as the tower answers (another block moves "
                                                  "or the force climbs), as a careful player does")

@@ -24,7 +24,7 @@ from jenga_viz.app.config import AGENT_CHOICES, MAX_LEVELS, MIN_LEVELS, MODES, A
 from jenga_viz.app.engine import make_backend
 from jenga_viz.agent.checked import checked_move
 from jenga_viz.app.panels import RISK_PENDING, Panels, legend_html, q_colour, risk_colour, risk_legend_html
-from jenga_viz.physics_preview import MovePreview
+from jenga_viz.physics_preview import PUSHED_MODES, MovePreview
 from jenga_viz.app.scene import GREY, TowerScene
 from jenga_viz.app.training import TrainingState
 from jenga_viz.tower import Move, Tower, versus_outcome
@@ -267,7 +267,8 @@ class GameSession:
         self.panels.status.content = self._status_text()
         self.panels.layout.value = t.layout()
         self.panels.undo.disabled = not self.history
-        self.panels.careful.disabled = self.extract != "push"  # a teleport or a tap cannot stop halfway
+        # A teleport or a tap cannot stop halfway; a feel move is careful already.
+        self.panels.careful.disabled = self.extract != "push"
         self.scene.follow_tower(t.height)
         if self.q_overlay:
             self._paint_q()
@@ -407,7 +408,7 @@ class GameSession:
         self._push = (at, q, force)
 
     def _push_move(self) -> bool:
-        return self.backend.name == PHYSICS and self.extract in ("push", "tap")
+        return self.backend.name == PHYSICS and self.extract in PUSHED_MODES
 
     def _new_position(self) -> None:
         """The position changed (a move, a nudge, a new game): older previews are void."""

@@ -150,7 +150,7 @@ def _band(height: int) -> str | None:
 def agreement_study(games: int, levels: int, seed: int, policy: str = "legal", extract: str = "teleport") -> dict:
     """Play ``games`` random games in pybullet; judge every move by the zwick and com rules too.
 
-    Every move is played as ``extract`` (``teleport``, a plain ``push`` or a ``tap``).
+    Every move is played as ``extract`` (``teleport``, a plain ``push``, a ``tap`` or a ``feel``).
 
     ``policy="legal"`` picks uniformly among the rules' legal moves (toppling ones
     included), so games are short; ``"safe"`` picks among zwick-safe moves while there are

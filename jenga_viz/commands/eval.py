@@ -44,7 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules")
     parser.add_argument("--extract", choices=EXTRACT_MODES, default=None,
                         help="solo, pybullet: how blocks come out (default teleport; push: a slow push, careful "
-                             "unless --no-careful; tap: a quick push at 2 m/s)")
+                             "unless --no-careful; tap: a quick push at 2 m/s; feel: a careful push, and a tap when it "
+                             "stops)")
     parser.add_argument("--careful", action=argparse.BooleanOptionalAction, default=None,
                         help="solo, push: stop a push when the tower answers, and try the next choice (default on)")
     parser.add_argument("--checked", action="store_true",
@@ -95,6 +96,7 @@ def _game_progress(levels: int, episodes: int, extract: str):
     def report(index: int, seed: int, game: dict) -> None:
         end = "collapsed" if game["collapsed"] else ("stuck" if game.get("stuck") else "stood")
         pushes = f"{game['abandoned']} abandoned pushes, " if extract == "push" else ""
+        pushes += f"{game['tapped']} felt tight and tapped, " if extract == "feel" else ""
         print(f"[{levels} levels] game {index + 1}/{episodes} (seed {seed}): {game['moves']} moves, {end}; "
               f"{pushes}{game['overruled']} overruled, largest displacement of "
               f"another block {game['max_displacement_mm']:.1f} mm ({time.perf_counter() - start:.0f} s)",
@@ -135,7 +137,7 @@ def _check_options(args: argparse.Namespace) -> None:
                 raise ValueError(f"{_flag(name)} is for the rules engine: leave it out with --physics pybullet")
     if args.mode == "solo" and args.careful is not None and args.extract != "push":
         raise ValueError(f"--{'' if args.careful else 'no-'}careful is for --extract push (a teleport cannot feel "
-                         "the tower, and a tap is over before it answers): leave it out")
+                         "the tower, a tap is over before it answers, and feel is careful already): leave it out")
     for name, default in mine.items():
         if getattr(args, name) is None:
             setattr(args, name, default)
@@ -170,7 +172,8 @@ def run(args: argparse.Namespace) -> int:
                   f"moves (optimum {res['optimum']}); collapse rate {res['collapse_rate']:.2f}; "
                   f"optimal moves {100 * res['optimal_move_rate']:.1f}% [{args.physics}, {args.episodes} games]"
                   + (f"; {res['extract']}{' careful' if res['careful'] else ''}{', checked' if res['checked'] else ''}"
-                     + (f": abandoned pushes {res['abandoned']:.1f}/game," if res["extract"] == "push" else ":")
+                     + (f": abandoned pushes {res['abandoned']:.1f}/game," if res["extract"] == "push" else
+                        f": felt tight and tapped {res['tapped']:.1f}/game," if res["extract"] == "feel" else ":")
                      + f" largest displacement of another block {res['max_displacement_mm']:.1f} mm"
                      if args.physics == "pybullet" else ""))
     if args.json:
