@@ -63,6 +63,7 @@ class MovePreview:
 
     ``collapsed``, ``reason``, ``max_drift_mm`` and ``peak_force_n`` are those of the
     :class:`ExtractResult` the move would get; ``abandoned`` says a careful push would stop.
+    ``sim_seconds``: how long the move was simulated (where its settle ended).
     ``error`` is set (and the rest is empty) when the preview of this move failed.
     """
 
@@ -73,12 +74,13 @@ class MovePreview:
     abandoned: bool = False
     max_displacement_mm: float = 0.0
     error: str | None = None
+    sim_seconds: float = 0.0
 
     @classmethod
     def of(cls, result: Any) -> "MovePreview":
         """From the :class:`~jenga_viz.physics.ExtractResult` of the move."""
         return cls(result.collapsed, result.max_drift_mm, result.peak_force_n, result.reason, result.abandoned,
-                   result.max_displacement_mm)
+                   result.max_displacement_mm, sim_seconds=result.sim_seconds)
 
 
 

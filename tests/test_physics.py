@@ -382,3 +382,30 @@ def test_fall_plays_the_collapse_out_after_the_verdict() -> None:
         assert count == len(frames) == 30
         assert pt.poses()[0][:, 2].max() < top_before - 0.05  # the top came down
         assert pt.tower.collapsed
+
+
+def test_a_fixed_span_settle_stops_stepping_a_sleeping_world_and_gives_the_whole_span_result(monkeypatch) -> None:
+    """Once Bullet has put every block to sleep, more steps change nothing: the settle stops stepping,
+    and its result and the poses are those of stepping the whole span (the twin does)."""
+    from jenga_viz.physics import world
+
+    steps = {"count": 0}
+    step = pybullet.stepSimulation
+
+    def counted(*args, **kwargs):
+        steps["count"] += 1
+        return step(*args, **kwargs)
+
+    monkeypatch.setattr(world.p, "stepSimulation", counted)
+    runs = []
+    for skip in (True, False):
+        if not skip:
+            monkeypatch.setattr(world.World, "_asleep", lambda self, last, now: False)
+        with PhysicsTower.from_tower(FULL18, seed=0) as pt:
+            steps["count"] = 0
+            result = pt.settle(3.0, early_stop=False)
+            runs.append((result, pt.poses(), steps["count"]))
+    (skipped, poses, stepped), (whole, whole_poses, all_steps) = runs
+    assert all_steps == pt.recipe.steps(3.0) and stepped < all_steps / 2  # it slept, and was not stepped on
+    assert skipped == whole and skipped.sim_seconds == pytest.approx(3.0, abs=1e-3)
+    assert np.array_equal(poses[0], whole_poses[0]) and np.array_equal(poses[1], whole_poses[1])

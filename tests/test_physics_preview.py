@@ -289,3 +289,27 @@ def test_the_checked_move_does_not_depend_on_how_many_are_previewed_at_once():
     assert one_at_a_time.previews[(6, 0)].abandoned
     assert (one_at_a_time.move, one_at_a_time.rank) == (four_at_a_time.move, four_at_a_time.rank)
     assert "overruled the network" in one_at_a_time.status()
+
+
+# --- a preview is its move, bit for bit -----------------------------------------------------
+
+@pytest.mark.parametrize("case", ["stands", "topples", "careful push stops", "tap"])
+def test_a_preview_equals_its_move_bit_for_bit(case: str) -> None:
+    """Every figure of the preview (the settle's end included: ``sim_seconds``) is the move's, to the bit."""
+    levels, seed, before, move, mode, careful = {
+        "stands": (12, 3, OPENING, (5, 0), "teleport", False),
+        "topples": (12, 3, OPENING + [(2, 1)], (2, 0), "teleport", False),  # level 2 left on one side block
+        "careful push stops": (12, 0, [], (6, 0), "push", True),  # (6, 0) carries the level above
+        "tap": (12, 0, [], (6, 0), "tap", False),
+    }[case]
+    with PhysicsTower.from_tower(Tower.initial(levels), seed=seed) as pt:
+        for m in before:
+            assert not pt.extract(m).collapsed
+        preview = pt.preview([move], mode=mode, careful=careful)[move]
+        result = pt.extract(move, mode=mode, careful=careful)
+    assert preview.error is None
+    assert preview == MovePreview.of(result)
+    assert {"stands": not result.collapsed and not result.abandoned, "topples": result.collapsed,
+            "careful push stops": result.abandoned and not result.collapsed,
+            "tap": not result.collapsed and result.placed is not None}[case]
+    assert 0.0 < preview.sim_seconds < 2.0

@@ -52,6 +52,18 @@ CANDIDATES: list[tuple[PhysicsRecipe, str]] = [
     (_variant(RECIPE, "wood at 320 Hz", step_hz=320.0), "larger step (cost)"),
     (_variant(RECIPE, "wood at real size", scale=1.0, step_hz=RECIPE.step_hz * math.sqrt(RECIPE.scale)),
      "world scale (same real step)"),
+    # Levers of cost, measured with the solver's analytics (scripts/solver_levers.py):
+    (_variant(RECIPE, "wood + contact processing 0", contact_processing_threshold=0.0),
+     "contact processing threshold (cost)"),
+    (_variant(RECIPE, "wood + contact processing 0.01 mm", contact_processing_threshold=1e-5),
+     "contact processing threshold (cost)"),
+    (_variant(RECIPE, "wood + residual 1e-2", solver_residual_threshold=1e-2), "solver residual threshold (cost)"),
+    (_variant(RECIPE, "wood, 16 iterations", solver_iterations=16), "solver iterations (cost)"),
+    (_variant(RECIPE, "wood at 400 Hz", step_hz=400.0), "larger step (cost)"),
+    (_variant(RECIPE, "wood + motion rest", rest_by="motion"), "rest read from motion, not velocity"),
+    (_variant(RECIPE, "wood + quick settle", min_settle=0.05, rest_window=0.025), "adaptive settle (cost)"),
+    (_variant(RECIPE, "wood + quick motion settle", rest_by="motion", min_settle=0.05, rest_window=0.025),
+     "adaptive settle (cost)"),
 ]
 
 

@@ -38,6 +38,24 @@ class PhysicsRecipe:
     (``"local"``) or over the tower's axis (``"axis"``). ``sleeping``: Bullet puts a
     tower at rest to sleep (every move wakes it). ``split_impulse``: penetration is corrected
     in a pass of its own that adds no velocity (Bullet's split impulse, for every contact).
+
+    Levers of cost rather than of the solution (None: Bullet's default, nothing set):
+    ``contact_processing_threshold`` (real metres): a contact point farther apart than this
+    gets no solver rows (Bullet's default is effectively infinite: every point within the
+    contact breaking threshold, about 0.8 mm here, gets rows). ``solver_residual_threshold``:
+    the solver stops iterating once the largest correction is below it (default 1e-7).
+    ``contact_breaking_threshold``: Bullet's factor of a body's size within which contact
+    points are kept (default 0.02). ``collision_margin`` (real metres): the boxes' margin
+    (pybullet's default 0.1 mm here; a box keeps its size).
+
+    The settle (see :meth:`~jenga_viz.physics.world.World.run`): a move's simulation ends
+    once every block has been at rest for ``rest_window`` seconds, and never before
+    ``min_settle``. ``rest_by="speed"``: at rest means every block's velocity, read at each
+    check, is below :data:`REST_SPEED` and :data:`REST_SPIN`; ``"motion"``: every block
+    moved and turned less since the last check than those speeds allow in that time. Each
+    step the solver leaves a residue of about g dt (6.5 mm/s here) in a loaded block's
+    velocity that never becomes motion, so a velocity read can say "moving" of a tower that
+    stands still; the motion it makes cannot.
     """
 
     name: str = "wood"
@@ -52,6 +70,13 @@ class PhysicsRecipe:
     drop_from: Literal["rest", "support"] = "rest"
     placement: Literal["local", "axis"] = "local"
     sleeping: bool = True
+    contact_processing_threshold: float | None = None
+    solver_residual_threshold: float | None = None
+    contact_breaking_threshold: float | None = None
+    collision_margin: float | None = None
+    min_settle: float = 0.1
+    rest_window: float = 0.05
+    rest_by: Literal["speed", "motion"] = "speed"
 
     @property
     def time_scale(self) -> float:
@@ -83,8 +108,8 @@ TILT_DEG = 15.0  #: a block tilted more than this has fallen
 DROP_M = BLOCK_MEAN[2] / 2  #: ... or dropped more than half a block height
 REST_SPEED = 0.01  #: m/s: below this (and REST_SPIN) every block counts as at rest
 REST_SPIN = 0.2  #: rad/s
-REST_WINDOW = 0.05  #: seconds every block must stay at rest before settle stops early
-MIN_SETTLE = 0.1  #: settle never stops earlier than this (a topple takes time to show)
+REST_WINDOW = PhysicsRecipe.rest_window  #: seconds every block must stay at rest before settle stops early
+MIN_SETTLE = PhysicsRecipe.min_settle  #: settle never stops earlier than this (a topple takes time to show)
 MAX_LEVELS = 150  #: the tallest tower built (2.2 m; the record is 40 2/3 levels, far under the blow-up guard)
 CHECK_SECONDS = 0.0105  #: real seconds between collapse/rest checks
 #: A block that moved more than this, or turned more than MOVED_DEG, "moved": in a move's

@@ -18,8 +18,8 @@ import pybullet as p
 
 from ..tower import Move
 from .recipe import (ABSURD_M, BLOCK_MEAN, BLOCK_SIGMA, BUILD_GAP, CHECK_SECONDS, DROP_M, FRICTION_TABLE,
-                     FRICTION_WOOD, MASS_MEAN, MASS_SIGMA, MIN_SETTLE, MOVED_DEG, MOVED_M, REST_SPEED, REST_SPIN,
-                     REST_WINDOW, SIDE_GAP, TILT_DEG, PhysicsRecipe)
+                     FRICTION_WOOD, MASS_MEAN, MASS_SIGMA, MOVED_DEG, MOVED_M, REST_SPEED, REST_SPIN,
+                     SIDE_GAP, TILT_DEG, PhysicsRecipe)
 
 FrameCallback = Callable[[np.ndarray, np.ndarray], None]
 
@@ -37,6 +37,26 @@ class SettleResult:
     sim_seconds: float = 0.0
     at_rest: bool = False
     reason: str | None = None
+
+
+@dataclass(frozen=True)
+class _Poses:
+    """Every body's world pose (world units, xyzw quaternions) at a step of a run."""
+
+    pos: np.ndarray
+    orn: np.ndarray
+    step: int
+
+
+@dataclass(frozen=True)
+class _Check:
+    """One check of a run: collapse reason or None, at rest, largest drift (real metres), the poses read."""
+
+    reason: str | None
+    at_rest: bool
+    drift: float
+    pos: np.ndarray
+    orn: np.ndarray
 
 
 def _tilt_deg(quat_xyzw: tuple[float, float, float, float]) -> float:
@@ -79,6 +99,10 @@ class World:
         p.setPhysicsEngineParameter(fixedTimeStep=1.0 / r.step_hz, numSolverIterations=r.solver_iterations,
                                     warmStartingFactor=r.warm_start, deterministicOverlappingPairs=1,
                                     physicsClientId=c)
+        if r.solver_residual_threshold is not None:
+            p.setPhysicsEngineParameter(solverResidualThreshold=r.solver_residual_threshold, physicsClientId=c)
+        if r.contact_breaking_threshold is not None:
+            p.setPhysicsEngineParameter(contactBreakingThreshold=r.contact_breaking_threshold, physicsClientId=c)
         plane = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
         self.table = p.createMultiBody(0, plane, useMaximalCoordinates=True, physicsClientId=c)
         wood = math.sqrt(FRICTION_WOOD)
@@ -107,6 +131,7 @@ class World:
                                  activationState=self._activation(), physicsClientId=c)
                 if r.sleeping:  # asleep only when slower than "at rest" (real 10 mm/s, in world units)
                     p.changeDynamics(body, -1, sleepThreshold=REST_SPEED * r.time_scale, physicsClientId=c)
+                self._cost_levers(body)
                 bodies.append(body)
                 dims.append(d)
                 masses.append(float(level_mass[slot]))
@@ -123,6 +148,16 @@ class World:
         self.masses: list[float] = masses
         self.slots: list[Move] = slots
         self.rest = self.positions_orns()
+
+    def _cost_levers(self, body: int) -> None:
+        """The recipe's per-body cost levers, set before the body's first contact (a contact keeps
+        the processing threshold its bodies had when it was made)."""
+        r, c = self.recipe, self.client
+        if r.contact_processing_threshold is not None:
+            p.changeDynamics(body, -1, contactProcessingThreshold=r.contact_processing_threshold * self.scale,
+                             physicsClientId=c)
+        if r.collision_margin is not None:
+            p.changeDynamics(body, -1, collisionMargin=r.collision_margin * self.scale, physicsClientId=c)
 
     def _activation(self) -> int:
         """The activation state a block starts with: may Bullet put it to sleep?"""
@@ -177,22 +212,29 @@ class World:
         return f"block {i} (level {level}, slot {slot})"
 
     # the verdict: collapse and rest ---------------------------------------------------
-    def check(self, hand: int | None, rest_pos: np.ndarray) -> tuple[str | None, bool, float]:
-        """(collapse reason or None, every block at rest, largest drift in metres)."""
+    def check(self, hand: int | None, rest_pos: np.ndarray, last: "_Poses", step: int) -> "_Check":
+        """Collapse reason or None, every block at rest, the largest drift (metres), and the poses now.
+
+        ``last``: the poses at the previous check (or where the run began) and ``step`` this
+        check's step, for the ``rest_by="motion"`` rule.
+        """
         c = self.client
         n = len(self.bodies)
         pos = np.empty((n, 3))
+        orn = np.empty((n, 4))
         tilt = np.zeros(n)
+        by_speed = self.recipe.rest_by == "speed"
         at_rest = True
         fast = (REST_SPEED * self.recipe.time_scale) ** 2  # real -> scaled: speeds times sqrt(scale)
         spin = (REST_SPIN / self.recipe.time_scale) ** 2  # spins divided by it
         for i, b in enumerate(self.bodies):
             x, q = p.getBasePositionAndOrientation(b, physicsClientId=c)
             pos[i] = x
+            orn[i] = q
             if i == hand:
                 continue
             tilt[i] = _tilt_deg(q)
-            if at_rest:
+            if at_rest and by_speed:
                 v, w = p.getBaseVelocity(b, physicsClientId=c)
                 if v[0] * v[0] + v[1] * v[1] + v[2] * v[2] > fast or w[0] * w[0] + w[1] * w[1] + w[2] * w[2] > spin:
                     at_rest = False
@@ -208,7 +250,18 @@ class World:
         drop = -delta[:, 2]
         if self.recipe.drop_from == "support":
             drop = drop - self._support_drop(drop, mine)
-        return self._collapse_reason(tilt, drop, mine, hand), at_rest, drift
+        if not by_speed:
+            at_rest = self._still(_Poses(pos, orn, step), last, mine)
+        return _Check(self._collapse_reason(tilt, drop, mine, hand), at_rest, drift, pos, orn)
+
+    def _still(self, now: "_Poses", last: "_Poses", mine: np.ndarray) -> bool:
+        """The motion rule: since ``last`` every block in ``mine`` moved less than REST_SPEED and turned
+        less than REST_SPIN allow in that time (real units)."""
+        seconds = max(now.step - last.step, 1) * self.recipe.real_dt
+        moved = np.linalg.norm(now.pos - last.pos, axis=1) / self.scale
+        dot = np.minimum(1.0, np.abs((now.orn * last.orn).sum(axis=1)))
+        turned = 2 * np.arccos(dot)
+        return bool((moved[mine] <= REST_SPEED * seconds).all() and (turned[mine] <= REST_SPIN * seconds).all())
 
     def _collapse_reason(self, tilt: np.ndarray, drop: np.ndarray, mine: np.ndarray, hand: int | None) -> str | None:
         """The first block (other than ``hand``) that tilted or dropped too far, or lies on the table off level 0."""
@@ -236,17 +289,26 @@ class World:
     # stepping -------------------------------------------------------------------------
     def run(self, max_seconds: float, hand: int | None, on_frame: FrameCallback | None, fps: float,
             per_step: Callable[[int], bool] | None = None, early_stop: bool = True) -> tuple[SettleResult, int]:
-        """Step until rest (if ``early_stop``), collapse, ``per_step`` returns True, or ``max_seconds``."""
+        """Step until rest (if ``early_stop``), collapse, ``per_step`` returns True, or ``max_seconds``.
+
+        Without ``early_stop`` (and with no frames or ``per_step`` to serve), a world found
+        asleep (every block's velocity exactly zero and its pose unchanged since the last
+        check: Bullet no longer moves it) is not stepped further: more steps would change
+        nothing, so the result is the one the whole span would give.
+        """
         c = self.client
+        r = self.recipe
         self.wake()
         rest_pos = self.rest[0]
-        max_steps = self.recipe.steps(max_seconds)
-        min_steps = int(round(MIN_SETTLE * self.recipe.steps_per_second))
-        window = int(round(REST_WINDOW * self.recipe.steps_per_second))
-        frame_every = self.recipe.steps_per_second / fps if on_frame is not None else math.inf
+        max_steps = r.steps(max_seconds)
+        min_steps = int(round(r.min_settle * r.steps_per_second))
+        window = int(round(r.rest_window * r.steps_per_second))
+        frame_every = r.steps_per_second / fps if on_frame is not None else math.inf
+        can_skip = not early_stop and on_frame is None and per_step is None and r.sleeping
         next_frame = 0.0
         rest_since: int | None = None
         reason, at_rest, drift = None, False, 0.0
+        last = self._poses(0)
         step = 0
         stop = False
         if on_frame is not None:
@@ -261,10 +323,14 @@ class World:
                 on_frame(*self.frame())
                 next_frame += frame_every
             if step % self.check_every == 0 or stop or step == max_steps:
-                reason, at_rest, d = self.check(hand, rest_pos)
-                drift = max(drift, d)
+                now = self.check(hand, rest_pos, last, step)
+                reason, at_rest, drift = now.reason, now.at_rest, max(drift, now.drift)
                 if reason is not None:
                     break
+                if can_skip and self._asleep(last, now):
+                    step = max_steps
+                    break
+                last = _Poses(now.pos, now.orn, step)
                 if at_rest:
                     rest_since = step if rest_since is None else rest_since
                 else:
@@ -274,8 +340,28 @@ class World:
             if stop:
                 break
         collapsed = reason is not None
-        return SettleResult(collapsed, drift * 1e3, step * self.recipe.real_dt,
-                            bool(at_rest and not collapsed), reason), step
+        return SettleResult(collapsed, drift * 1e3, step * r.real_dt, bool(at_rest and not collapsed), reason), step
+
+    def _poses(self, step: int) -> "_Poses":
+        """The bodies' world poses now (world units, xyzw), as a check records them."""
+        c = self.client
+        pos = np.empty((len(self.bodies), 3))
+        orn = np.empty((len(self.bodies), 4))
+        for i, b in enumerate(self.bodies):
+            pos[i], orn[i] = p.getBasePositionAndOrientation(b, physicsClientId=c)
+        return _Poses(pos, orn, step)
+
+    def _asleep(self, last: "_Poses", now: "_Check") -> bool:
+        """Bullet has put every block to sleep: none moved since the last check, bit for bit, and every
+        velocity is exactly zero (Bullet zeroes a sleeping body's velocities and no longer moves it)."""
+        if not (np.array_equal(last.pos, now.pos) and np.array_equal(last.orn, now.orn)):
+            return False
+        c = self.client
+        for b in self.bodies:
+            v, w = p.getBaseVelocity(b, physicsClientId=c)
+            if any(v) or any(w):
+                return False
+        return True
 
     def settle(self, max_seconds: float, hand: int | None, on_frame: FrameCallback | None = None,
                fps: float = 30.0, early_stop: bool = True) -> SettleResult:
