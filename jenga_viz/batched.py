@@ -332,8 +332,9 @@ class BatchedTowers:
             raise ValueError(f"tower index {i!r} is out of range 0..{self.n - 1}")
         return int(i) % self.n
 
-    def set_tower(self, i: int, tower: Tower) -> None:
-        """Put the position ``tower`` into slot ``i`` (its ``moves`` counter restarts at 0)."""
+    def set_tower(self, i: int, tower: Tower, moves: int = 0) -> None:
+        """Put the position ``tower`` into slot ``i``; its ``moves`` counter restarts at ``moves``
+        (the moves that led there, where the reward counts them)."""
         i = self._check_index(i)
         if not isinstance(tower, Tower):
             raise ValueError(f"set_tower needs a Tower, got {type(tower).__name__}")
@@ -348,7 +349,7 @@ class BatchedTowers:
         self.patterns[i] = row
         self.heights[i] = tower.height
         self.collapsed[i] = tower.collapsed
-        self.moves[i] = 0
+        self.moves[i] = moves
         self._safe_levels[i] = self._count_safe_levels(i)
         self._board[i] = _SLOT_BITS[row[::-1]]
 

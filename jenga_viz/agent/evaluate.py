@@ -10,7 +10,10 @@ from jenga_viz.agent.api import Agent
 from jenga_viz.physics_preview import EXTRACT_MODES
 from jenga_viz.tower import Tower, stability_failure
 
-__all__ = ["evaluate", "play_game"]
+__all__ = ["evaluate", "evaluate_random_starts", "play_game", "RANDOM_START_SEED"]
+
+#: The default seed of ``eval --start random`` (the trainer validates on other seeds).
+RANDOM_START_SEED = 0
 
 
 def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
@@ -104,6 +107,14 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     return out
 
 
+def _check_solo_agent(agent: Agent, levels: int) -> None:
+    if agent.kind != "solo":
+        raise ValueError("this is a versus agent: evaluate it with jenga-viz eval --mode versus")
+    if agent.levels != levels:
+        raise ValueError(f"this agent was trained for {agent.levels} levels, not {levels}: "
+                         f"pass a checkpoint for {levels} levels")
+
+
 def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules", seed: int = 0,
              extract: str = "teleport", careful: bool | None = None, checked: bool = False,
              on_game: Callable[[int, int, dict], None] | None = None) -> dict:
@@ -116,11 +127,7 @@ def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules
 
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be a whole number >= 1, got {episodes!r}")
-    if agent.kind != "solo":
-        raise ValueError("this is a versus agent: evaluate it with jenga-viz eval --mode versus")
-    if agent.levels != levels:
-        raise ValueError(f"this agent was trained for {agent.levels} levels, not {levels}: "
-                         f"pass a checkpoint for {levels} levels")
+    _check_solo_agent(agent, levels)
     games = []
     for i in range(episodes):
         games.append(play_game(agent, levels, physics, seed + i, extract=extract, careful=careful, checked=checked))
@@ -147,3 +154,22 @@ def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules
             "max_displacement_mm": float(max(g["max_displacement_mm"] for g in games))}
            if physics == "pybullet" else {}),
     }
+
+
+def evaluate_random_starts(agent: Agent, levels: int, positions: int = 500, seed: int = RANDOM_START_SEED) -> dict:
+    """Greedy games from ``positions`` random reachable positions (:mod:`~jenga_viz.agent.positions`),
+    each against the solver's optimum from that position, on the rules engine.
+
+    Returns ``{"levels", "positions", "seed", "optimal_share", "mean_shortfall", "worst_shortfall",
+    "collapse_rate", "shortfalls"}``: a game's shortfall is the solver's ``max_moves`` from its
+    start less the moves the agent made before the tower fell or no safe move was left.
+    """
+    from jenga_viz.agent.validate import RandomStarts
+
+    _check_solo_agent(agent, levels)
+    games = RandomStarts(levels, positions, seed).play(agent.net)
+    short = games["shortfall"]
+    return {"levels": levels, "positions": positions, "seed": seed,
+            "optimal_share": float(np.mean(short == 0)), "mean_shortfall": float(short.mean()),
+            "worst_shortfall": int(short.max()), "collapse_rate": float(games["collapsed"].mean()),
+            "shortfalls": [int(v) for v in short]}

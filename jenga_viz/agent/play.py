@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from jenga_viz.agent.encoding import encode
+from jenga_viz.agent.positions import RandomStart, random_start
 from jenga_viz.agent.targets import greedy_actions
 from jenga_viz.batched import BatchedTowers
 from jenga_viz.tower import PATTERN_CENTRE_ONLY, PATTERN_SIDES_ONLY, Tower, reward_config
@@ -90,8 +91,9 @@ class RulesGames:
     """``n`` games on :class:`BatchedTowers`; a game ends when the tower falls or no safe move is left.
 
     A new game starts from a fresh tower of a height drawn uniformly from ``levels`` or,
-    with probability ``p_random_start`` (exploring starts), after a random number of
-    random safe moves, so positions late in the game are met at every height.
+    with probability ``p_random_start`` (exploring starts), from a random reachable position
+    (:func:`~jenga_viz.agent.positions.random_start`: random safe moves from the fresh tower),
+    so positions off the fresh tower's line and late in the game are met at every height.
     """
 
     def __init__(self, n: int, levels: Sequence[int], h_max: int, stability: str = "zwick", game: str = "solo",
@@ -108,6 +110,8 @@ class RulesGames:
         self.returns = np.zeros(n, dtype=np.float64)
         # One height and no exploring starts: BatchedTowers.reset is the whole story (fast).
         self._plain = len(set(self.levels)) == 1 and p_random_start == 0
+        #: Where each game's current game started (and the moves that led there), when not plain.
+        self.starts: list[RandomStart | None] = [None] * n
         if not self._plain:
             for i in range(n):
                 self._new_game(i)
@@ -118,15 +122,16 @@ class RulesGames:
 
     def _new_game(self, i: int) -> None:
         rng = self.rng
-        tower = Tower.initial(int(rng.choice(self.levels)), self.stability)
+        levels = int(rng.choice(self.levels))
         if rng.random() < self.p_random_start:
-            for _ in range(int(rng.integers(0, 4 * tower.height + 1))):
-                safe = tower.safe_moves()
-                nxt = tower.play(safe[rng.integers(len(safe))]) if safe else tower
-                if not nxt.has_safe_move():
-                    break
-                tower = nxt
-        self.towers.set_tower(i, tower)
+            # Solo: the positions eval --start random measures (1 .. 6n-12 moves), with the moves
+            # that led there counted by the reward; versus: 0 .. 4n random safe moves.
+            prefix = None if self.game == "solo" else int(rng.integers(0, 4 * levels + 1))
+            start = random_start(levels, rng, prefix, self.stability)
+        else:
+            start = RandomStart(Tower.initial(levels, self.stability), ())
+        self.starts[i] = start
+        self.towers.set_tower(i, start.tower, start.prefix if self.game == "solo" else 0)
 
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
         return self.towers.patterns.copy(), self.towers.action_masks()

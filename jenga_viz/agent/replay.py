@@ -14,7 +14,12 @@ on its value (:func:`~jenga_viz.agent.targets.td_targets`): ``sign = +1`` in sol
   made in).
 
 :class:`ReplayBuffer` keeps the latest ``capacity`` transitions (the oldest are evicted)
-and samples mini-batches uniformly.
+and samples mini-batches uniformly, optionally as mirror images (:func:`mirror_patterns`).
+
+The mirror: slot 0 <-> slot 2 on every level below the top is an exact symmetry of the
+rules (stability, the reward and the placement on top do not see it), so a transition and
+its mirror image are equally true samples; the top level is left alone because the
+placement fills it in slot order.
 """
 
 from __future__ import annotations
@@ -23,7 +28,32 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Transitions", "NStepBackups", "ReplayBuffer"]
+__all__ = ["Transitions", "NStepBackups", "ReplayBuffer", "mirror_patterns", "mirror_masks", "mirror_actions"]
+
+#: Pattern -> the pattern with slots 0 and 2 swapped.
+_MIRROR = np.array([((p & 1) << 2) | (p & 2) | (p >> 2 & 1) for p in range(8)], dtype=np.uint8)
+
+
+def mirror_patterns(patterns: np.ndarray) -> np.ndarray:
+    """``(B, h)`` level patterns (bottom first, 0 above the top) with slots 0 and 2 swapped on
+    every level below each tower's top."""
+    pats = np.asarray(patterns, dtype=np.uint8)
+    h = pats.shape[1]
+    top = h - 1 - np.argmax(pats[:, ::-1] != 0, axis=1)
+    below = np.arange(h)[None, :] < top[:, None]
+    return np.where(below, _MIRROR[pats], pats)
+
+
+def mirror_masks(masks: np.ndarray) -> np.ndarray:
+    """``(B, 3h)`` flat-action masks with slots 0 and 2 swapped (the top is never legal)."""
+    b, n = masks.shape
+    return np.ascontiguousarray(masks.reshape(b, n // 3, 3)[:, :, ::-1].reshape(b, n))
+
+
+def mirror_actions(actions: np.ndarray) -> np.ndarray:
+    """Flat action indices with slot ``s`` replaced by ``2 - s``."""
+    a = np.asarray(actions, dtype=np.int64)
+    return a + 2 - 2 * (a % 3)
 
 
 @dataclass
@@ -140,8 +170,17 @@ class ReplayBuffer:
         self.pos = (self.pos + k) % self.capacity
         self.size = min(self.capacity, self.size + k)
 
-    def sample(self, batch: int) -> dict[str, np.ndarray | None]:
+    def sample(self, batch: int, mirror: bool = False) -> dict[str, np.ndarray | None]:
+        """``batch`` transitions drawn uniformly; ``mirror``: each one as its mirror image with
+        probability 1/2."""
         idx = self.rng.integers(0, self.size, size=batch)
-        return {"obs": self.obs[idx], "obs_mask": None if self.obs_mask is None else self.obs_mask[idx],
-                "actions": self.actions[idx], "returns": self.returns[idx], "factors": self.factors[idx],
-                "next_obs": self.next_obs[idx], "next_mask": self.next_mask[idx]}
+        out = {"obs": self.obs[idx], "obs_mask": None if self.obs_mask is None else self.obs_mask[idx],
+               "actions": self.actions[idx], "returns": self.returns[idx], "factors": self.factors[idx],
+               "next_obs": self.next_obs[idx], "next_mask": self.next_mask[idx]}
+        if mirror:
+            flip = self.rng.random(batch) < 0.5
+            for key, fn in (("obs", mirror_patterns), ("next_obs", mirror_patterns), ("obs_mask", mirror_masks),
+                            ("next_mask", mirror_masks), ("actions", mirror_actions)):
+                if out[key] is not None:
+                    out[key] = np.where(flip.reshape(-1, *[1] * (out[key].ndim - 1)), fn(out[key]), out[key])
+        return out

@@ -154,8 +154,12 @@ class TrainConfig:
     #: with ``p_random``, else a past snapshot.
     p_self: float = 0.5
     p_random: float = 0.2
-    #: Versus: share of games that start after random safe moves (exploring starts).
-    p_random_start: float = 0.5
+    #: Share of games that start from a random reachable position (exploring starts; solo: the
+    #: positions ``eval --start random`` measures, see ``agent.positions``).
+    p_random_start: float = 0.0
+    #: Learn from every sampled transition or its mirror image (slot 0 <-> slot 2 below the top,
+    #: an exact symmetry of the rules), drawn per sample: twice the experience for free.
+    mirror: bool = False
     #: Versus: moves between snapshots added to the opponent pool, and how many are kept.
     snapshot_every: int = 64_000
     pool_size: int = 6
@@ -163,6 +167,13 @@ class TrainConfig:
     snapshot_explore: float = 0.05
     #: Versus: winning positions per height in the validation set.
     val_per_height: int = 30
+    #: Solo: validation also plays this many fixed random reachable positions (rules engine,
+    #: against the solver); checkpoints are ranked by the fresh tower's score, then by the share
+    #: of them played to the optimum (0: the fresh tower only).
+    val_positions: int = 0
+    #: Solo with ``val_positions``: the share of them a validation must play to the optimum to
+    #: count as reaching it (``stop_at_optimum``, ``bench train``).
+    val_bar: float = 1.0
     #: Random seed.
     seed: int = 0
     #: Checkpoint path (None: no checkpoints).
@@ -217,8 +228,12 @@ class TrainConfig:
             raise ValueError("learning_starts must be >= 0 and eps_decay_steps >= 1")
         if not (0 <= self.p_self and 0 <= self.p_random and self.p_self + self.p_random <= 1):
             raise ValueError("p_self + p_random must lie in [0, 1] (the rest are past snapshots)")
-        if self.mode == "solo" and self.head != "fc":
-            raise ValueError("solo play uses the fc head (one Q-value per flat action of one height)")
+        if isinstance(self.val_positions, bool) or not isinstance(self.val_positions, int) or self.val_positions < 0:
+            raise ValueError(f"val_positions must be a whole number >= 0, got {self.val_positions!r}")
+        if not 0.0 <= self.val_bar <= 1.0:
+            raise ValueError(f"val_bar must lie in [0, 1], got {self.val_bar}")
+        if not 0.0 <= self.p_random_start <= 1.0:
+            raise ValueError(f"p_random_start must lie in [0, 1], got {self.p_random_start}")
         self.net_config()  # the network switches must make a network
 
     @property
@@ -239,7 +254,7 @@ class TrainConfig:
         else:
             base = NetConfig.for_versus(self.levels, dir=self.dir, heu=self.heu)
         kw = base.to_json()
-        if self.mode == "versus":
+        if self.mode == "versus" or self.head == "shared":
             kw.update(head=self.head, dueling=self.dueling, local_head=self.local_head, takeable=self.takeable,
                       counts=self.counts, move_features=self.move_features, mod3_features=self.mod3_features)
         for name in ("channels", "hidden", "joint_layers"):
@@ -268,7 +283,7 @@ class TrainConfig:
 MODE_DEFAULTS: dict[str, dict[str, Any]] = {
     "solo": {},
     "versus": dict(head="shared", takeable=True, counts=True, move_features=True, mod3_features=True,
-                   nstep_cut=True, target_clip=1.0, num_envs=64, buffer_size=200_000),
+                   nstep_cut=True, target_clip=1.0, num_envs=64, buffer_size=200_000, p_random_start=0.5),
 }
 #: Named learning algorithms, per mode. ``seed``: the paper's algorithm as written.
 #: ``tuned``: the shipped agents' (solo: ``checkpoints/dqn-levels-NN``; versus: ``checkpoints/versus``).
@@ -388,8 +403,7 @@ def _set_nice(n: int) -> None:
 def make_games(cfg: TrainConfig) -> Games:
     """The games ``cfg`` trains on: the batched rules engine, or pybullet towers (in ``cfg.workers``
     worker processes, or Ray actors with ``cfg.ray``)."""
-    kw = dict(game=cfg.mode, reward_preset=cfg.reward_preset,
-              p_random_start=cfg.p_random_start if cfg.mode == "versus" else 0.0, seed=cfg.seed)
+    kw = dict(game=cfg.mode, reward_preset=cfg.reward_preset, p_random_start=cfg.p_random_start, seed=cfg.seed)
     if cfg.physics == "rules":
         return RulesGames(cfg.num_envs, cfg.heights, cfg.h_max, cfg.stability, **kw)
     workers = cfg.workers or (1 if cfg.ray else 0)
@@ -402,8 +416,8 @@ def make_validator(cfg: TrainConfig) -> Validator:
     engine, or pybullet towers with fixed seeds), or the value kept (versus, by the solver)."""
     if cfg.mode == "solo":
         if cfg.physics == "pybullet":
-            return PhysicsGreedyGames(cfg.levels, cfg.val_seeds, cfg.stability, cfg.reward_preset)
-        return GreedyGame(cfg.levels, cfg.stability, cfg.reward_preset)
+            return PhysicsGreedyGames(cfg.levels, cfg.val_seeds, cfg.stability, cfg.reward_preset, cfg.val_positions)
+        return GreedyGame(cfg.levels, cfg.stability, cfg.reward_preset, cfg.val_positions)
     return ValueKept(cfg.heights, cfg.val_per_height)
 
 
@@ -430,6 +444,11 @@ class _InFlight:
     learner_moved: np.ndarray
     eps: float
     count: int  #: moves in it (fewer than the bank's towers only at the end of a run)
+
+
+def _rank(v: dict[str, Any]) -> tuple[float, float]:
+    """How validations are ordered: the score, then the share of random positions played to the optimum."""
+    return float(v["score"]), float(v.get("random_optimal_share", 0.0))
 
 
 class Trainer:
@@ -459,6 +478,7 @@ class Trainer:
         self.games_played = 0
         self.updates = 0
         self.best_score: float | None = None
+        self.best_rank: tuple[float, float] | None = None  #: the best validation's :func:`_rank`
         self.last_validation: dict[str, Any] | None = None
         self.history: list[dict[str, Any]] = []
         self._games = games
@@ -505,6 +525,8 @@ class Trainer:
         self.games_played = int(ck.metadata.get("games") or 0)
         self.updates = int(ck.metadata.get("updates") or 0)
         self.best_score = ck.metadata.get("validation_score")
+        if self.best_score is not None:
+            self.best_rank = _rank({"score": self.best_score, **(ck.metadata.get("validation_details") or {})})
         if ck.optimizer is not None and ck.optimizer.get("class") == type(self.opt).__name__:
             try:
                 state = {"state": ck.optimizer["state"], "param_groups": ck.optimizer["param_groups"]}
@@ -656,7 +678,7 @@ class Trainer:
                         due = int(owed)
                         owed -= due
                         for _ in range(due):
-                            loss, qmean = self.update(buf.sample(cfg.batch_size))
+                            loss, qmean = self.update(buf.sample(cfg.batch_size, cfg.mirror))
                             losses.append(loss)
                             qs.append(qmean)
                         if due and self.updates % 100 < due:
@@ -728,9 +750,10 @@ class Trainer:
         if bar is not None:
             shown = f"{score}/{self.optimum}" if cfg.mode == "solo" else f"{score:.3f}"
             bar.set_postfix(score=shown, eps=f"{eps:.2f}", loss=f"{loss:.3g}", refresh=False)
-        better = self.best_score is None or score >= self.best_score
+        rank = _rank(v)
+        better = self.best_rank is None or rank >= self.best_rank
         if better:
-            self.best_score = score
+            self.best_score, self.best_rank = score, rank
         if cfg.out:
             try:
                 path = self.save()
@@ -742,5 +765,11 @@ class Trainer:
             else:
                 if on_checkpoint is not None:
                     on_checkpoint(path, self.metadata())
-        return (cfg.stop_at_optimum and self.optimum is not None and score >= self.optimum
-                and self.updates >= cfg.min_updates)
+        return cfg.stop_at_optimum and self.at_optimum(v) and self.updates >= cfg.min_updates
+
+    def at_optimum(self, v: dict[str, Any]) -> bool:
+        """Whether validation ``v`` is at the best score there is (solo with ``val_positions``:
+        and played at least ``val_bar`` of the random positions to the optimum)."""
+        if self.optimum is None or v["score"] < self.optimum:
+            return False
+        return v.get("random_optimal_share", 1.0) >= self.cfg.val_bar

@@ -19,7 +19,7 @@ their ``optimum`` (the best score there is), so a trainer can stop at it.
 
 from __future__ import annotations
 
-from typing import Any, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -30,7 +30,7 @@ from jenga_viz.agent.targets import greedy_actions
 from jenga_viz.batched import BatchedTowers
 from jenga_viz.tower import Move, Tower, move_from_action
 
-__all__ = ["Validator", "GreedyGame", "PhysicsGreedyGames", "ValueKept", "play_greedy", "play_greedy_pybullet",
+__all__ = ["Validator", "GreedyGame", "RandomStarts", "RANDOM_VALIDATION_SEED", "PhysicsGreedyGames", "ValueKept", "greedy_games", "play_greedy", "play_greedy_pybullet",
            "validation_positions", "VALIDATION_SEEDS"]
 
 #: The physics seeds of pybullet validation games (training towers use seeds from 1,000,000 up).
@@ -52,45 +52,122 @@ class Validator(Protocol):
 
 
 @torch.no_grad()
+def greedy_games(net: torch.nn.Module, starts: Sequence[Tower], reward_preset: str = "local") -> dict[str, np.ndarray]:
+    """Greedy games on the rules engine from every position of ``starts`` at once (one batch).
+
+    Returns arrays, one entry per start: ``moves`` (moves after which the tower still stood),
+    ``collapsed`` and ``return`` (the seed's reward, its ``moves`` term counted from the start).
+    A game ends where the rules say: the tower fell, or no safe move is left.
+    """
+    if not starts:
+        raise ValueError("greedy_games needs at least one starting position")
+    towers = BatchedTowers(len(starts), max(t.initial_levels for t in starts), starts[0].stability,
+                           h_max=net.cfg.h_max)  # type: ignore[attr-defined]
+    for i, t in enumerate(starts):
+        towers.set_tower(i, t)
+    n = len(starts)
+    total = np.zeros(n)
+    live = ~towers.collapsed & towers.has_safe_move()
+    fell = np.zeros(n, dtype=bool)
+    while live.any():
+        masks = towers.action_masks()
+        a = greedy_actions(q_values(net, towers.patterns, masks), masks)
+        res = towers.step(np.where(live, a, 0), live)
+        total += np.where(live, seed_rewards(towers.patterns, towers.moves, res.collapsed, res.goal, reward_preset), 0)
+        fell |= res.collapsed & live
+        live &= ~(res.collapsed | res.goal)
+    return {"moves": towers.moves - fell, "collapsed": fell, "return": total}
+
+
 def play_greedy(net: torch.nn.Module, levels: int, stability: str = "zwick",
                 reward_preset: str = "local") -> dict[str, Any]:
     """One greedy game on the rules engine from a fresh tower: moves (that left it standing), return, collapsed."""
-    towers = BatchedTowers(1, levels, stability, h_max=net.cfg.h_max)  # type: ignore[attr-defined]
-    total = 0.0
-    while True:
-        masks = towers.action_masks()
-        a = greedy_actions(q_values(net, towers.patterns, masks), masks)
-        if a[0] < 0:
-            return {"moves": int(towers.moves[0]), "return": total, "collapsed": bool(towers.collapsed[0])}
-        res = towers.step(a)
-        total += float(seed_rewards(towers.patterns, towers.moves, res.collapsed, res.goal, reward_preset)[0])
-        if res.collapsed[0] or res.goal[0]:
-            fell = bool(res.collapsed[0])
-            return {"moves": int(towers.moves[0]) - fell, "return": total, "collapsed": fell}
+    g = greedy_games(net, [Tower.initial(levels, stability)], reward_preset)
+    return {"moves": int(g["moves"][0]), "return": float(g["return"][0]), "collapsed": bool(g["collapsed"][0])}
+
+
+#: The seed of the random positions a trainer validates on (``eval --start random`` defaults to 0).
+RANDOM_VALIDATION_SEED = 700_001
+
+
+class RandomStarts:
+    """Greedy games on the rules engine from a fixed set of random reachable positions, each
+    against the solver's optimum from there: how well a network knows the game off the fresh
+    tower's line (:mod:`~jenga_viz.agent.positions`)."""
+
+    def __init__(self, levels: int, count: int, seed: int = RANDOM_VALIDATION_SEED, stability: str = "zwick",
+                 reward_preset: str = "local") -> None:
+        from jenga_viz.agent.positions import random_starts
+        from jenga_viz.solver import max_moves
+
+        self.levels, self.count, self.seed, self.reward_preset = levels, count, seed, reward_preset
+        self.towers = [s.tower for s in random_starts(levels, count, seed, stability)]
+        self.optimum = np.array([max_moves(t) for t in self.towers]) if stability == "zwick" else None
+
+    def play(self, net: torch.nn.Module) -> dict[str, np.ndarray]:
+        """Every position's greedy game: ``shortfall`` (the solver's optimum from the start less
+        the moves made; zwick only) and ``collapsed``, arrays in the order of :attr:`towers`."""
+        if self.optimum is None:
+            raise ValueError("the solver judges zwick towers only")
+        games = greedy_games(net, self.towers, self.reward_preset)
+        return {"shortfall": self.optimum - games["moves"], "collapsed": games["collapsed"]}
+
+    def measure(self, net: torch.nn.Module) -> dict[str, float]:
+        """``random_optimal_share`` (games that made the optimum from their start) and
+        ``random_mean_shortfall`` (moves short of it, on average)."""
+        if self.optimum is None:
+            return {}
+        short = self.play(net)["shortfall"]
+        return {"random_optimal_share": float(np.mean(short == 0)), "random_mean_shortfall": float(short.mean())}
+
+
+def _eval_mode(net: torch.nn.Module, play: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """``play()`` with ``net`` in eval mode, its training mode restored after."""
+    was_training = net.training
+    net.eval()
+    try:
+        return play()
+    finally:
+        net.train(was_training)
 
 
 class GreedyGame:
-    """Solo: one greedy game from a fresh tower; score = moves made (the optimum: the solver's)."""
+    """Solo: one greedy game from a fresh tower; score = moves made (the optimum: the solver's).
+
+    ``random_positions``: also play from that many random reachable positions
+    (:class:`RandomStarts`) and report the share where the network made the optimum; a
+    trainer ranks checkpoints by the score, then by that share.
+    """
 
     metric = "eval/greedy_moves"
     world = "rules"
 
-    def __init__(self, levels: int, stability: str = "zwick", reward_preset: str = "local") -> None:
+    def __init__(self, levels: int, stability: str = "zwick", reward_preset: str = "local",
+                 random_positions: int = 0) -> None:
         from jenga_viz.solver import max_moves
 
         self.levels, self.stability, self.reward_preset = levels, stability, reward_preset
         self.optimum = max_moves(Tower.initial(levels, stability)) if stability == "zwick" else None
+        self.random = RandomStarts(levels, random_positions, stability=stability,
+                                   reward_preset=reward_preset) if random_positions else None
         self.description = f"moves of one greedy game from a fresh {levels}-level tower on the rules engine"
+        if self.random is not None:
+            self.description += f", and the share of {random_positions} random positions played to the optimum"
 
     def validate(self, net: torch.nn.Module) -> dict[str, Any]:
-        was_training = net.training
-        net.eval()
-        try:
+        def play() -> dict[str, Any]:
             game = play_greedy(net, self.levels, self.stability, self.reward_preset)
-        finally:
-            net.train(was_training)
-        return {"score": game["moves"], "eval/greedy_moves": game["moves"], "eval/greedy_return": game["return"],
-                **game}
+            return {"score": game["moves"], "eval/greedy_moves": game["moves"], "eval/greedy_return": game["return"],
+                    **game, **_random_measures(self.random, net)}
+        return _eval_mode(net, play)
+
+
+def _random_measures(random: RandomStarts | None, net: torch.nn.Module) -> dict[str, float]:
+    """The random-start measures under both their names (the checkpoint's and the metrics log's)."""
+    if random is None:
+        return {}
+    got = random.measure(net)
+    return {**got, **{f"eval/{k}": v for k, v in got.items()}}
 
 
 @torch.no_grad()
@@ -128,7 +205,7 @@ class PhysicsGreedyGames:
     world = "pybullet"
 
     def __init__(self, levels: int, seeds: Sequence[int] = VALIDATION_SEEDS, stability: str = "zwick",
-                 reward_preset: str = "local") -> None:
+                 reward_preset: str = "local", random_positions: int = 0) -> None:
         from jenga_viz.solver import max_moves
 
         if not seeds:
@@ -138,20 +215,22 @@ class PhysicsGreedyGames:
         self.optimum = max_moves(Tower.initial(levels, stability)) if stability == "zwick" else None
         self.description = (f"mean moves of {len(self.seeds)} greedy games from fresh {levels}-level pybullet "
                             f"towers (teleport, physics seeds {', '.join(map(str, self.seeds))})")
+        # Off the fresh tower's line the rules engine judges (a pybullet game per position would cost minutes).
+        self.random = RandomStarts(levels, random_positions, stability=stability,
+                                   reward_preset=reward_preset) if random_positions else None
+        if self.random is not None:
+            self.description += f", and the share of {random_positions} random positions played to the optimum (rules)"
 
     def validate(self, net: torch.nn.Module) -> dict[str, Any]:
-        was_training = net.training
-        net.eval()
-        try:
+        def play() -> dict[str, Any]:
             games = [play_greedy_pybullet(net, self.levels, s, self.stability, self.reward_preset)
                      for s in self.seeds]
-        finally:
-            net.train(was_training)
-        moves = float(np.mean([g["moves"] for g in games]))
-        ret = float(np.mean([g["return"] for g in games]))
-        return {"score": moves, "eval/greedy_moves": moves, "eval/greedy_return": ret, "moves": moves,
-                "return": ret, "min_moves": min(g["moves"] for g in games),
-                "collapsed": float(np.mean([g["collapsed"] for g in games]))}
+            moves = float(np.mean([g["moves"] for g in games]))
+            ret = float(np.mean([g["return"] for g in games]))
+            return {"score": moves, "eval/greedy_moves": moves, "eval/greedy_return": ret, "moves": moves,
+                    "return": ret, "min_moves": min(g["moves"] for g in games),
+                    "collapsed": float(np.mean([g["collapsed"] for g in games])), **_random_measures(self.random, net)}
+        return _eval_mode(net, play)
 
 
 def _random_game_positions(levels: int, rng: np.random.Generator, count: int,

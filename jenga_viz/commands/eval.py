@@ -33,12 +33,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--games", type=int, default=None, help="versus: games to play (default 100; per height "
                                                                  "with --report or --physics pybullet)")
     parser.add_argument("--start", choices=("initial", "random", "winning"), default=None,
-                        help="versus: starting positions (default: winning against the solver, random against "
-                             "dqn, else the fresh tower)")
+                        help="solo: initial (the fresh tower, default) or random (random reachable positions, each "
+                             "against the solver's optimum from there); versus: starting positions (default: winning "
+                             "against the solver, random against dqn, else the fresh tower)")
     parser.add_argument("--report", action="store_true",
                         help="versus: the per-height table (value kept, games won against random and the solver)")
     parser.add_argument("--positions", type=int, default=None,
-                        help="versus --report: positions per height (default 100)")
+                        help="solo --start random: positions per height (default 500); versus --report: positions per "
+                             "height (default 100)")
     parser.add_argument("--levels", required=True, help="tower height, or a range such as 3-18")
     parser.add_argument("--checkpoint", type=Path, default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules")
@@ -107,11 +109,32 @@ def _game_progress(levels: int, episodes: int, extract: str):
 
 #: Options of one mode only, with their defaults (None on the command line = not given).
 SOLO_ONLY = {"extract": "teleport", "careful": None, "checked": False, "episodes": 1}
-VERSUS_ONLY = {"opponent": "random", "games": 100, "start": None, "report": False, "positions": 100}
+VERSUS_ONLY = {"opponent": "random", "games": 100, "report": False}
+#: Random positions per height that ``--start random`` plays in solo mode by default.
+SOLO_POSITIONS = 500
 
 
 def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
+
+
+def _check_solo_start(args: argparse.Namespace) -> None:
+    """Solo ``--start``: the fresh tower (default) or random reachable positions (rules engine only)."""
+    if args.start == "winning":
+        raise ValueError("--start winning is a versus notion (positions the solver calls winning for the player to "
+                         "move): solo takes --start initial or --start random")
+    if args.start != "random":
+        if args.positions is not None:
+            raise ValueError("--positions is for --start random (solo) or --report (versus): add one, or leave it out")
+        return
+    stray = [_flag(n) for n in ("extract", "careful", "episodes") if getattr(args, n) is not None]
+    stray += ["--checked"] * bool(args.checked) + ["--physics pybullet"] * (args.physics == "pybullet")
+    if stray:
+        raise ValueError(f"{', '.join(stray)} {'is' if len(stray) == 1 else 'are'} not for --start random (random "
+                         "positions are played on the rules engine and judged by the solver): leave "
+                         f"{'it' if len(stray) == 1 else 'them'} out")
+    if args.positions is None:
+        args.positions = SOLO_POSITIONS
 
 
 def _check_options(args: argparse.Namespace) -> None:
@@ -125,7 +148,11 @@ def _check_options(args: argparse.Namespace) -> None:
         raise ValueError(f"{', '.join(stray)} {'is' if len(stray) == 1 else 'are'} not for --mode {args.mode}: "
                          f"leave {'it' if len(stray) == 1 else 'them'} out, or use --mode "
                          f"{'versus' if args.mode == 'solo' else 'solo'}")
+    if args.mode == "solo":
+        _check_solo_start(args)
     if args.mode == "versus":
+        if args.positions is None and args.report:
+            args.positions = 100
         if args.positions is not None and not args.report:
             raise ValueError("--positions is for --report (the per-height table): add --report or leave it out")
         for name in ("opponent", "start"):
@@ -141,9 +168,31 @@ def _check_options(args: argparse.Namespace) -> None:
     for name, default in mine.items():
         if getattr(args, name) is None:
             setattr(args, name, default)
-    for name in ("games", "positions") if args.mode == "versus" else ("episodes",):
-        if not 1 <= getattr(args, name) <= MAX_GAMES:
+    counts = ("games", "positions") if args.mode == "versus" else ("episodes", "positions")
+    for name in counts:
+        if getattr(args, name) is not None and not 1 <= getattr(args, name) <= MAX_GAMES:
             raise ValueError(f"{_flag(name)} must be from 1 to {MAX_GAMES}, got {getattr(args, name)}")
+
+
+def _solo_random(args: argparse.Namespace, heights: list[int], paths: list[Path]) -> int:
+    """``--start random``: each agent from random reachable positions against the solver."""
+    from jenga_viz.agent.api import Agent
+    from jenga_viz.agent.evaluate import evaluate_random_starts
+
+    results = []
+    for levels, path in zip(heights, paths):
+        agent = Agent.load(path, levels=levels, kind="solo")
+        res = evaluate_random_starts(agent, levels, args.positions, args.seed)
+        res["checkpoint"] = str(path)
+        if not args.json:
+            print(f"{levels:2d} levels, {res['positions']} random positions (seed {res['seed']}): optimal from "
+                  f"{100 * res['optimal_share']:.1f}%, mean shortfall {res['mean_shortfall']:.3f} moves, worst "
+                  f"{res['worst_shortfall']}; collapse rate {res['collapse_rate']:.2f} [rules, solver]", flush=True)
+        del res["shortfalls"]  # per-position detail is for the API, not the report
+        results.append(res)
+    if args.json:
+        print(json.dumps(results[0] if len(results) == 1 else results))
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -158,9 +207,11 @@ def run(args: argparse.Namespace) -> int:
 
     if args.checkpoint is not None and len(heights) > 1:
         raise ValueError("--checkpoint names one agent: give a single --levels with it")
+    paths = [args.checkpoint or default_checkpoint(levels) for levels in heights]  # every height checked first
+    if args.start == "random":
+        return _solo_random(args, heights, paths)
     results = []
-    for levels in heights:
-        path = args.checkpoint or default_checkpoint(levels)
+    for levels, path in zip(heights, paths):
         agent = Agent.load(path, levels=levels, kind="solo")
         res = evaluate(agent, levels, episodes=args.episodes, physics=args.physics, seed=args.seed,
                        extract=args.extract, careful=args.careful, checked=args.checked,
