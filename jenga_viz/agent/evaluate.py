@@ -39,6 +39,7 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     stopped, so the block was tapped out) and ``max_displacement_mm``, the largest
     displacement of a block other than the pulled one by any move.
     """
+    from jenga_viz.agent.driver import PhysicsWorld, RulesWorld, World, checked as checked_policy, greedy, play_game
     from jenga_viz.solver import max_moves
 
     if extract not in EXTRACT_MODES:
@@ -46,64 +47,40 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     careful = extract == "push" if careful is None else bool(careful) and extract == "push"
     tower = Tower.initial(levels, stability)
     physical = None
+    world: World
     if physics == "pybullet":
-        from jenga_viz.agent.checked import TowerPreviews, checked_move
+        from jenga_viz.agent.checked import TowerPreviews
         from jenga_viz.physics import PhysicsTower
 
         physical = PhysicsTower.from_tower(tower, seed=seed)
-        previews = TowerPreviews(physical, extract, careful)  # type: ignore[arg-type]
+        world = PhysicsWorld(physical, extract, careful)
+        policy = checked_policy(agent, TowerPreviews(physical, extract, careful)) if checked else greedy(agent)  # type: ignore[arg-type]
     elif physics != "rules":
         raise ValueError(f"physics must be 'rules' or 'pybullet', got {physics!r}")
     elif checked or extract != "teleport":
         raise ValueError("--checked and --extract push, tap or feel need --physics pybullet")
-    moves = optimal = abandoned = overruled = tapped = 0
-    collapsed = stuck = False
-    displaced = 0.0
-    tried: set[tuple[int, int]] = set()  # pushes that stopped in this position
+    else:
+        world, policy = RulesWorld(tower), greedy(agent)
+    best = [max_moves(tower), 0]  # the solver's maximum before the last move, and the optimal moves so far
+
+    def judge(move: tuple[int, int], played, record) -> None:
+        # Judged on the rules; a pybullet state the rules call toppled has no optimum.
+        if played.abandoned or played.collapsed:
+            return
+        after = played.tower
+        now = max_moves(after) if stability_failure(after.levels, stability) is None else 0
+        best[1] += now == best[0] - 1
+        best[0] = now
+
     try:
-        best = max_moves(tower)
-        while tower.has_safe_move():
-            if physical is None:
-                after = tower.play(agent.best_move(tower))
-                fell = after.collapsed
-            else:
-                ranked = [m for m, _ in sorted(agent.q_values(tower).items(), key=lambda kv: -kv[1])
-                          if m not in tried]
-                if not ranked:
-                    stuck = True
-                    break
-                move = ranked[0]
-                if checked:
-                    choice = checked_move(agent, previews, exclude=tried)
-                    if choice.exhausted:  # only toppling moves besides the tight blocks tried
-                        stuck = True
-                        break
-                    move, overruled = choice.move, overruled + choice.overruled
-                result = physical.extract(move, mode=extract, careful=careful)
-                displaced = max(displaced, result.max_displacement_mm)
-                tapped += result.tapped
-                if result.abandoned and not result.collapsed:
-                    abandoned += 1
-                    tried.add(move)
-                    continue
-                tried = set()
-                after = physical.tower
-                fell = result.collapsed or after.collapsed
-            if fell:
-                collapsed = True
-                break
-            moves += 1
-            # Judged on the rules; a pybullet state the rules call toppled has no optimum.
-            now = max_moves(after) if stability_failure(after.levels, stability) is None else 0
-            optimal += now == best - 1
-            tower, best = after, now
+        record = play_game(world, policy, on_move=judge)
     finally:
         if physical is not None:
             physical.close()
-    out = {"moves": moves, "collapsed": collapsed, "optimal": optimal}
+    out = {"moves": record.moves, "collapsed": record.collapsed, "optimal": best[1]}
     if physical is not None:
-        out.update(abandoned=abandoned, overruled=overruled, tapped=tapped, stuck=stuck,
-                   max_displacement_mm=displaced)
+        out.update(abandoned=record.abandoned, overruled=record.overruled, tapped=record.tapped, stuck=record.stuck,
+                   max_displacement_mm=record.max_displacement_mm)
     return out
 
 
@@ -157,7 +134,7 @@ def evaluate(agent: Agent, levels: int, episodes: int = 1, physics: str = "rules
 
 
 def evaluate_random_starts(agent: Agent, levels: int, positions: int = 500, seed: int = RANDOM_START_SEED) -> dict:
-    """Greedy games from ``positions`` random reachable positions (:mod:`~jenga_viz.agent.positions`),
+    """Greedy games from ``positions`` random reachable positions (:mod:`~jenga_viz.positions`),
     each against the solver's optimum from that position, on the rules engine.
 
     Returns ``{"levels", "positions", "seed", "optimal_share", "mean_shortfall", "worst_shortfall",

@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 import time
 from contextlib import contextmanager
-from typing import Iterable, Iterator, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -312,27 +312,31 @@ def play_physics_game(agent: Agent, start: Tower, opponent: str, agent_first: bo
     tower, :func:`versus_outcome` ends the game. Returns ``{"agent_won", "moves",
     "physics_vs_rules", "physics_fell_rules_stood"}``: the moves on which pybullet and the
     rules disagreed about toppling, and of those the ones where only pybullet fell."""
+    from jenga_viz.agent.driver import Choice, PhysicsWorld, play_game
     from jenga_viz.physics import PhysicsTower
 
+    def agent_move(tower: Tower, _tried: frozenset[Move]) -> Choice:
+        return Choice(agent.best_move(tower))
+
+    def opponent_move(tower: Tower, _tried: frozenset[Move]) -> Choice:
+        return Choice(opponent_moves(opponent, [tower], rng, agent)[0])
+
+    disagree = {"physics_vs_rules": 0, "physics_fell_rules_stood": 0}
+
+    def compare(_move: Move, played: Any, _record: Any) -> None:
+        res = played.detail
+        disagree["physics_vs_rules"] += res.collapsed != res.rules_collapsed
+        disagree["physics_fell_rules_stood"] += res.collapsed and not res.rules_collapsed
+
+    first, second = (agent_move, opponent_move) if agent_first else (opponent_move, agent_move)
     phys = PhysicsTower.from_tower(start, seed=seed, variation=True)
     try:
-        agent_to_move = agent_first
-        moves = disagreements = fell_only_in_physics = 0
-        while True:
-            tower = phys.tower
-            move = (agent.best_move(tower) if agent_to_move
-                    else opponent_moves(opponent, [tower], rng, agent)[0])
-            res = phys.extract(move, mode="teleport")
-            moves += 1
-            disagreements += res.collapsed != res.rules_collapsed
-            fell_only_in_physics += res.collapsed and not res.rules_collapsed
-            verdict = versus_outcome(phys.tower, fell=res.collapsed)
-            if verdict.over:
-                return {"agent_won": agent_to_move != verdict.mover_lost, "moves": moves,
-                        "physics_vs_rules": disagreements, "physics_fell_rules_stood": fell_only_in_physics}
-            agent_to_move = not agent_to_move
+        record = play_game(PhysicsWorld(phys), lambda player: second if player else first, "versus", on_move=compare)
     finally:
         phys.close()
+    plies = record.moves + record.collapsed
+    agent_moved_last = agent_first == (plies % 2 == 1)
+    return {"agent_won": agent_moved_last != record.mover_lost, "moves": plies, **disagree}
 
 
 def evaluate_versus_physics(levels: Iterable[int], opponent: str = "random", games: int = 4, seed: int = 0,

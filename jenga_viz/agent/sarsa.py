@@ -81,13 +81,9 @@ class SarsaAgent:
 
     def play(self, levels: int) -> int:
         """Greedy moves from a fresh tower (the table grows for states it has not seen)."""
-        s, n = Tower.initial(levels), 0
-        while s.has_safe_move():
-            s = s.play(self.greedy(s))
-            if s.collapsed:
-                break
-            n += 1
-        return n
+        from jenga_viz.agent.driver import Choice, RulesWorld, play_game
+
+        return play_game(RulesWorld(Tower.initial(levels)), lambda tower, _tried: Choice(self.greedy(tower))).moves
 
     @property
     def state_actions(self) -> int:

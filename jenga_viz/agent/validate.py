@@ -28,7 +28,7 @@ from jenga_viz.agent.encoding import towers_to_arrays
 from jenga_viz.agent.play import q_values, seed_rewards
 from jenga_viz.agent.targets import greedy_actions
 from jenga_viz.batched import BatchedTowers
-from jenga_viz.tower import Move, Tower, move_from_action
+from jenga_viz.tower import Move, Tower, move_from_action, reward
 
 __all__ = ["Validator", "GreedyGame", "RandomStarts", "RANDOM_VALIDATION_SEED", "PhysicsGreedyGames", "ValueKept", "greedy_games", "play_greedy", "play_greedy_pybullet",
            "validation_positions", "VALIDATION_SEEDS"]
@@ -93,11 +93,11 @@ RANDOM_VALIDATION_SEED = 700_001
 class RandomStarts:
     """Greedy games on the rules engine from a fixed set of random reachable positions, each
     against the solver's optimum from there: how well a network knows the game off the fresh
-    tower's line (:mod:`~jenga_viz.agent.positions`)."""
+    tower's line (:mod:`~jenga_viz.positions`)."""
 
     def __init__(self, levels: int, count: int, seed: int = RANDOM_VALIDATION_SEED, stability: str = "zwick",
                  reward_preset: str = "local") -> None:
-        from jenga_viz.agent.positions import random_starts
+        from jenga_viz.positions import random_starts
         from jenga_viz.solver import max_moves
 
         self.levels, self.count, self.seed, self.reward_preset = levels, count, seed, reward_preset
@@ -175,27 +175,22 @@ def play_greedy_pybullet(net: torch.nn.Module, levels: int, seed: int, stability
                          reward_preset: str = "local") -> dict[str, Any]:
     """One greedy game on a fresh pybullet tower (physics seed ``seed``, teleport moves):
     moves (that left it standing), the seed's return, collapsed."""
+    from jenga_viz.agent.api import Agent
+    from jenga_viz.agent.driver import PhysicsWorld, greedy, play_game
     from jenga_viz.physics import PhysicsTower
-    from jenga_viz.rollouts import play_move
 
-    h = net.cfg.h_max  # type: ignore[attr-defined]
     sim = PhysicsTower.from_tower(Tower.initial(levels, stability), seed=seed)
-    moves, total, fell = 0, 0.0, False
+    total = [0.0]
+
+    def score(move: Move, played: Any, record: Any) -> None:
+        done = played.collapsed or not played.tower.has_safe_move()
+        total[0] += reward(played.tower, len(record.history), done and not played.collapsed, reward_preset)
+
     try:
-        while True:
-            patterns, masks = towers_to_arrays([sim.tower], h)
-            a = int(greedy_actions(q_values(net, patterns, masks), masks)[0])
-            if a < 0:
-                break
-            moves += 1
-            r, over, fell = play_move(sim, a, h, moves, "solo", reward_preset)
-            total += r
-            if over:
-                moves -= fell
-                break
+        record = play_game(PhysicsWorld(sim), greedy(Agent(net, {"kind": "solo"})), on_move=score)  # type: ignore[arg-type]
     finally:
         sim.close()
-    return {"moves": moves, "return": total, "collapsed": fell}
+    return {"moves": record.moves, "return": total[0], "collapsed": record.collapsed}
 
 
 class PhysicsGreedyGames:

@@ -51,22 +51,24 @@ def _latency(args: argparse.Namespace) -> int:
     import torch
 
     from jenga_viz.agent.api import Agent, default_checkpoint
-    from jenga_viz.tower import Tower
+    from jenga_viz.agent.driver import Choice, RulesWorld, play_game
+    from jenga_viz.tower import Move, Tower
 
     torch.set_num_threads(args.threads)
     levels = [args.levels] if args.levels != 10 else [3, 10, 18]
     out = []
     for n in levels:
         agent = Agent.load(default_checkpoint(n), levels=n)
-        tower, times = Tower.initial(n), []
-        while tower.has_safe_move():
+        times: list[float] = []
+
+        def timed(tower: Tower, _tried: frozenset[Move], agent: Agent = agent, times: list[float] = times) -> Choice:
             t0 = time.perf_counter()
             agent.q_values(tower)
             move = agent.best_move(tower)
             times.append((time.perf_counter() - t0) * 1e3)
-            tower = tower.play(move)
-            if tower.collapsed:
-                break
+            return Choice(move)
+
+        play_game(RulesWorld(Tower.initial(n)), timed)
         times.sort()
         out.append({"levels": n, "positions": len(times), "median_ms": statistics.median(times),
                     "p95_ms": times[int(0.95 * (len(times) - 1))], "max_ms": times[-1]})
