@@ -33,6 +33,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from jenga_viz.positions import random_start
 from jenga_viz.tower import Tower, move_from_action, reward, versus_outcome
 
 __all__ = ["TowerShard", "TowerState", "ShardStep", "ShardPool", "BACKENDS", "MAX_WORKERS", "check_workers",
@@ -130,13 +131,14 @@ class TowerShard:
 
     def __init__(self, ids: Sequence[int], levels: Sequence[int], h_max: int, stability: str = "zwick",
                  game: str = "solo", reward_preset: str = "local", seed: int = 0,
-                 restore: Sequence[TowerState] | None = None) -> None:
+                 restore: Sequence[TowerState] | None = None, p_random_start: float = 0.0) -> None:
         from jenga_viz.physics import PhysicsTower  # lazy: the module imports without pybullet
 
         self._cls = PhysicsTower
         self.ids = [int(i) for i in ids]
         self.levels = [int(v) for v in levels]
         self.h_max, self.stability, self.game, self.preset, self.seed = h_max, stability, game, reward_preset, seed
+        self.p_random_start = float(p_random_start)
         self.sims: list[Any] = []
         self.states: list[TowerState] = []
         try:
@@ -153,10 +155,24 @@ class TowerShard:
 
     def _new_game(self, k: int, i: int, game: int) -> None:
         rng = np.random.default_rng([int(self.seed), i, game, 1])
-        tower = Tower.initial(int(rng.choice(self.levels)), self.stability)
+        fresh = Tower.initial(int(rng.choice(self.levels)), self.stability)
         seed = tower_seed(self.seed, i, game)
-        sim = self._cls.from_tower(tower, seed=seed)
-        state = TowerState(tower, game, 0, 0.0, seed)
+        sim, tower, moves = None, fresh, 0
+        if self.p_random_start and rng.random() < self.p_random_start:
+            # A random reachable position (as the rules engine's trainer draws them), built standing
+            # in pybullet; the reward counts the moves that led there. The rare layout that pybullet
+            # cannot hold is drawn again (then the fresh tower).
+            for _ in range(3):
+                start = random_start(fresh.initial_levels, rng, stability=self.stability)
+                try:
+                    sim = self._cls.from_tower(start.tower, seed=seed)
+                except ValueError:
+                    continue
+                tower, moves = start.tower, start.prefix
+                break
+        if sim is None:
+            sim, tower, moves = self._cls.from_tower(fresh, seed=seed), fresh, 0
+        state = TowerState(tower, game, moves, 0.0, seed)
         if k < len(self.sims):
             self.sims[k].close()
             self.sims[k], self.states[k] = sim, state
@@ -306,13 +322,13 @@ class ShardPool:
 
     def __init__(self, n: int, levels: Sequence[int], h_max: int, stability: str = "zwick", game: str = "solo",
                  reward_preset: str = "local", seed: int = 0, workers: int = 1, backend: str = "process",
-                 ray_address: str | None = None) -> None:
+                 ray_address: str | None = None, p_random_start: float = 0.0) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         workers = min(check_workers(workers), n)
         self.n, self.backend = n, backend
         self.common = dict(levels=list(levels), h_max=h_max, stability=stability, game=game,
-                           reward_preset=reward_preset, seed=seed)
+                           reward_preset=reward_preset, seed=seed, p_random_start=p_random_start)
         self.splits = [list(map(int, part)) for part in np.array_split(np.arange(n), workers)]
         self._inflight: dict[int, dict[int, list[Any]]] = {}  # ticket -> shard -> [future, step args]
         self._next_ticket = 0

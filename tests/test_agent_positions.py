@@ -13,7 +13,7 @@ from jenga_viz.agent.api import Agent
 from jenga_viz.agent.evaluate import evaluate_random_starts
 from jenga_viz.agent.network import NetConfig, QNetwork
 from jenga_viz.agent.play import RulesGames
-from jenga_viz.agent.positions import max_prefix, random_starts
+from jenga_viz.positions import max_prefix, random_starts
 from jenga_viz.agent.replay import mirror_actions, mirror_masks, mirror_patterns
 from jenga_viz.cli import main
 from jenga_viz.tower import Tower, action_index, move_from_action

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from jenga_viz.agent.encoding import encode
-from jenga_viz.agent.positions import RandomStart, random_start
+from jenga_viz.positions import RandomStart, random_start
 from jenga_viz.agent.targets import greedy_actions
 from jenga_viz.batched import BatchedTowers
 from jenga_viz.tower import PATTERN_CENTRE_ONLY, PATTERN_SIDES_ONLY, Tower, reward_config
@@ -92,7 +92,7 @@ class RulesGames:
 
     A new game starts from a fresh tower of a height drawn uniformly from ``levels`` or,
     with probability ``p_random_start`` (exploring starts), from a random reachable position
-    (:func:`~jenga_viz.agent.positions.random_start`: random safe moves from the fresh tower),
+    (:func:`~jenga_viz.positions.random_start`: random safe moves from the fresh tower),
     so positions off the fresh tower's line and late in the game are met at every height.
     """
 
@@ -199,7 +199,7 @@ class PhysicsGames:
         self.rng = np.random.default_rng(seed)
         self.pool = ShardPool(n, self.levels, h_max, stability, game, reward_preset, seed,
                               workers=max(1, workers), backend=backend if workers else "local",
-                              ray_address=ray_address)
+                              ray_address=ray_address, p_random_start=p_random_start)
 
     @property
     def moves(self) -> np.ndarray:

@@ -52,7 +52,7 @@ from jenga_viz.agent.targets import td_targets
 from jenga_viz.agent.validate import VALIDATION_SEEDS, GreedyGame, PhysicsGreedyGames, Validator, ValueKept
 from jenga_viz.tower import STABILITY_MODELS, h_max_for, reward_config
 
-__all__ = ["TrainConfig", "MODES", "PRESETS", "make_config", "MetricsLog", "Trainer", "VERSUS_MIN_LEVELS"]
+__all__ = ["TrainConfig", "MODES", "PRESETS", "DEFAULT_PRESET", "make_config", "MetricsLog", "Trainer", "VERSUS_MIN_LEVELS"]
 
 MODES: tuple[str, ...] = ("solo", "versus")
 #: The lowest starting height versus training draws games from (when ``--levels`` is above it).
@@ -155,7 +155,7 @@ class TrainConfig:
     p_self: float = 0.5
     p_random: float = 0.2
     #: Share of games that start from a random reachable position (exploring starts; solo: the
-    #: positions ``eval --start random`` measures, see ``agent.positions``).
+    #: positions ``eval --start random`` measures, see ``jenga_viz.positions``).
     p_random_start: float = 0.0
     #: Learn from every sampled transition or its mirror image (slot 0 <-> slot 2 below the top,
     #: an exact symmetry of the rules), drawn per sample: twice the experience for free.
@@ -285,8 +285,18 @@ MODE_DEFAULTS: dict[str, dict[str, Any]] = {
     "versus": dict(head="shared", takeable=True, counts=True, move_features=True, mod3_features=True,
                    nstep_cut=True, target_clip=1.0, num_envs=64, buffer_size=200_000, p_random_start=0.5),
 }
-#: Named learning algorithms, per mode. ``seed``: the paper's algorithm as written.
-#: ``tuned``: the shipped agents' (solo: ``checkpoints/dqn-levels-NN``; versus: ``checkpoints/versus``).
+#: The solo network of the ``tuned`` and ``physics`` presets: the seed's trunk (board, *Dir*, *Heu*)
+#: plus the takeable channel and the count features, and one head shared by every level. Each
+#: move teaches every level at once, which is what lets it learn from a few thousand moves.
+SHARED_SOLO = dict(head="shared", dueling=False, local_head=False, takeable=True, counts=True, channels=4,
+                   hidden=96, joint_layers=2)
+#: Named learning algorithms, per mode. ``seed``: the paper's algorithm as written. ``tuned``: the
+#: shipped rules agents' (solo: ``checkpoints/dqn-levels-NN``; versus: ``checkpoints/versus``), half
+#: their games from random reachable positions and validated on random positions too.
+#: ``physics``: the shipped pybullet agents', ``tuned`` for a budget of thousands of moves: four
+#: towers in two banks, learning after 500 moves, exploration decaying over 4,000, mirror images.
+#: ``fc``: the first shipped agents' (the seed's fully connected head with a dueling and a
+#: per-level head, fresh towers only), kept for the studies that used it.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "seed": {
         "solo": dict(double=False, dueling=False, n_step=1, huber=False, optimizer="rmsprop", lr=1e-4,
@@ -294,14 +304,24 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "versus": dict(double=False, n_step=1, huber=False, optimizer="rmsprop", lr=1e-4, gamma=0.99),
     },
     "tuned": {
-        "solo": dict(double=True, dueling=True, local_head=True, n_step=3, huber=True, optimizer="adam", lr=1e-3,
+        "solo": dict(**SHARED_SOLO, double=True, n_step=3, huber=True, optimizer="adam", lr=3e-4,
                      gamma=0.8, reward_scale=0.02, batch_size=128, num_envs=32, learning_starts=2_000,
-                     eps_start=0.5, eps_end=0.02, eps_decay_steps=20_000, target_update=250, eval_every=2_000),
+                     eps_start=0.5, eps_end=0.02, eps_decay_steps=20_000, target_update=250, eval_every=2_000,
+                     p_random_start=0.5, val_positions=200),
         "versus": dict(double=True, n_step=128, huber=True, optimizer="adam", lr=1e-3, gamma=0.99,
                        batch_size=256, learning_starts=12_800, eps_start=1.0, eps_end=0.05,
                        eps_decay_steps=83_200, target_update=100, eval_every=32_000, total_steps=896_000),
     },
+    "fc": {
+        "solo": dict(double=True, dueling=True, local_head=True, n_step=3, huber=True, optimizer="adam", lr=1e-3,
+                     gamma=0.8, reward_scale=0.02, batch_size=128, num_envs=32, learning_starts=2_000,
+                     eps_start=0.5, eps_end=0.02, eps_decay_steps=20_000, target_update=250, eval_every=2_000),
+    },
 }
+PRESETS["physics"] = {"solo": dict(PRESETS["tuned"]["solo"], num_envs=4, learning_starts=500,
+                                   eps_decay_steps=4_000, eval_every=500, mirror=True, total_steps=10_000)}
+#: The preset each world trains with unless told otherwise.
+DEFAULT_PRESET = {"rules": "tuned", "pybullet": "physics"}
 
 
 def make_config(preset: str = "tuned", mode: str = "solo", **overrides: Any) -> TrainConfig:
@@ -310,6 +330,9 @@ def make_config(preset: str = "tuned", mode: str = "solo", **overrides: Any) -> 
         raise ValueError(f"unknown preset {preset!r}: choose one of {', '.join(PRESETS)}")
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}: choose one of {', '.join(MODES)}")
+    if mode not in PRESETS[preset]:
+        raise ValueError(f"the {preset} preset is for {', '.join(PRESETS[preset])} play, not {mode}: choose one of "
+                         f"{', '.join(p for p in PRESETS if mode in PRESETS[p])}")
     known = {f.name for f in fields(TrainConfig)}
     kw: dict[str, Any] = {"mode": mode, **MODE_DEFAULTS[mode], **PRESETS[preset][mode]}
     for k, v in overrides.items():

@@ -30,9 +30,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pybullet: worker processes stepping the towers, the learner stays in this process "
                              "(default: one per core)")
     parser.add_argument("--envs", type=int, default=None,
-                        help="pybullet: towers played at once (default: one per worker, at least 2); with 4 or "
-                             "more the trainer plays them in two banks, one bank's moves in flight while it "
-                             "learns from the other's, so the workers never wait for the learner")
+                        help="pybullet: towers played at once (default: 4 with the physics preset, else one per "
+                             "worker, at least 2; never fewer than the workers); with 4 or more the trainer plays "
+                             "them in two banks, one bank's moves in flight while it learns from the other's, so "
+                             "the workers never wait for the learner")
     parser.add_argument("--ray", default=None, metavar="ADDRESS",
                         help="pybullet: run the workers as Ray actors on the cluster at ADDRESS (HOST:PORT, "
                              "ray://HOST:PORT, or local); needs pip install -e \".[cluster]\"")
@@ -40,8 +41,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="directional input channel (default on)")
     parser.add_argument("--heu", action=argparse.BooleanOptionalAction, default=True,
                         help="heuristic features (default on)")
-    parser.add_argument("--preset", choices=("tuned", "seed"), default="tuned",
-                        help="learning algorithm: tuned (the shipped agents'; default) or seed (the paper's)")
+    parser.add_argument("--preset", choices=("tuned", "physics", "seed", "fc"), default=None,
+                        help="learning algorithm: tuned (the shipped rules agents'; the default on the rules), physics "
+                             "(tuned for a budget of thousands of moves: the shipped pybullet agents'; the solo default "
+                             "on pybullet), seed (the paper's) or fc (the first shipped agents': the seed's fully "
+                             "connected head, fresh towers only)")
     parser.add_argument("--steps", type=int, default=None,
                         help="total environment moves to train for (default: the preset's)")
     parser.add_argument("--eval-every", type=int, default=None,
@@ -69,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from jenga_viz.agent.api import TRAINABLE_LEVELS, checkpoint_dir
-    from jenga_viz.agent.train import Trainer, make_config
+    from jenga_viz.agent.train import PRESETS, Trainer, make_config
 
     mode = args.mode
     lo, hi = (TRAINABLE_LEVELS.start, TRAINABLE_LEVELS.stop - 1) if mode == "solo" else (2, 18)
@@ -94,11 +98,16 @@ def run(args: argparse.Namespace) -> int:
                      out=str(out), metrics=str(metrics), stop_at_optimum=args.stop_at_optimum,
                      threads=args.threads, eval_every=args.eval_every, lr=args.lr, total_steps=args.steps,
                      eps_start=args.eps_start, eps_end=args.eps_end)
-    if args.physics == "pybullet":  # each move is a simulation: few towers (one per worker), frequent checkpoints
-        overrides.update(num_envs=_envs(args, workers), eval_every=args.eval_every or 200,
-                         learning_starts=0 if args.init else 500, workers=workers, ray=args.ray)
+    preset = args.preset or ("physics" if args.physics == "pybullet" and mode == "solo" else "tuned")
+    if args.physics == "pybullet":  # each move is a simulation: few towers, frequent checkpoints
+        overrides.update(workers=workers, ray=args.ray, learning_starts=0 if args.init else None)
+        if preset == "physics":  # the preset's own schedule, with a tower for every worker
+            overrides.update(num_envs=_envs(args, workers, PRESETS["physics"]["solo"]["num_envs"]))
+        else:
+            overrides.update(num_envs=_envs(args, workers), eval_every=args.eval_every or 200,
+                             learning_starts=0 if args.init else 500)
     try:
-        cfg = make_config(args.preset, mode, **overrides)
+        cfg = make_config(preset, mode, **overrides)
     except ValueError as exc:  # the config's field names, said as the flags that set them
         raise ValueError(_as_flags(str(exc))) from None
     made = _check_outputs(out, metrics, default_name)
@@ -166,10 +175,10 @@ def _check_outputs(out: Path, metrics: Path, default_name: str) -> list[Path]:
 MAX_ENVS = 1024
 
 
-def _envs(args: argparse.Namespace, workers: int) -> int:
-    """``--envs`` (pybullet towers played at once; default one per worker, at least 2)."""
+def _envs(args: argparse.Namespace, workers: int, default: int = 2) -> int:
+    """``--envs`` (pybullet towers played at once; default ``default``, at least one per worker)."""
     if args.envs is None:
-        return max(2, workers)
+        return max(default, workers)
     if not 1 <= args.envs <= MAX_ENVS:
         raise ValueError(f"--envs must be a whole number of towers from 1 to {MAX_ENVS}, got {args.envs}")
     if args.envs < workers:
