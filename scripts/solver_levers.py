@@ -10,8 +10,10 @@ levels (seed 0): the tower is built with the lever, woken, stepped ``--warm`` st
 * CPU milliseconds per step: collision (``performCollisionDetection`` on the same state, just
   before the step) and the whole step; "solver" is the difference (solver and integration).
 
-The machine is shared, so every lever is measured in ``--rounds`` interleaved rounds and the
-table gives medians and each lever's step cost as a ratio to "wood" in the same run.
+The machine is shared, so every lever is measured in ``--rounds`` interleaved rounds; a
+round's cost is the lower quartile of its steps' CPU times (the steps least slowed by the
+other jobs), and the table gives the median over rounds and each lever's step cost as a
+ratio to the chosen recipe's in the same run (the settle does not change what a step costs).
 Run: ``nice -n 10 .venv/bin/python scripts/solver_levers.py [--markdown]``.
 """
 
@@ -39,7 +41,7 @@ def _lever(name: str, **changes: Any) -> tuple[str, PhysicsRecipe, int]:
 
 #: (name, recipe, Bullet sub-steps per stepSimulation call at the same step length)
 LEVERS: list[tuple[str, PhysicsRecipe, int]] = [
-    ("wood", RECIPE, 1),
+    (RECIPE.name, RECIPE, 1),
     _lever("contact processing 0", contact_processing_threshold=0.0),
     _lever("contact processing 0.01 mm", contact_processing_threshold=0.01 * MM),
     _lever("contact processing 0.05 mm", contact_processing_threshold=0.05 * MM),
@@ -87,8 +89,13 @@ def measure(levels: int, recipe: PhysicsRecipe, sub_steps: int, steps: int, warm
     return {"points": len(points), "points_with_rows": rows,
             "iterations_used": statistics.fmean(iterations) if iterations else 0.0,
             "residual": statistics.median(residual) if residual else 0.0,
-            "collision_ms": statistics.median(collision) * 1e3 if sub_steps == 1 else float("nan"),
-            "step_ms": statistics.median(step) * 1e3}
+            "collision_ms": _quartile(collision) * 1e3 if sub_steps == 1 else float("nan"),
+            "step_ms": _quartile(step) * 1e3}
+
+
+def _quartile(values: list[float]) -> float:
+    """The lower quartile: on a shared machine, the cost of a step less the other jobs' share."""
+    return statistics.quantiles(values, n=4)[0]
 
 
 def study(levels: tuple[int, ...], rounds: int, steps: int, warm: int) -> list[dict[str, Any]]:
@@ -104,7 +111,7 @@ def study(levels: tuple[int, ...], rounds: int, steps: int, warm: int) -> list[d
         for n in levels:
             got = runs[name, n]
             med = {k: statistics.median(r[k] for r in got) for k in got[0]}
-            med["step_ratio"] = med["step_ms"] / statistics.median(r["step_ms"] for r in runs["wood", n])
+            med["step_ratio"] = med["step_ms"] / statistics.median(r["step_ms"] for r in runs[RECIPE.name, n])
             row[str(n)] = med
         rows.append(row)
     return rows
@@ -131,11 +138,12 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--warm", type=int, default=100)
-    parser.add_argument("--only", action="append", default=[], help="levers whose name contains this (and wood)")
+    parser.add_argument("--only", action="append", default=[],
+                        help="levers whose name contains this (and the chosen recipe)")
     parser.add_argument("--markdown", action="store_true")
     args = parser.parse_args()
     if args.only:
-        LEVERS[:] = [lv for lv in LEVERS if lv[0] == "wood" or any(o in lv[0] for o in args.only)]
+        LEVERS[:] = [lv for lv in LEVERS if lv[0] == RECIPE.name or any(o in lv[0] for o in args.only)]
     load = os.getloadavg()
     rows = study(tuple(args.levels), args.rounds, args.steps, args.warm)
     print(json.dumps({"load_avg_before": load, "load_avg_after": os.getloadavg(), "rows": rows}, indent=1))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 
 from jenga_viz.benchmarks.verdicts import TALL_LAYOUTS
-from jenga_viz.physics import RECIPE, SESSION1_RECIPE, PhysicsRecipe, PhysicsTower, SettleResult
+from jenga_viz.physics import SESSION1_RECIPE, WOOD_RECIPE, PhysicsRecipe, PhysicsTower, SettleResult
 
 LAYOUT = TALL_LAYOUTS["8 x 010 under 28 full"]
 SETTLE_S, CREEP_S = 0.2, 0.5
@@ -49,8 +49,8 @@ def main() -> None:
         ("480 Hz, 20 iterations, warm start 0.1", dataclasses.replace(SESSION1_RECIPE, step_hz=480.0)),
         ("960 Hz, 20 iterations, warm start 0.1", dataclasses.replace(SESSION1_RECIPE, step_hz=960.0)),
         ("240 Hz, 20 iterations, warm start 0.7", dataclasses.replace(SESSION1_RECIPE, warm_start=0.7)),
-        ("480 Hz, 20 iterations, warm start 0.6, no sleeping", dataclasses.replace(RECIPE, sleeping=False)),
-        ("480 Hz, 20 iterations, warm start 0.6, sleeping (wood)", RECIPE),
+        ("480 Hz, 20 iterations, warm start 0.6, no sleeping", dataclasses.replace(WOOD_RECIPE, sleeping=False)),
+        ("480 Hz, 20 iterations, warm start 0.6, sleeping (wood)", WOOD_RECIPE),
     ]
     print(f"| step, iterations, warm start | top block sank, first {SETTLE_S} s | then in {CREEP_S} s more |")
     print("|---|---|---|")

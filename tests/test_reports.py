@@ -46,7 +46,9 @@ def test_bench_physics_reports_timings_the_preview_and_the_agreement(capsys) -> 
     assert main(["bench", "physics", "--games", "1", "--safe-games", "1", "--longest-games", "0", "--levels", "3",
                  "--tall-levels", "4", "--moves", "1", "--push-moves", "1", "--json"]) == 0
     r = _json(capsys)
-    assert r["recipe"] == "wood" and r["levels"] == 3 and r["tall_levels"] == 4
+    from jenga_viz.physics import RECIPE
+
+    assert r["recipe"] == RECIPE.name and r["levels"] == 3 and r["tall_levels"] == 4
     for key in ("teleport_move_s", "tall_teleport_move_s", "push_move_s", "tap_move_s", "sim_per_wall_30fps",
                 "preview_all_s"):
         assert r[key] > 0, key

@@ -52,6 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=seed_type(), default=0, help="seed for block variation and move choice")
     parser.add_argument("--extract", choices=EXTRACT_MODES, default="teleport",
                         help="how the agreement study's games take blocks out (default teleport; push is a plain push)")
+    parser.add_argument("--recipe", default=None, metavar="RECIPE",
+                        help="time and study this recipe (a name from bench recipes) instead of the current one")
     parser.add_argument("--baseline", default="none", metavar="RECIPE",
                         help="also time this recipe (a name from bench recipes), figure by figure beside the current "
                              "one, and report the ratios (default none)")
@@ -239,7 +241,8 @@ def agreement_study(games: int, levels: int, seed: int, policy: str = "legal", e
             game_lengths.append(length)
     wall = time.perf_counter() - wall
 
-    return {"policy": policy, "extract": extract, "recipe": (recipe or RECIPE).name, "games": games, "moves": moves, "wall_seconds": wall,
+    return {"policy": policy, "extract": extract, "recipe": (recipe or RECIPE).name, "games": games, "moves": moves,
+            "wall_seconds": wall,
             "mean_game_length": statistics.fmean(game_lengths) if game_lengths else 0.0,
             "game_lengths": game_lengths,
             "zwick_agreement": agree["zwick"] / moves if moves else float("nan"),
@@ -276,7 +279,8 @@ def _timings(recipes: list["PhysicsRecipe"], args: argparse.Namespace) -> list[d
     out: list[dict] = [{} for _ in recipes]
     for i, r in enumerate(recipes):
         t, c = _timed_moves(Tower.initial(args.levels), args.moves, "teleport", args.seed, r)
-        out[i].update(teleport_move_s=statistics.median(t), teleport_move_s_all=t, teleport_move_cpu_s=statistics.median(c))
+        out[i].update(teleport_move_s=statistics.median(t), teleport_move_s_all=t,
+                      teleport_move_cpu_s=statistics.median(c))
     for i, r in enumerate(recipes):
         t, c = _timed_moves(tall, args.moves, "teleport", args.seed, r)
         out[i].update(tall_teleport_move_s=statistics.median(t), tall_teleport_move_cpu_s=statistics.median(c))
@@ -295,31 +299,33 @@ def _timings(recipes: list["PhysicsRecipe"], args: argparse.Namespace) -> list[d
     return out
 
 
-def _baseline(name: str) -> "PhysicsRecipe | None":
-    """The recipe ``--baseline`` names (``none``: no baseline)."""
+def _named_recipe(option: str, name: str | None) -> "PhysicsRecipe | None":
+    """The recipe ``--recipe`` or ``--baseline`` names: a candidate of ``bench recipes`` (None: none)."""
     from ..physics import RECIPE, SESSION1_RECIPE
     from .recipes import CANDIDATES
 
-    if name == "none":
+    if name is None or name == "none":
         return None
     known = {r.name: r for r, _ in CANDIDATES} | {RECIPE.name: RECIPE, SESSION1_RECIPE.name: SESSION1_RECIPE}
     if name not in known:
-        raise ValueError(f"unknown --baseline {name!r}: choose none or one of {', '.join(map(repr, known))}")
+        raise ValueError(f"unknown {option} {name!r}: choose one of {', '.join(map(repr, known))}")
     return known[name]
 
 
 def run(args: argparse.Namespace) -> int:
     _check_args(args)
-    baseline = _baseline(args.baseline)
+    from ..physics import RECIPE
+
+    baseline = _named_recipe("--baseline", args.baseline)
+    recipe = _named_recipe("--recipe", args.recipe) or RECIPE
     import pybullet
 
-    from ..physics import RECIPE
     from .rules import machine
 
     load_before = os.getloadavg()
-    recipes = [baseline, RECIPE] if baseline is not None else [RECIPE]
+    recipes = [baseline, recipe] if baseline is not None else [recipe]
     *old, new = _timings(recipes, args)
-    studies = [agreement_study(n, args.levels, args.seed, policy, args.extract)
+    studies = [agreement_study(n, args.levels, args.seed, policy, args.extract, recipe)
                for n, policy in ((args.games, "legal"), (args.safe_games, "safe"), (args.longest_games, "longest"))
                if n]
     deep = [s for s in studies if s["policy"] != "legal"]
@@ -327,7 +333,7 @@ def run(args: argparse.Namespace) -> int:
     out = {
         "machine": {**machine(), "platform": platform.platform(), "pybullet_api": pybullet.getAPIVersion(),
                     "load_avg_before": load_before, "load_avg_after": os.getloadavg()},
-        "recipe": RECIPE.name,
+        "recipe": recipe.name,
         "levels": args.levels,
         "tall_levels": args.tall_levels,
         **new,

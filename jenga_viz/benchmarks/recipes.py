@@ -21,7 +21,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from ..physics import RECIPE, SESSION1_RECIPE, PhysicsRecipe
+from ..physics import RECIPE, SESSION1_RECIPE, WOOD_RECIPE, PhysicsRecipe
 from .verdicts import Verdict, all_verdicts
 
 
@@ -29,8 +29,9 @@ def _variant(base: PhysicsRecipe, name: str, **changes: Any) -> PhysicsRecipe:
     return dataclasses.replace(base, name=name, **changes)
 
 
-#: The candidates, each with the lever it moves. The first is sessions 1-2's recipe; the
-#: chosen one (:data:`~jenga_viz.physics.RECIPE`) is in the list under its own name.
+#: The candidates, each with the lever it moves. The first is sessions 1-2's recipe; "wood"
+#: (:data:`~jenga_viz.physics.WOOD_RECIPE`, chosen on 16 Dec) and the chosen one
+#: (:data:`~jenga_viz.physics.RECIPE`) are in the list under their own names.
 CANDIDATES: list[tuple[PhysicsRecipe, str]] = [
     (SESSION1_RECIPE, "sessions 1-2: 240 Hz, 20 iterations, pybullet's warm start (0.1), ERP 0.5"),
     (_variant(SESSION1_RECIPE, "s1 + 60 iterations", solver_iterations=60), "solver iterations"),
@@ -42,28 +43,32 @@ CANDIDATES: list[tuple[PhysicsRecipe, str]] = [
     (_variant(SESSION1_RECIPE, "s1 at 480 Hz", step_hz=480.0), "smaller step"),
     (_variant(SESSION1_RECIPE, "s1 at 960 Hz", step_hz=960.0), "smaller step"),
     (_variant(SESSION1_RECIPE, "s1 + warm start 0.6", warm_start=0.6), "warm start"),
-    (_variant(RECIPE, "480 Hz + warm start 0.6", sleeping=False), "step and warm start"),
-    (RECIPE, "chosen: 480 Hz, warm start 0.6, sleeping"),
-    (_variant(RECIPE, "wood, 12 iterations", solver_iterations=12), "solver iterations (cost)"),
-    (_variant(RECIPE, "wood + drop from support", drop_from="support"), "collapse rule"),
-    (_variant(RECIPE, "wood + axis placement", placement="axis"), "placement"),
-    (_variant(RECIPE, "wood at 240 Hz", step_hz=240.0), "larger step (cost)"),
-    (_variant(RECIPE, "wood at 240 Hz + warm start 0.8", step_hz=240.0, warm_start=0.8), "larger step, more warm start"),
-    (_variant(RECIPE, "wood at 320 Hz", step_hz=320.0), "larger step (cost)"),
-    (_variant(RECIPE, "wood at real size", scale=1.0, step_hz=RECIPE.step_hz * math.sqrt(RECIPE.scale)),
-     "world scale (same real step)"),
+    (_variant(WOOD_RECIPE, "480 Hz + warm start 0.6", sleeping=False), "step and warm start"),
+    (WOOD_RECIPE, "chosen 16 Dec: 480 Hz, warm start 0.6, sleeping"),
+    (_variant(WOOD_RECIPE, "wood, 12 iterations", solver_iterations=12), "solver iterations (cost)"),
+    (_variant(WOOD_RECIPE, "wood + drop from support", drop_from="support"), "collapse rule"),
+    (_variant(WOOD_RECIPE, "wood + axis placement", placement="axis"), "placement"),
+    (_variant(WOOD_RECIPE, "wood at 240 Hz", step_hz=240.0), "larger step (cost)"),
+    (_variant(WOOD_RECIPE, "wood at 240 Hz + warm start 0.8", step_hz=240.0, warm_start=0.8),
+     "larger step, more warm start"),
+    (_variant(WOOD_RECIPE, "wood at 320 Hz", step_hz=320.0), "larger step (cost)"),
+    (_variant(WOOD_RECIPE, "wood at real size", scale=1.0,
+              step_hz=WOOD_RECIPE.step_hz * math.sqrt(WOOD_RECIPE.scale)), "world scale (same real step)"),
     # Levers of cost, measured with the solver's analytics (scripts/solver_levers.py):
-    (_variant(RECIPE, "wood + contact processing 0", contact_processing_threshold=0.0),
+    (_variant(WOOD_RECIPE, "wood + contact processing 0", contact_processing_threshold=0.0),
      "contact processing threshold (cost)"),
-    (_variant(RECIPE, "wood + contact processing 0.01 mm", contact_processing_threshold=1e-5),
+    (_variant(WOOD_RECIPE, "wood + contact processing 0.01 mm", contact_processing_threshold=1e-5),
      "contact processing threshold (cost)"),
-    (_variant(RECIPE, "wood + residual 1e-2", solver_residual_threshold=1e-2), "solver residual threshold (cost)"),
-    (_variant(RECIPE, "wood, 16 iterations", solver_iterations=16), "solver iterations (cost)"),
-    (_variant(RECIPE, "wood at 400 Hz", step_hz=400.0), "larger step (cost)"),
-    (_variant(RECIPE, "wood + motion rest", rest_by="motion"), "rest read from motion, not velocity"),
-    (_variant(RECIPE, "wood + quick settle", min_settle=0.05, rest_window=0.025), "adaptive settle (cost)"),
-    (_variant(RECIPE, "wood + quick motion settle", rest_by="motion", min_settle=0.05, rest_window=0.025),
+    (_variant(WOOD_RECIPE, "wood + residual 1e-2", solver_residual_threshold=1e-2),
+     "solver residual threshold (cost)"),
+    (_variant(WOOD_RECIPE, "wood, 16 iterations", solver_iterations=16), "solver iterations (cost)"),
+    (_variant(WOOD_RECIPE, "wood at 400 Hz", step_hz=400.0), "larger step (cost)"),
+    (_variant(WOOD_RECIPE, "wood + motion rest", rest_by="motion"), "rest read from motion, not velocity"),
+    (_variant(WOOD_RECIPE, "wood + quick settle", min_settle=0.05, rest_window=0.025), "adaptive settle (cost)"),
+    (_variant(WOOD_RECIPE, "wood + quick motion settle", rest_by="motion", min_settle=0.05, rest_window=0.025),
      "adaptive settle (cost)"),
+    (_variant(WOOD_RECIPE, "wood + window rest", rest_by="window"), "rest read from motion over the window"),
+    (RECIPE, "chosen: wood, rest read from motion over 25 ms windows from 0.05 s on"),
 ]
 
 
@@ -75,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the untouched 18-level stand (default 60 s)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: one per core)")
     parser.add_argument("--only", action="append", default=[], metavar="NAME",
-                        help="run only the candidates whose name contains NAME (repeatable)")
+                        help="run only the candidate named NAME, or those whose name contains it (repeatable)")
     parser.add_argument("--results", type=Path, default=None, metavar="FILE",
                         help="append each verdict to FILE (JSON lines) as it is found, and skip the ones "
                              "FILE already has: a long study can be stopped and resumed")
@@ -147,6 +152,12 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _matches(only: str, name: str) -> bool:
+    """``--only``: a candidate's exact name picks that one alone; other text, every name that contains it."""
+    exact = any(only == c[0].name for c in CANDIDATES)
+    return only == name if exact else only in name
+
+
 def run(args: argparse.Namespace) -> int:
     if args.positions < 1:
         raise ValueError(f"--positions must be at least 1, got {args.positions}")
@@ -154,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--stand-seconds must be a positive number, got {args.stand_seconds}")
     if args.workers < 1:
         raise ValueError(f"--workers must be at least 1, got {args.workers}")
-    candidates = [c for c in CANDIDATES if not args.only or any(o in c[0].name for o in args.only)]
+    candidates = [c for c in CANDIDATES if not args.only or any(_matches(o, c[0].name) for o in args.only)]
     if not candidates:
         raise ValueError(f"no candidate recipe matches {args.only}: choose from "
                          + ", ".join(repr(c[0].name) for c in CANDIDATES))

@@ -7,6 +7,7 @@ docs/physics.md (*The recipe, and why*).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -52,7 +53,9 @@ class PhysicsRecipe:
     once every block has been at rest for ``rest_window`` seconds, and never before
     ``min_settle``. ``rest_by="speed"``: at rest means every block's velocity, read at each
     check, is below :data:`REST_SPEED` and :data:`REST_SPIN`; ``"motion"``: every block
-    moved and turned less since the last check than those speeds allow in that time. Each
+    moved and turned less since the last check than those speeds allow in that time;
+    ``"window"``: no block left the ball those speeds cover in :data:`REST_BALL_SECONDS`
+    around where it was when the window began (however it jittered inside it). Each
     step the solver leaves a residue of about g dt (6.5 mm/s here) in a loaded block's
     velocity that never becomes motion, so a velocity read can say "moving" of a tower that
     stands still; the motion it makes cannot.
@@ -76,7 +79,7 @@ class PhysicsRecipe:
     collision_margin: float | None = None
     min_settle: float = 0.1
     rest_window: float = 0.05
-    rest_by: Literal["speed", "motion"] = "speed"
+    rest_by: Literal["speed", "motion", "window"] = "speed"
 
     @property
     def time_scale(self) -> float:
@@ -98,8 +101,13 @@ class PhysicsRecipe:
         return max(1, int(round(seconds * self.steps_per_second)))
 
 
-#: The recipe every PhysicsTower uses unless told otherwise (chosen in docs/physics.md).
-RECIPE = PhysicsRecipe()
+#: "wood" as chosen on 16 Dec 2026 (docs/physics.md): 480 Hz, warm start 0.6, sleeping, and a
+#: settle that reads rest from velocities, from 0.1 s on, over 0.05 s windows.
+WOOD_RECIPE = PhysicsRecipe()
+#: The recipe every PhysicsTower uses unless told otherwise: wood, with a settle that reads rest
+#: from motion over 25 ms windows from 0.05 s on (chosen in docs/physics.md, *The cost levers*).
+RECIPE = dataclasses.replace(WOOD_RECIPE, name="wood + quick window settle", rest_by="window", min_settle=0.05,
+                             rest_window=0.025)
 #: The recipe of sessions 1-2 (240 Hz, pybullet's warm start), kept for the study's table.
 SESSION1_RECIPE = PhysicsRecipe(name="session-1", step_hz=240.0, warm_start=0.1, sleeping=False)
 
@@ -108,8 +116,11 @@ TILT_DEG = 15.0  #: a block tilted more than this has fallen
 DROP_M = BLOCK_MEAN[2] / 2  #: ... or dropped more than half a block height
 REST_SPEED = 0.01  #: m/s: below this (and REST_SPIN) every block counts as at rest
 REST_SPIN = 0.2  #: rad/s
-REST_WINDOW = PhysicsRecipe.rest_window  #: seconds every block must stay at rest before settle stops early
-MIN_SETTLE = PhysicsRecipe.min_settle  #: settle never stops earlier than this (a topple takes time to show)
+#: The ``"window"`` rest rule: a block at rest stays within the distance (and turn) these speeds
+#: cover in this time (0.5 mm, 0.01 rad) of where it was when the rest window began.
+REST_BALL_SECONDS = 0.05
+REST_WINDOW = RECIPE.rest_window  #: seconds every block must stay at rest before settle stops early
+MIN_SETTLE = RECIPE.min_settle  #: settle never stops earlier than this (a topple takes time to show)
 MAX_LEVELS = 150  #: the tallest tower built (2.2 m; the record is 40 2/3 levels, far under the blow-up guard)
 CHECK_SECONDS = 0.0105  #: real seconds between collapse/rest checks
 #: A block that moved more than this, or turned more than MOVED_DEG, "moved": in a move's

@@ -18,8 +18,8 @@ import pybullet as p
 
 from ..tower import Move
 from .recipe import (ABSURD_M, BLOCK_MEAN, BLOCK_SIGMA, BUILD_GAP, CHECK_SECONDS, DROP_M, FRICTION_TABLE,
-                     FRICTION_WOOD, MASS_MEAN, MASS_SIGMA, MOVED_DEG, MOVED_M, REST_SPEED, REST_SPIN,
-                     SIDE_GAP, TILT_DEG, PhysicsRecipe)
+                     FRICTION_WOOD, MASS_MEAN, MASS_SIGMA, MOVED_DEG, MOVED_M, REST_BALL_SECONDS, REST_SPEED,
+                     REST_SPIN, SIDE_GAP, TILT_DEG, PhysicsRecipe)
 
 FrameCallback = Callable[[np.ndarray, np.ndarray], None]
 
@@ -216,7 +216,8 @@ class World:
         """Collapse reason or None, every block at rest, the largest drift (metres), and the poses now.
 
         ``last``: the poses at the previous check (or where the run began) and ``step`` this
-        check's step, for the ``rest_by="motion"`` rule.
+        check's step, for the ``rest_by="motion"`` rule; for ``"window"``, the poses where the rest
+        window began.
         """
         c = self.client
         n = len(self.bodies)
@@ -255,9 +256,14 @@ class World:
         return _Check(self._collapse_reason(tilt, drop, mine, hand), at_rest, drift, pos, orn)
 
     def _still(self, now: "_Poses", last: "_Poses", mine: np.ndarray) -> bool:
-        """The motion rule: since ``last`` every block in ``mine`` moved less than REST_SPEED and turned
-        less than REST_SPIN allow in that time (real units)."""
-        seconds = max(now.step - last.step, 1) * self.recipe.real_dt
+        """The motion rules, for the blocks in ``mine`` (real units). ``"motion"``: since ``last`` (the
+        previous check) each moved less than REST_SPEED and turned less than REST_SPIN allow in that
+        time. ``"window"``: since ``last`` (where the rest window began) none left the ball those
+        speeds allow in :data:`REST_BALL_SECONDS`: its mean speed, whatever it jittered."""
+        if self.recipe.rest_by == "window":
+            seconds = REST_BALL_SECONDS
+        else:
+            seconds = max(now.step - last.step, 1) * self.recipe.real_dt
         moved = np.linalg.norm(now.pos - last.pos, axis=1) / self.scale
         dot = np.minimum(1.0, np.abs((now.orn * last.orn).sum(axis=1)))
         turned = 2 * np.arccos(dot)
@@ -308,7 +314,7 @@ class World:
         next_frame = 0.0
         rest_since: int | None = None
         reason, at_rest, drift = None, False, 0.0
-        last = self._poses(0)
+        last = anchor = self._poses(0)
         step = 0
         stop = False
         if on_frame is not None:
@@ -323,7 +329,7 @@ class World:
                 on_frame(*self.frame())
                 next_frame += frame_every
             if step % self.check_every == 0 or stop or step == max_steps:
-                now = self.check(hand, rest_pos, last, step)
+                now = self.check(hand, rest_pos, anchor if r.rest_by == "window" else last, step)
                 reason, at_rest, drift = now.reason, now.at_rest, max(drift, now.drift)
                 if reason is not None:
                     break
@@ -334,7 +340,7 @@ class World:
                 if at_rest:
                     rest_since = step if rest_since is None else rest_since
                 else:
-                    rest_since = None
+                    rest_since, anchor = None, last
                 if early_stop and rest_since is not None and step >= min_steps and step - rest_since >= window:
                     break
             if stop:
