@@ -119,7 +119,7 @@ def study(levels: tuple[int, ...], rounds: int, steps: int, warm: int) -> list[d
 
 def markdown(rows: list[dict[str, Any]], levels: tuple[int, ...]) -> str:
     head = "| lever | " + " | ".join(f"{n} levels: points (with rows), iterations used, residual, "
-                                     f"collision / step ms, step vs wood" for n in levels) + " |"
+                                     f"collision / step ms, step vs the chosen recipe" for n in levels) + " |"
     lines = [head, "|---|" + "---|" * len(levels)]
     for row in rows:
         cells = []

@@ -51,11 +51,11 @@ from .moves import ExtractResult, PhysicsTower
 from .recipe import (ABSURD_M, BLOCK_MEAN, BLOCK_SIGMA, BUILD_GAP, CHECK_SECONDS, DROP_GAP, DROP_M, FRICTION_TABLE,
                      FRICTION_WOOD, MASS_MEAN, MASS_SIGMA, MAX_LEVELS, MIN_SETTLE, MOVED_DEG, MOVED_M,
                      PLACE_SECONDS, RECIPE, REST_BALL_SECONDS, REST_SPEED, REST_SPIN, REST_WINDOW, SESSION1_RECIPE,
-                     SIDE_GAP, TILT_DEG, WOOD_RECIPE, PhysicsRecipe)
+                     SIDE_GAP, TILT_DEG, WOOD_RECIPE, PhysicsRecipe, SettleRule)
 from .world import FrameCallback, PhysicsError, SettleResult
 
 __all__ = [
-    "PhysicsTower", "PhysicsRecipe", "RECIPE", "WOOD_RECIPE", "SESSION1_RECIPE", "PhysicsError", "ExtractResult", "SettleResult",
+    "PhysicsTower", "PhysicsRecipe", "SettleRule", "RECIPE", "WOOD_RECIPE", "SESSION1_RECIPE", "PhysicsError", "ExtractResult", "SettleResult",
     "MovePreview", "ExtractMode", "FrameCallback", "PushCallback",
     "BLOCK_MEAN", "BLOCK_SIGMA", "MASS_MEAN", "MASS_SIGMA", "SIDE_GAP", "BUILD_GAP", "FRICTION_WOOD",
     "FRICTION_TABLE", "TILT_DEG", "DROP_M", "REST_SPEED", "REST_SPIN", "REST_BALL_SECONDS", "REST_WINDOW", "MIN_SETTLE", "MAX_LEVELS",

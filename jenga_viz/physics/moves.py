@@ -259,7 +259,8 @@ class PhysicsTower:
             return self._put_back(pull, on_frame, fps, on_push)
         placed_levels, placed = place_on_top(removed)
         self._hand.place(index, placed)
-        after = w.settle(PLACE_SECONDS, None, on_frame, fps)
+        after = w.settle(PLACE_SECONDS, None, on_frame, fps,
+                         rule=self._recipe.teleport_settle if mode == "teleport" else None)
         self.tower = self._fell(placed_levels, after.reason) if after.collapsed else \
             Tower(tuple(placed_levels), self.tower.stability)
         return self._result(pull, after.collapsed, hold.sim_seconds + after.sim_seconds, after.reason, placed,

@@ -25,6 +25,16 @@ FRICTION_TABLE = 0.5  #: block on table
 
 # --- simulation recipe ----------------------------------------------------------
 @dataclass(frozen=True)
+class SettleRule:
+    """When a settle ends: rest read by ``rest_by`` for ``rest_window`` seconds, never before
+    ``min_settle`` (see :class:`PhysicsRecipe`)."""
+
+    rest_by: Literal["speed", "motion", "window"] = "speed"
+    min_settle: float = 0.1
+    rest_window: float = 0.05
+
+
+@dataclass(frozen=True)
 class PhysicsRecipe:
     """How the pybullet world is set up and judged: every field is a lever measured in docs/physics.md.
 
@@ -58,7 +68,8 @@ class PhysicsRecipe:
     around where it was when the window began (however it jittered inside it). Each
     step the solver leaves a residue of about g dt (6.5 mm/s here) in a loaded block's
     velocity that never becomes motion, so a velocity read can say "moving" of a tower that
-    stands still; the motion it makes cannot.
+    stands still; the motion it makes cannot. ``teleport_settle``: the rule of the settle after
+    a teleport (None: the same as every other settle's).
     """
 
     name: str = "wood"
@@ -80,6 +91,12 @@ class PhysicsRecipe:
     min_settle: float = 0.1
     rest_window: float = 0.05
     rest_by: Literal["speed", "motion", "window"] = "speed"
+    teleport_settle: SettleRule | None = None
+
+    @property
+    def settle_rule(self) -> SettleRule:
+        """The rule of every settle but a teleport's (when ``teleport_settle`` is set)."""
+        return SettleRule(self.rest_by, self.min_settle, self.rest_window)
 
     @property
     def time_scale(self) -> float:
@@ -104,10 +121,10 @@ class PhysicsRecipe:
 #: "wood" as chosen on 16 Dec 2026 (docs/physics.md): 480 Hz, warm start 0.6, sleeping, and a
 #: settle that reads rest from velocities, from 0.1 s on, over 0.05 s windows.
 WOOD_RECIPE = PhysicsRecipe()
-#: The recipe every PhysicsTower uses unless told otherwise: wood, with a settle that reads rest
-#: from motion over 25 ms windows from 0.05 s on (chosen in docs/physics.md, *The cost levers*).
-RECIPE = dataclasses.replace(WOOD_RECIPE, name="wood + quick window settle", rest_by="window", min_settle=0.05,
-                             rest_window=0.025)
+#: The recipe every PhysicsTower uses unless told otherwise: wood, with a settle after a teleport
+#: that reads rest from motion over 25 ms windows from 0.05 s on (docs/physics.md, *The cost levers*).
+RECIPE = dataclasses.replace(WOOD_RECIPE, name="wood + quick teleport settle",
+                             teleport_settle=SettleRule("window", 0.05, 0.025))
 #: The recipe of sessions 1-2 (240 Hz, pybullet's warm start), kept for the study's table.
 SESSION1_RECIPE = PhysicsRecipe(name="session-1", step_hz=240.0, warm_start=0.1, sleeping=False)
 

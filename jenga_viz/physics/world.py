@@ -19,7 +19,7 @@ import pybullet as p
 from ..tower import Move
 from .recipe import (ABSURD_M, BLOCK_MEAN, BLOCK_SIGMA, BUILD_GAP, CHECK_SECONDS, DROP_M, FRICTION_TABLE,
                      FRICTION_WOOD, MASS_MEAN, MASS_SIGMA, MOVED_DEG, MOVED_M, REST_BALL_SECONDS, REST_SPEED,
-                     REST_SPIN, SIDE_GAP, TILT_DEG, PhysicsRecipe)
+                     REST_SPIN, SIDE_GAP, TILT_DEG, PhysicsRecipe, SettleRule)
 
 FrameCallback = Callable[[np.ndarray, np.ndarray], None]
 
@@ -212,8 +212,9 @@ class World:
         return f"block {i} (level {level}, slot {slot})"
 
     # the verdict: collapse and rest ---------------------------------------------------
-    def check(self, hand: int | None, rest_pos: np.ndarray, last: "_Poses", step: int) -> "_Check":
-        """Collapse reason or None, every block at rest, the largest drift (metres), and the poses now.
+    def check(self, hand: int | None, rest_pos: np.ndarray, last: "_Poses", step: int,
+              rest_by: str = "speed") -> "_Check":
+        """Collapse reason or None, every block at rest by ``rest_by``, the largest drift (metres), and the poses.
 
         ``last``: the poses at the previous check (or where the run began) and ``step`` this
         check's step, for the ``rest_by="motion"`` rule; for ``"window"``, the poses where the rest
@@ -224,7 +225,7 @@ class World:
         pos = np.empty((n, 3))
         orn = np.empty((n, 4))
         tilt = np.zeros(n)
-        by_speed = self.recipe.rest_by == "speed"
+        by_speed = rest_by == "speed"
         at_rest = True
         fast = (REST_SPEED * self.recipe.time_scale) ** 2  # real -> scaled: speeds times sqrt(scale)
         spin = (REST_SPIN / self.recipe.time_scale) ** 2  # spins divided by it
@@ -252,15 +253,15 @@ class World:
         if self.recipe.drop_from == "support":
             drop = drop - self._support_drop(drop, mine)
         if not by_speed:
-            at_rest = self._still(_Poses(pos, orn, step), last, mine)
+            at_rest = self._still(_Poses(pos, orn, step), last, mine, rest_by)
         return _Check(self._collapse_reason(tilt, drop, mine, hand), at_rest, drift, pos, orn)
 
-    def _still(self, now: "_Poses", last: "_Poses", mine: np.ndarray) -> bool:
+    def _still(self, now: "_Poses", last: "_Poses", mine: np.ndarray, rest_by: str) -> bool:
         """The motion rules, for the blocks in ``mine`` (real units). ``"motion"``: since ``last`` (the
         previous check) each moved less than REST_SPEED and turned less than REST_SPIN allow in that
         time. ``"window"``: since ``last`` (where the rest window began) none left the ball those
         speeds allow in :data:`REST_BALL_SECONDS`: its mean speed, whatever it jittered."""
-        if self.recipe.rest_by == "window":
+        if rest_by == "window":
             seconds = REST_BALL_SECONDS
         else:
             seconds = max(now.step - last.step, 1) * self.recipe.real_dt
@@ -294,8 +295,10 @@ class World:
 
     # stepping -------------------------------------------------------------------------
     def run(self, max_seconds: float, hand: int | None, on_frame: FrameCallback | None, fps: float,
-            per_step: Callable[[int], bool] | None = None, early_stop: bool = True) -> tuple[SettleResult, int]:
-        """Step until rest (if ``early_stop``), collapse, ``per_step`` returns True, or ``max_seconds``.
+            per_step: Callable[[int], bool] | None = None, early_stop: bool = True,
+            rule: SettleRule | None = None) -> tuple[SettleResult, int]:
+        """Step until rest (if ``early_stop``, by ``rule``: default the recipe's), collapse, ``per_step``
+        returns True, or ``max_seconds``.
 
         Without ``early_stop`` (and with no frames or ``per_step`` to serve), a world found
         asleep (every block's velocity exactly zero and its pose unchanged since the last
@@ -304,11 +307,12 @@ class World:
         """
         c = self.client
         r = self.recipe
+        rule = rule or r.settle_rule
         self.wake()
         rest_pos = self.rest[0]
         max_steps = r.steps(max_seconds)
-        min_steps = int(round(r.min_settle * r.steps_per_second))
-        window = int(round(r.rest_window * r.steps_per_second))
+        min_steps = int(round(rule.min_settle * r.steps_per_second))
+        window = int(round(rule.rest_window * r.steps_per_second))
         frame_every = r.steps_per_second / fps if on_frame is not None else math.inf
         can_skip = not early_stop and on_frame is None and per_step is None and r.sleeping
         next_frame = 0.0
@@ -329,7 +333,7 @@ class World:
                 on_frame(*self.frame())
                 next_frame += frame_every
             if step % self.check_every == 0 or stop or step == max_steps:
-                now = self.check(hand, rest_pos, anchor if r.rest_by == "window" else last, step)
+                now = self.check(hand, rest_pos, anchor if rule.rest_by == "window" else last, step, rule.rest_by)
                 reason, at_rest, drift = now.reason, now.at_rest, max(drift, now.drift)
                 if reason is not None:
                     break
@@ -370,9 +374,9 @@ class World:
         return True
 
     def settle(self, max_seconds: float, hand: int | None, on_frame: FrameCallback | None = None,
-               fps: float = 30.0, early_stop: bool = True) -> SettleResult:
+               fps: float = 30.0, early_stop: bool = True, rule: SettleRule | None = None) -> SettleResult:
         """:meth:`run`; a tower that stood takes its poses as the new rest poses, and sleeps if it came to rest."""
-        result, _ = self.run(max_seconds, hand, on_frame, fps, early_stop=early_stop)
+        result, _ = self.run(max_seconds, hand, on_frame, fps, early_stop=early_stop, rule=rule)
         if not result.collapsed:
             self.rest = self.positions_orns()
             if result.at_rest:
