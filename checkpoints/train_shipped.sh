@@ -1,20 +1,16 @@
 #!/usr/bin/env bash
 # How the shipped checkpoints were trained.
 #
-# Solo (checkpoints/dqn-levels-NN.safetensors): one model per height, tuned preset.
-#  1. seed 0 from scratch, up to 150,000 moves, stopping at the first greedy validation game
-#     (every 1,000 moves) that reaches the solver's optimum after at least 1,000 updates;
-#  2. if it did not get there, --resume that run at a lower learning rate (2e-4) up to
-#     400,000 moves, same stopping rule (this is how 16, 17 and 18 levels were finished);
-#  3. if still not, the next seed, and so on.
-#  They were trained in checkpoint format 1 by the earlier trainer and rewritten in format 2
-#  (the same weights, new metadata) by scripts/convert_checkpoints_v1.py. The unified trainer
-#  made those from-scratch runs move for move (e.g. 10 levels, seed 0: 36,000 moves, 1,061
-#  updates) until its update stopped back-propagating through the next positions and Adam
-#  ran fused (the same algorithm in another floating-point order), so a rerun now takes
-#  other paths to the optimum. A --resume also restores the optimizer state when the
-#  checkpoint holds one (format 1 files held none, so step 2 restarted Adam's moments).
-#
+# Solo (checkpoints/dqn-levels-NN.safetensors): one model per height, tuned preset (the shared
+#  per-level head, half the games from random reachable positions):
+#  1. seed 0 from scratch, up to 150,000 moves, stopping at the first validation (every 2,000 moves)
+#     whose fresh-tower game makes the solver's optimum and which plays all 200 of its random
+#     validation positions to the optimum;
+#  2. the bar for shipping: `jenga-viz eval` makes the optimum from the fresh tower and, with
+#     `--start random --positions 500` (seed 0, positions no validation used), plays >= 99 % of them
+#     to the optimum with a mean shortfall <= 0.02 moves; if not, the run goes on (no stop, to
+#     300,000 moves) and is checked again; if still not, the next seed;
+#  3. scripts/ship_checkpoint.py copies the weights and metadata, with both evaluations recorded.
 # Versus (checkpoints/versus.safetensors, metrics checkpoints/versus.csv): one model for every
 #  height 6..18, tuned preset, seed 0, 896,000 moves (the preset's default; 14,000 batched
 #  steps of 64 games), validated and checkpointed every 32,000 moves.
@@ -32,7 +28,7 @@
 #  which records both evaluations in it).
 #
 # Several copies may run at once (e.g. heights in opposite orders): a height is claimed by
-# creating runs/claim-NN, and skipped when its checkpoint already exists.
+# creating runs/claim-NN, and skipped once runs/shipped-NN.done says it was shipped.
 # Usage: checkpoints/train_shipped.sh [HEIGHTS...]   (default 3..18)
 #        checkpoints/train_shipped.sh versus
 #        checkpoints/train_shipped.sh pybullet [HEIGHTS...]   (default 10 18)
@@ -77,22 +73,42 @@ if [ "${1:-}" = pybullet ]; then
 fi
 heights=("$@")
 [ ${#heights[@]} -eq 0 ] && heights=($(seq 3 18))
-train() {  # train OUT ARGS... ; succeeds when the run reached the optimum
-  local out=$1; shift
-  local summary
-  summary=$(.venv/bin/jenga-viz train --levels "$n" --preset tuned --eval-every 1000 --stop-at-optimum \
-    --out "$out" --metrics "${out%.safetensors}.csv" --no-progress --json "$@")
-  echo "$summary" | tee -a runs/shipped.jsonl
-  echo "$summary" | grep -q '"reached_optimum": true'
+# ship OUT: the run's checkpoint passes the bar (fresh tower at the optimum; >= 99 % of 500 random
+# positions played to the optimum, mean shortfall <= 0.02), and is copied into checkpoints/ with
+# both evaluations in its metadata.
+ship() {
+  local out=$1 dst=$2
+  .venv/bin/jenga-viz eval --levels "$n" --checkpoint "$out" --json > "runs/eval-fresh-$nn.json" || return 1
+  .venv/bin/jenga-viz eval --levels "$n" --checkpoint "$out" --start random --positions 500 --json \
+    > "runs/eval-random-$nn.json" || return 1
+  .venv/bin/python - "$n" <<'PY' || return 1
+import json, sys
+n = int(sys.argv[1])
+fresh = json.load(open(f"runs/eval-fresh-{n:02d}.json"))
+rnd = json.load(open(f"runs/eval-random-{n:02d}.json"))
+ok = fresh["mean_moves"] == fresh["optimum"] and rnd["optimal_share"] >= 0.99 and rnd["mean_shortfall"] <= 0.02
+print(f"{n} levels: fresh {fresh['mean_moves']}/{fresh['optimum']}, random {100 * rnd['optimal_share']:.1f} %, "
+      f"mean shortfall {rnd['mean_shortfall']:.3f}: {'ship' if ok else 'not yet'}")
+sys.exit(0 if ok else 1)
+PY
+  .venv/bin/python scripts/ship_checkpoint.py "$out" "$dst" --eval "runs/eval-fresh-$nn.json" \
+    --random-starts "runs/eval-random-$nn.json"
 }
 for n in "${heights[@]}"; do
   nn=$(printf %02d "$n")
-  [ -e "checkpoints/dqn-levels-$nn.safetensors" ] && continue
+  [ -e "runs/shipped-$nn.done" ] && continue
   mkdir "runs/claim-$nn" 2>/dev/null || continue
   for seed in 0 1 2 3; do
     out="runs/shipped-levels-$nn-seed$seed.safetensors"
-    if train "$out" --seed "$seed" --steps 150000 || train "$out" --seed "$seed" --steps 400000 --lr 2e-4 --resume; then
-      mv "$out" "checkpoints/dqn-levels-$nn.safetensors"
+    # Stop at the first validation at the bar (the fresh tower and 200 random positions), check it on
+    # 500 others; if it falls short, train on (without stopping) and check again.
+    .venv/bin/jenga-viz train --levels "$n" --preset tuned --seed "$seed" --steps 150000 --stop-at-optimum \
+      --out "$out" --no-progress --json | tee -a runs/shipped.jsonl
+    if ship "$out" "checkpoints/dqn-levels-$nn.safetensors" ||
+       { .venv/bin/jenga-viz train --levels "$n" --preset tuned --seed "$seed" --steps 300000 --resume \
+           --out "$out" --no-progress --json | tee -a runs/shipped.jsonl &&
+         ship "$out" "checkpoints/dqn-levels-$nn.safetensors"; }; then
+      touch "runs/shipped-$nn.done"
       break
     fi
   done

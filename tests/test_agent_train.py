@@ -157,10 +157,13 @@ def test_resume_continues_the_network_target_optimizer_and_counts(tmp_path):
 
 
 def test_init_starts_from_the_weights_with_the_counts_at_zero(tmp_path):
-    src = default_checkpoint(5)
+    src = tmp_path / "src.safetensors"
+    Trainer(make_config("tuned", levels=5, total_steps=2560, eval_every=2560, out=str(src))).run()
     cfg = make_config("tuned", levels=5, total_steps=64, eval_every=64, out=str(tmp_path / "i.safetensors"))
     trainer = Trainer(cfg, init=src)
     assert trainer.step == trainer.games_played == trainer.updates == 0
+    assert trainer.metadata()["init"] == {"checkpoint": "src.safetensors", "trained_on": "rules", "step": 2560,
+                                          "init": "none"}
     for k, v in Agent.load(src).net.state_dict().items():
         assert torch.equal(trainer.net.state_dict()[k], v)
     with pytest.raises(ValueError, match="another architecture"):

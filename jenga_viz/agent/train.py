@@ -1,12 +1,15 @@
 """Deep Q-learning for Jenga, solo or versus: the seed's Appendix II, plus what the seed lacked.
 
-Read top to bottom: the configuration (:class:`TrainConfig`, one docstring per field; the
-presets), the metrics log (CleanRL's names), and the loop (:class:`Trainer`). The pieces
-are their own modules: the network (:mod:`~jenga_viz.agent.network`), the TD target
-(:mod:`~jenga_viz.agent.targets`), n-step backups and replay
-(:mod:`~jenga_viz.agent.replay`), the games and seats (:mod:`~jenga_viz.agent.play`), the
-validation score (:mod:`~jenga_viz.agent.validate`) and checkpoints
-(:mod:`~jenga_viz.agent.checkpoint`).
+Read top to bottom: :class:`Trainer` (its network, optimizer and checkpoints), its
+:meth:`Trainer.run` loop (act -> step -> store -> learn -> log, in one screen, as CleanRL's
+``dqn.py``), then the pieces the loop names: :class:`Schedule` (when to validate, snapshot and
+stop), the learner (gradient updates as moves come in) and the progress output. Elsewhere:
+the configuration and presets (:mod:`~jenga_viz.agent.config`), the metrics log
+(:mod:`~jenga_viz.agent.metrics`, CleanRL's names), the games in banks
+(:mod:`~jenga_viz.agent.collect`, :mod:`~jenga_viz.agent.play`), the network
+(:mod:`~jenga_viz.agent.network`), the TD target (:mod:`~jenga_viz.agent.targets`), n-step
+backups and replay (:mod:`~jenga_viz.agent.replay`), the validation score
+(:mod:`~jenga_viz.agent.validate`) and checkpoints (:mod:`~jenga_viz.agent.checkpoint`).
 
 The seed's framework: random moves until ``learning_starts``, then epsilon-greedy;
 transitions go to a replay buffer of fixed capacity that evicts the oldest; mini-batches
@@ -16,7 +19,8 @@ are sampled from it; a target network is copied from the online one every
 The two modes are one loop with other parameters, not two copies:
 
 * ``mode="solo"``: the seed's game (build the tallest tower); the reward is the seed's
-  (section 5.3); a backup's factor is ``+gamma`` per move; validation is one greedy game.
+  (section 5.3); a backup's factor is ``+gamma`` per move; validation is one greedy game
+  (with the ``tuned`` and ``physics`` presets, also fixed random positions).
 * ``mode="versus"``: the two-player game (who topples, or is left with only toppling
   moves, loses), by self-play; the reward is the outcome from the mover's view, every
   position is valued for the player to move, so a backup's factor is ``-gamma`` per ply
@@ -30,12 +34,10 @@ Every count is in environment moves (``total_steps``, ``learning_starts``,
 
 from __future__ import annotations
 
-import csv
 import os
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Callable
 
@@ -44,375 +46,19 @@ import torch
 import torch.nn.functional as F
 
 from jenga_viz.agent.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
+from jenga_viz.agent.collect import Collector
+from jenga_viz.agent.config import (DEFAULT_PRESET, MODE_DEFAULTS, MODES, PRESETS, SHARED_SOLO, VERSUS_MIN_LEVELS,
+                                    TrainConfig, make_config)
 from jenga_viz.agent.encoding import encode
-from jenga_viz.agent.network import NetConfig, QNetwork
-from jenga_viz.agent.play import Games, PhysicsGames, RulesGames, Seats, banks_of
-from jenga_viz.agent.replay import NStepBackups, ReplayBuffer
+from jenga_viz.agent.metrics import MetricsLog, tensorboard_writer
+from jenga_viz.agent.network import QNetwork
+from jenga_viz.agent.play import Games, PhysicsGames, RulesGames, Seats
+from jenga_viz.agent.replay import ReplayBuffer
 from jenga_viz.agent.targets import td_targets
-from jenga_viz.agent.validate import VALIDATION_SEEDS, GreedyGame, PhysicsGreedyGames, Validator, ValueKept
-from jenga_viz.tower import STABILITY_MODELS, h_max_for, reward_config
+from jenga_viz.agent.validate import GreedyGame, PhysicsGreedyGames, Validator, ValueKept
 
-__all__ = ["TrainConfig", "MODES", "PRESETS", "DEFAULT_PRESET", "make_config", "MetricsLog", "Trainer", "VERSUS_MIN_LEVELS"]
-
-MODES: tuple[str, ...] = ("solo", "versus")
-#: The lowest starting height versus training draws games from (when ``--levels`` is above it).
-VERSUS_MIN_LEVELS = 6
-
-
-@dataclass
-class TrainConfig:
-    """Everything a training run needs; the defaults are the seed's choices where it made one."""
-
-    #: ``solo`` (the seed's game) or ``versus`` (two players, self-play).
-    mode: str = "solo"
-    #: Starting height (solo); versus: the tallest, games start at ``min_levels..levels``.
-    levels: int = 5
-    #: Versus: the lowest starting height games are drawn from.
-    min_levels: int = VERSUS_MIN_LEVELS
-    #: Rules stability model (``zwick``, the solver's, or ``com``, the seed's local simulation).
-    stability: str = "zwick"
-    #: Environment: ``rules`` (the batched rules engine) or ``pybullet`` (slow; for fine-tuning).
-    physics: str = "rules"
-    #: pybullet: worker processes stepping the towers (0: in this process; the learner stays here).
-    workers: int = 0
-    #: pybullet: run the workers as Ray actors on this cluster (``local``: a Ray started here; None: processes).
-    ray: str | None = None
-    #: pybullet (solo): physics seeds of the validation games (see ``validate.VALIDATION_SEEDS``).
-    val_seeds: tuple[int, ...] = VALIDATION_SEEDS
-    #: Directional channel (seed section 5.2).
-    dir: bool = True
-    #: Heuristic features (seed section 5.2).
-    heu: bool = True
-    #: Network head: ``fc`` (the seed's) or ``shared`` (one head for every level; versus).
-    head: str = "fc"
-    #: fc head: dueling (value + advantage).
-    dueling: bool = False
-    #: fc head: a per-level advantage head shared across levels, added to the FC one.
-    local_head: bool = False
-    #: Input channel of takeable levels, count features, and (shared head) move / mod-3 features.
-    takeable: bool = False
-    counts: bool = False
-    move_features: bool = False
-    mod3_features: bool = False
-    #: Layer widths; 0 = the mode's (solo: scaled with the height, NetConfig.for_levels).
-    channels: int = 0
-    hidden: int = 0
-    #: Fully connected layers after the concatenation; 0 = the mode's.
-    joint_layers: int = 0
-    #: Double DQN: the online net picks the next action, the target net values it.
-    double: bool = False
-    #: Moves per backup (1 = the seed's one-step target).
-    n_step: int = 1
-    #: Cut backups at moves that were not the current network's greedy choice (Watkins).
-    nstep_cut: bool = False
-    #: Huber loss instead of the seed's squared error.
-    huber: bool = False
-    #: Discount per move (per ply in versus).
-    gamma: float = 0.99
-    #: ``rmsprop`` (the seed's) or ``adam``.
-    optimizer: str = "rmsprop"
-    #: Learning rate (the seed's: 1e-4).
-    lr: float = 1e-4
-    #: Gradient norm clip (0 = none).
-    grad_clip: float = 10.0
-    #: Mini-batch size.
-    batch_size: int = 64
-    #: Replay capacity in transitions (the oldest are evicted).
-    buffer_size: int = 50_000
-    #: Games played at once (one move each per batched step).
-    num_envs: int = 16
-    #: Environment moves of random play before learning starts.
-    learning_starts: int = 1_000
-    #: Gradient updates per batched step.
-    updates_per_step: int = 1
-    #: Copy the online net to the target net every this many updates (the seed's Q* period).
-    target_update: int = 500
-    #: Epsilon at the start of learning, at the end of the decay, and the decay length in moves.
-    eps_start: float = 1.0
-    eps_end: float = 0.05
-    eps_decay_steps: int = 20_000
-    #: Solo: the section 5.3 reward preset (``local``: -10 / +10, ``ros``: -50 / +100).
-    reward_preset: str = "local"
-    #: Rewards are multiplied by this before learning (keeps Q-values small; 1 = the seed's).
-    reward_scale: float = 1.0
-    #: Clip TD targets to ``[-target_clip, target_clip]`` (0: no clip; versus: 1, the outcome's range).
-    target_clip: float = 0.0
-    #: Total environment moves to train for.
-    total_steps: int = 100_000
-    #: Validation (and a checkpoint) every this many moves.
-    eval_every: int = 5_000
-    #: Also stop after this many games (0: no limit).
-    total_episodes: int = 0
-    #: Validate every this many games instead of every ``eval_every`` moves (0: by moves).
-    eval_every_episodes: int = 0
-    #: Stop as soon as a validation reaches the best score there is (solo: the solver's optimum) ...
-    stop_at_optimum: bool = False
-    #: ... but not before this many gradient updates (an untrained network can play a
-    #: perfect game by luck: that is not a learnt agent).
-    min_updates: int = 1_000
-    #: Versus: the learner's opponent is itself with this probability, the random player
-    #: with ``p_random``, else a past snapshot.
-    p_self: float = 0.5
-    p_random: float = 0.2
-    #: Share of games that start from a random reachable position (exploring starts; solo: the
-    #: positions ``eval --start random`` measures, see ``jenga_viz.positions``).
-    p_random_start: float = 0.0
-    #: Learn from every sampled transition or its mirror image (slot 0 <-> slot 2 below the top,
-    #: an exact symmetry of the rules), drawn per sample: twice the experience for free.
-    mirror: bool = False
-    #: Versus: moves between snapshots added to the opponent pool, and how many are kept.
-    snapshot_every: int = 64_000
-    pool_size: int = 6
-    #: Versus: how often a snapshot opponent plays a random move instead of its greedy one.
-    snapshot_explore: float = 0.05
-    #: Versus: winning positions per height in the validation set.
-    val_per_height: int = 30
-    #: Solo: validation also plays this many fixed random reachable positions (rules engine,
-    #: against the solver); checkpoints are ranked by the fresh tower's score, then by the share
-    #: of them played to the optimum (0: the fresh tower only).
-    val_positions: int = 0
-    #: Solo with ``val_positions``: the share of them a validation must play to the optimum to
-    #: count as reaching it (``stop_at_optimum``, ``bench train``).
-    val_bar: float = 1.0
-    #: Random seed.
-    seed: int = 0
-    #: Checkpoint path (None: no checkpoints).
-    out: str | None = None
-    #: Metrics CSV path (None: none).
-    metrics: str | None = None
-    #: torch threads for this run (the machine is shared); restored afterwards.
-    threads: int = 1
-    #: Raise this thread's niceness by this much while training (0: leave it).
-    nice: int = 0
-
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self) -> None:
-        """``ValueError`` naming the first bad field."""
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be 'solo' or 'versus', got {self.mode!r}")
-        hi = 30 if self.mode == "solo" else 18
-        if isinstance(self.levels, bool) or not isinstance(self.levels, int) or not 2 <= self.levels <= hi:
-            raise ValueError(f"levels must be a whole number from 2 to {hi} in {self.mode} mode, got {self.levels!r}")
-        if self.physics not in ("rules", "pybullet"):
-            raise ValueError(f"physics must be 'rules' or 'pybullet', got {self.physics!r}")
-        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or not 0 <= self.workers <= 256:
-            raise ValueError(f"workers must be a whole number from 0 to 256, got {self.workers!r}")
-        if self.physics != "pybullet" and (self.workers or self.ray):
-            raise ValueError("workers and ray step pybullet towers: they need physics='pybullet'")
-        if not self.val_seeds or not all(isinstance(v, int) and not isinstance(v, bool) for v in self.val_seeds):
-            raise ValueError(f"val_seeds must be one or more whole numbers, got {self.val_seeds!r}")
-        self.val_seeds = tuple(self.val_seeds)
-        if self.stability not in STABILITY_MODELS:
-            raise ValueError(f"unknown stability model {self.stability!r}")
-        if self.optimizer not in ("rmsprop", "adam"):
-            raise ValueError(f"optimizer must be 'rmsprop' or 'adam', got {self.optimizer!r}")
-        reward_config(self.reward_preset)
-        for name in ("n_step", "batch_size", "buffer_size", "num_envs", "updates_per_step", "target_update",
-                     "total_steps", "eval_every", "threads", "snapshot_every", "pool_size", "val_per_height",
-                     "min_levels"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"{name} must be a whole number >= 1, got {v!r}")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must lie in (0, 1], got {self.gamma}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
-        if not 0.0 <= self.eps_end <= self.eps_start <= 1.0:
-            raise ValueError(f"epsilon must satisfy 0 <= eps_end <= eps_start <= 1, got eps_start {self.eps_start} "
-                             f"and eps_end {self.eps_end}")
-        if self.total_episodes < 0 or self.eval_every_episodes < 0:
-            raise ValueError("total_episodes and eval_every_episodes must be >= 0")
-        if self.learning_starts < 0 or self.eps_decay_steps < 1:
-            raise ValueError("learning_starts must be >= 0 and eps_decay_steps >= 1")
-        if not (0 <= self.p_self and 0 <= self.p_random and self.p_self + self.p_random <= 1):
-            raise ValueError("p_self + p_random must lie in [0, 1] (the rest are past snapshots)")
-        if isinstance(self.val_positions, bool) or not isinstance(self.val_positions, int) or self.val_positions < 0:
-            raise ValueError(f"val_positions must be a whole number >= 0, got {self.val_positions!r}")
-        if not 0.0 <= self.val_bar <= 1.0:
-            raise ValueError(f"val_bar must lie in [0, 1], got {self.val_bar}")
-        if not 0.0 <= self.p_random_start <= 1.0:
-            raise ValueError(f"p_random_start must lie in [0, 1], got {self.p_random_start}")
-        self.net_config()  # the network switches must make a network
-
-    @property
-    def heights(self) -> list[int]:
-        """The starting heights games are drawn from."""
-        if self.mode == "solo":
-            return [self.levels]
-        return list(range(min(self.min_levels, self.levels), self.levels + 1))
-
-    @property
-    def h_max(self) -> int:
-        return h_max_for(self.levels)
-
-    def net_config(self) -> NetConfig:
-        if self.mode == "solo":
-            base = NetConfig.for_levels(self.levels, dir=self.dir, heu=self.heu, dueling=self.dueling,
-                                        local_head=self.local_head)
-        else:
-            base = NetConfig.for_versus(self.levels, dir=self.dir, heu=self.heu)
-        kw = base.to_json()
-        if self.mode == "versus" or self.head == "shared":
-            kw.update(head=self.head, dueling=self.dueling, local_head=self.local_head, takeable=self.takeable,
-                      counts=self.counts, move_features=self.move_features, mod3_features=self.mod3_features)
-        for name in ("channels", "hidden", "joint_layers"):
-            if getattr(self, name):
-                kw[name] = getattr(self, name)
-        try:
-            return NetConfig(**kw)
-        except ValueError as exc:
-            raise ValueError(f"the network options do not make a network: {exc}") from None
-
-    def options(self) -> dict[str, Any]:
-        """The algorithm switches and hyper-parameters recorded in a checkpoint."""
-        skip = {"out", "metrics", "threads", "nice", "workers", "ray", "total_steps", "stop_at_optimum", "total_episodes",
-                "eval_every_episodes", "min_updates"}
-        return {k: v for k, v in asdict(self).items() if k not in skip}
-
-    def epsilon(self, step: int) -> float:
-        """The exploration rate at environment move ``step`` (1 during random collection)."""
-        if step < self.learning_starts:
-            return 1.0
-        frac = min(1.0, (step - self.learning_starts) / self.eps_decay_steps)
-        return self.eps_start + frac * (self.eps_end - self.eps_start)
-
-
-#: What a mode is before any preset: the game, its opponents and its network.
-MODE_DEFAULTS: dict[str, dict[str, Any]] = {
-    "solo": {},
-    "versus": dict(head="shared", takeable=True, counts=True, move_features=True, mod3_features=True,
-                   nstep_cut=True, target_clip=1.0, num_envs=64, buffer_size=200_000, p_random_start=0.5),
-}
-#: The solo network of the ``tuned`` and ``physics`` presets: the seed's trunk (board, *Dir*, *Heu*)
-#: plus the takeable channel and the count features, and one head shared by every level. Each
-#: move teaches every level at once, which is what lets it learn from a few thousand moves.
-SHARED_SOLO = dict(head="shared", dueling=False, local_head=False, takeable=True, counts=True, channels=4,
-                   hidden=96, joint_layers=2)
-#: Named learning algorithms, per mode. ``seed``: the paper's algorithm as written. ``tuned``: the
-#: shipped rules agents' (solo: ``checkpoints/dqn-levels-NN``; versus: ``checkpoints/versus``), half
-#: their games from random reachable positions and validated on random positions too.
-#: ``physics``: the shipped pybullet agents', ``tuned`` for a budget of thousands of moves: four
-#: towers in two banks, learning after 500 moves, exploration decaying over 4,000, mirror images.
-#: ``fc``: the first shipped agents' (the seed's fully connected head with a dueling and a
-#: per-level head, fresh towers only), kept for the studies that used it.
-PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    "seed": {
-        "solo": dict(double=False, dueling=False, n_step=1, huber=False, optimizer="rmsprop", lr=1e-4,
-                     gamma=0.99, reward_scale=1.0),
-        "versus": dict(double=False, n_step=1, huber=False, optimizer="rmsprop", lr=1e-4, gamma=0.99),
-    },
-    "tuned": {
-        "solo": dict(**SHARED_SOLO, double=True, n_step=3, huber=True, optimizer="adam", lr=3e-4,
-                     gamma=0.8, reward_scale=0.02, batch_size=128, num_envs=32, learning_starts=2_000,
-                     eps_start=0.5, eps_end=0.02, eps_decay_steps=20_000, target_update=250, eval_every=2_000,
-                     p_random_start=0.5, val_positions=200),
-        "versus": dict(double=True, n_step=128, huber=True, optimizer="adam", lr=1e-3, gamma=0.99,
-                       batch_size=256, learning_starts=12_800, eps_start=1.0, eps_end=0.05,
-                       eps_decay_steps=83_200, target_update=100, eval_every=32_000, total_steps=896_000),
-    },
-    "fc": {
-        "solo": dict(double=True, dueling=True, local_head=True, n_step=3, huber=True, optimizer="adam", lr=1e-3,
-                     gamma=0.8, reward_scale=0.02, batch_size=128, num_envs=32, learning_starts=2_000,
-                     eps_start=0.5, eps_end=0.02, eps_decay_steps=20_000, target_update=250, eval_every=2_000),
-    },
-}
-PRESETS["physics"] = {"solo": dict(PRESETS["tuned"]["solo"], num_envs=4, learning_starts=500,
-                                   eps_decay_steps=4_000, eval_every=500, mirror=True, total_steps=10_000)}
-#: The preset each world trains with unless told otherwise.
-DEFAULT_PRESET = {"rules": "tuned", "pybullet": "physics"}
-
-
-def make_config(preset: str = "tuned", mode: str = "solo", **overrides: Any) -> TrainConfig:
-    """A :class:`TrainConfig` from a mode, a preset and overrides (``None`` overrides are ignored)."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}: choose one of {', '.join(PRESETS)}")
-    if mode not in MODES:
-        raise ValueError(f"unknown mode {mode!r}: choose one of {', '.join(MODES)}")
-    if mode not in PRESETS[preset]:
-        raise ValueError(f"the {preset} preset is for {', '.join(PRESETS[preset])} play, not {mode}: choose one of "
-                         f"{', '.join(p for p in PRESETS if mode in PRESETS[p])}")
-    known = {f.name for f in fields(TrainConfig)}
-    kw: dict[str, Any] = {"mode": mode, **MODE_DEFAULTS[mode], **PRESETS[preset][mode]}
-    for k, v in overrides.items():
-        if k not in known:
-            raise ValueError(f"unknown training option {k!r}")
-        if v is not None:
-            kw[k] = v
-    return TrainConfig(**kw)
-
-
-# --- metrics ------------------------------------------------------------------------------
-
-class MetricsLog:
-    """Long-format CSV (``step,games,wall_s,name,value``) with CleanRL's names; TensorBoard too when installed.
-
-    Names: ``charts/episodic_return``, ``charts/episodic_length``, ``charts/epsilon``,
-    ``charts/SPS``, ``losses/td_loss``, ``losses/q_values``, the validator's ``eval/...``
-    and, in versus play, ``charts/win_rate_vs_random`` and ``charts/win_rate_vs_pool``.
-    A metrics file that cannot be opened or written (read-only folder, full disk) is
-    reported once through ``warn`` and dropped: losing metrics never stops training.
-    """
-
-    def __init__(self, path: str | None, append: bool, warn: Callable[[str], None] = lambda _msg: None) -> None:
-        self._f = None
-        self._tb = None
-        self._warn = warn
-        self._path = path
-        self.start = time.perf_counter()
-        if path:
-            try:
-                Path(path).parent.mkdir(parents=True, exist_ok=True)
-                new = not (append and Path(path).exists())
-                self._f = open(path, "a" if not new else "w", newline="")
-                self._w = csv.writer(self._f)
-                if new:
-                    self._w.writerow(["step", "games", "wall_s", "name", "value"])
-            except OSError as exc:
-                self._drop(exc)
-                return
-            try:  # optional
-                from torch.utils.tensorboard import SummaryWriter
-
-                self._tb = SummaryWriter(str(Path(path).with_suffix("")) + "_tb")
-            except Exception:
-                self._tb = None
-
-    def _drop(self, exc: OSError) -> None:
-        self._warn(f"metrics file {self._path} cannot be written ({exc.strerror or exc}); training goes on without it")
-        if self._f is not None:
-            try:
-                self._f.close()
-            except OSError:
-                pass
-        self._f = None
-
-    def log(self, step: int, games: int, name: str, value: float) -> None:
-        if self._f is not None:
-            try:
-                self._w.writerow([step, games, f"{time.perf_counter() - self.start:.3f}", name, f"{value:.6g}"])
-            except OSError as exc:
-                self._drop(exc)
-        if self._tb is not None:
-            self._tb.add_scalar(name, value, step)
-
-    def _file_op(self, op: Callable[[Any], None]) -> None:
-        """``op(file)``, dropping the file (with one warning) if the write fails."""
-        if self._f is not None:
-            try:
-                op(self._f)
-            except OSError as exc:
-                self._drop(exc)
-
-    def flush(self) -> None:
-        self._file_op(lambda f: f.flush())
-
-    def close(self) -> None:
-        self._file_op(lambda f: f.close())
-        self._f = None
-        if self._tb is not None:
-            self._tb.close()
+__all__ = ["TrainConfig", "MODES", "MODE_DEFAULTS", "PRESETS", "DEFAULT_PRESET", "SHARED_SOLO", "make_config",
+           "MetricsLog", "tensorboard_writer", "Trainer", "VERSUS_MIN_LEVELS", "best_path"]
 
 
 def _set_nice(n: int) -> None:
@@ -453,20 +99,6 @@ def best_path(out: str | os.PathLike) -> Path:
 #: Options a resumed run must share with its checkpoint (they change what the values mean).
 _RESUME_SAME = ("mode", "double", "n_step", "nstep_cut", "huber", "gamma", "reward_preset", "reward_scale",
                 "stability", "target_clip")
-
-
-@dataclass
-class _InFlight:
-    """A bank's step that is playing: what the trainer chose, to pair with what comes back."""
-
-    ticket: Any
-    obs: np.ndarray
-    masks: np.ndarray
-    actions: np.ndarray
-    on_policy: np.ndarray
-    learner_moved: np.ndarray
-    eps: float
-    count: int  #: moves in it (fewer than the bank's towers only at the end of a run)
 
 
 def _rank(v: dict[str, Any]) -> tuple[float, float]:
@@ -514,6 +146,9 @@ class Trainer:
                                            if config.optimizer == "adam"
                                            else torch.optim.RMSprop(params, lr=config.lr, foreach=True))
         start = resume if resume is not None else init
+        #: Where the weights started: ``"none"`` (from scratch) or the ``--init`` checkpoint (a resumed
+        #: run keeps its checkpoint's record).
+        self.init: Any = "none"
         restored_target = False
         if start is not None:
             restored_target = self._restore(start, counts=resume is not None)
@@ -538,7 +173,10 @@ class Trainer:
                                   f"same --dir/--heu/--preset, or drop {flag}")
         self.net.load_state_dict(ck.net.state_dict())
         if not counts:
+            self.init = {"checkpoint": Path(path).name, "trained_on": ck.metadata.get("trained_on"),
+                         "step": ck.metadata.get("step"), "init": ck.metadata.get("init")}
             return False
+        self.init = ck.metadata.get("init", "none")
         mine, theirs = self.cfg.options(), ck.metadata.get("options") or {}
         differ = [k for k in _RESUME_SAME if k in theirs and theirs[k] != mine[k]]
         if differ:
@@ -572,6 +210,7 @@ class Trainer:
                 "validation_score": v.get("score"), "validation": self.validator.description,
                 "validation_details": {k: val for k, val in v.items() if k != "score" and isinstance(val, (int, float))},
                 "optimum": self.optimum, "stability": self.cfg.stability, "trained_on": self.cfg.physics,
+                "init": self.init,
                 "validated_on": getattr(self.validator, "world", "rules"),
                 **({"validation_seeds": list(self.validator.seeds)}  # type: ignore[attr-defined]
                    if getattr(self.validator, "world", "rules") == "pybullet" else {})}
@@ -620,144 +259,57 @@ class Trainer:
             on_warning: Callable[[str], None] | None = None) -> dict[str, Any]:
         """Train; returns a summary (steps, games, updates, last validation, best score, wall seconds, warnings).
 
-        A checkpoint or metrics write that fails (full disk, read-only folder) is a warning
-        (``on_warning``, else stderr): the previous checkpoint stays intact and training goes on.
+        act -> step -> store -> learn -> log, one bank's step at a time (:class:`Collector`); the
+        :class:`Schedule` says when to validate, snapshot and stop. A checkpoint or metrics write that
+        fails (full disk, read-only folder) is a warning (``on_warning``, else stderr): the previous
+        checkpoint stays intact and training goes on.
         """
-        cfg = self.cfg
-        warnings: list[str] = []
-        bar = None
-
-        def warn(message: str) -> None:
-            if message in warnings:
-                return  # once is enough: a full disk stays full
-            warnings.append(message)
-            if on_warning is not None:
-                on_warning(message)
-            elif bar is not None:
-                bar.write(f"warning: {message}", file=sys.stderr)
-            else:
-                print(f"warning: {message}", file=sys.stderr, flush=True)
-
-        stop_event = stop_event or threading.Event()
+        cfg, stop_event = self.cfg, stop_event or threading.Event()
         old_threads = torch.get_num_threads()
         torch.set_num_threads(cfg.threads)
         _set_nice(cfg.nice)
         rng = np.random.default_rng(cfg.seed + 1 + 7919 * self.step)
-        games = self._games or make_games(cfg)
-        # The towers are played in banks (pybullet: two, one step in flight while the learner
-        # learns from the other; the rules engine: one, all games in every step). Each bank has
-        # its own seats and n-step backups, in the bank's own indices.
-        banks = banks_of(games)
-        seats_of = [Seats(bank.n, cfg.mode == "versus", rng, cfg.p_self, cfg.p_random, cfg.pool_size,
-                          cfg.snapshot_explore) for bank in banks]
-        for seats in seats_of:
-            seats.snapshot(self.net)
-        buf = ReplayBuffer(cfg.buffer_size, games.h_max, seed=cfg.seed + 2, obs_masks=self.net.cfg.needs_masks)
-        backups_of = [NStepBackups(bank.n, cfg.n_step, cfg.gamma, games.h_max,
-                                   sign=-1.0 if cfg.mode == "versus" else 1.0) for bank in banks]
-        log = MetricsLog(cfg.metrics, append=self.step > 0, warn=warn)
-        if self.progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=cfg.total_steps, initial=min(self.step, cfg.total_steps), unit="move",
-                       dynamic_ncols=True, desc=f"train {cfg.mode} {cfg.levels} levels")
-        start = time.perf_counter()
-        start_step = self.step
-        next_eval = (self.step // cfg.eval_every + 1) * cfg.eval_every
-        next_snapshot = (self.step // cfg.snapshot_every + 1) * cfg.snapshot_every
-        by_games = cfg.eval_every_episodes > 0
-        next_eval_games = (self.games_played // max(cfg.eval_every_episodes, 1) + 1) * cfg.eval_every_episodes
-        min_fill = max(cfg.batch_size, min(cfg.learning_starts, cfg.buffer_size // 2))
-        reached = False
-        losses: list[float] = []
-        qs: list[float] = []
-        loss = float("nan")
-        owed = 0.0  # gradient updates due: updates_per_step per num_envs moves, shared by the banks
-        in_flight: list[_InFlight | None] = [None] * len(banks)
+        collector = Collector(self._games or make_games(cfg), cfg, self.net, rng)
+        buf = ReplayBuffer(cfg.buffer_size, collector.games.h_max, seed=cfg.seed + 2, obs_masks=self.net.cfg.needs_masks)
+        # The clock starts once the towers are built (pybullet workers take a while to start).
+        out = _RunOutput(self.step, cfg.total_steps, self.progress, on_warning, f"train {cfg.mode} {cfg.levels} levels")
+        log = MetricsLog(cfg.metrics, append=self.step > 0, warn=out.warn, tensorboard=cfg.tensorboard)
+        schedule = Schedule(cfg, self.step, self.games_played)
+        learner = _Learner(self, buf, log, len(collector.banks))
+        start_step, reached = self.step, False
         self.net.train()
         try:
-            b = 0
-            while True:
-                bank, seats, fl = banks[b], seats_of[b], in_flight[b]
-                if fl is not None:  # this bank's last step: into the buffer, then learn
-                    in_flight[b] = None
-                    res = bank.collect(fl.ticket)
-                    if fl.count == bank.n:
-                        out = backups_of[b].push(fl.obs, fl.masks, fl.actions, res.rewards * cfg.reward_scale,
-                                                 res.next_patterns, res.next_masks, res.dones,
-                                                 fl.on_policy if cfg.nstep_cut else None)
-                        if out is not None:
-                            buf.add(out)
-                    self.step += fl.count
-                    seats.record(res.finished, res.rewards, fl.learner_moved)
-                    for i, moves, ret, _collapsed in res.finished:
-                        self.games_played += 1
-                        log.log(self.step, self.games_played, "charts/episodic_return", ret)
-                        log.log(self.step, self.games_played, "charts/episodic_length", moves)
-                    if res.finished:
-                        seats.new_games(np.array([f[0] for f in res.finished]))
-                    if self.step >= cfg.learning_starts and buf.size >= min_fill:
-                        owed += cfg.updates_per_step / len(banks)
-                        due = int(owed)
-                        owed -= due
-                        for _ in range(due):
-                            loss, qmean = self.update(buf.sample(cfg.batch_size, cfg.mirror))
-                            losses.append(loss)
-                            qs.append(qmean)
-                        if due and self.updates % 100 < due:
-                            log.log(self.step, self.games_played, "losses/td_loss", float(np.mean(losses)))
-                            log.log(self.step, self.games_played, "losses/q_values", float(np.mean(qs)))
-                            log.log(self.step, self.games_played, "charts/epsilon", fl.eps)
-                            log.log(self.step, self.games_played, "charts/SPS",
-                                    (self.step - start_step) / max(time.perf_counter() - start, 1e-9))
-                            losses.clear()
-                            qs.clear()
-                    if self.step >= next_snapshot:
-                        next_snapshot += cfg.snapshot_every
-                        for each in seats_of:
-                            each.snapshot(self.net)
-                    if bar is not None:
-                        bar.update(min(fl.count, cfg.total_steps - bar.n))
-                    out_of_games = bool(cfg.total_episodes) and self.games_played >= cfg.total_episodes
-                    due_eval = self.games_played >= next_eval_games if by_games else self.step >= next_eval
-                    if due_eval or out_of_games or self.step >= cfg.total_steps or stop_event.is_set():
-                        while next_eval <= self.step:
-                            next_eval += cfg.eval_every
-                        while by_games and next_eval_games <= self.games_played:
-                            next_eval_games += cfg.eval_every_episodes
-                        reached = self._validate_and_save(log, bar, fl.eps, loss, seats_of[0], on_checkpoint, warn)
-                        # Stopping: the other bank's step in flight is dropped, not validated again.
-                        if reached or out_of_games or stop_event.is_set():
-                            break
-                left = cfg.total_steps - self.step - sum(f.count for f in in_flight if f is not None)
-                if (left > 0 and not stop_event.is_set()
-                        and not (cfg.total_episodes and self.games_played >= cfg.total_episodes)):
-                    obs, masks = bank.observe()
-                    eps = cfg.epsilon(self.step)
-                    learner_moved = seats.learner_moves(bank.moves)
-                    actions, on_policy = seats.act(self.net, obs, masks, bank.random_actions(), bank.moves, eps)
-                    # The last moves of the run: only as many games move as moves are left.
-                    count = min(bank.n, left)
-                    ticket = bank.submit(actions, None if count == bank.n else np.arange(bank.n) < count)
-                    in_flight[b] = _InFlight(ticket, obs, masks, actions, on_policy, learner_moved, eps, count)
-                elif all(f is None for f in in_flight):
-                    break
-                b = (b + 1) % len(banks)
+            for got in collector.collect(lambda: schedule.moves_left(self.step, self.games_played, stop_event),
+                                         lambda: cfg.epsilon(self.step)):
+                if got.transitions is not None:                                   # store
+                    buf.add(got.transitions)
+                self.step += got.moves
+                for _i, moves, ret, _fell in got.finished:                        # log
+                    self.games_played += 1
+                    log.log(self.step, self.games_played, "charts/episodic_return", ret)
+                    log.log(self.step, self.games_played, "charts/episodic_length", moves)
+                learner.learn(got.eps, start_step, out.started)                   # learn
+                if schedule.snapshot_due(self.step):
+                    collector.snapshot()
+                out.advance(got.moves)
+                if schedule.eval_due(self.step, self.games_played, stop_event):
+                    reached = self._validate_and_save(log, out, got.eps, learner.loss, collector.seats[0],
+                                                      on_checkpoint)
+                    if reached or schedule.stops(self.games_played, stop_event):  # the step in flight is dropped
+                        break
         finally:
-            if bar is not None:
-                bar.close()
+            out.close()
             log.close()
-            games.close()
+            collector.close()
             torch.set_num_threads(old_threads)
         return {"mode": cfg.mode, "steps": self.step, "games": self.games_played, "updates": self.updates,
                 "validation": self.last_validation, "best_score": self.best_score, "optimum": self.optimum,
-                "reached_optimum": reached, "wall_s": time.perf_counter() - start, "warnings": warnings,
+                "reached_optimum": reached, "wall_s": time.perf_counter() - out.started, "warnings": out.warnings,
                 "validated_on": getattr(self.validator, "world", "rules"),
                 **({"best_checkpoint": str(best_path(cfg.out))} if cfg.out and cfg.physics == "pybullet" else {})}
 
-    def _validate_and_save(self, log: MetricsLog, bar: Any, eps: float, loss: float, seats: Seats,
-                           on_checkpoint: Callable[[Path, dict[str, Any]], None] | None,
-                           warn: Callable[[str], None]) -> bool:
+    def _validate_and_save(self, log: MetricsLog, out: "_RunOutput", eps: float, loss: float, seats: Seats,
+                           on_checkpoint: Callable[[Path, dict[str, Any]], None] | None) -> bool:
         """Validate, log, checkpoint; returns whether the run may stop at the optimum."""
         cfg = self.cfg
         v = self.validate()
@@ -770,9 +322,7 @@ class Trainer:
             log.log(self.step, self.games_played, "charts/win_rate_vs_pool", seats.win_rate(2))
         log.flush()
         score = v["score"]
-        if bar is not None:
-            shown = f"{score}/{self.optimum}" if cfg.mode == "solo" else f"{score:.3f}"
-            bar.set_postfix(score=shown, eps=f"{eps:.2f}", loss=f"{loss:.3g}", refresh=False)
+        out.show(f"{score}/{self.optimum}" if cfg.mode == "solo" else f"{score:.3f}", eps, loss)
         rank = _rank(v)
         better = self.best_rank is None or rank >= self.best_rank
         if better:
@@ -783,8 +333,8 @@ class Trainer:
                 if better and cfg.physics == "pybullet":  # keep the best by the pybullet score
                     self.save(best_path(cfg.out))
             except OSError as exc:
-                warn(f"checkpoint {cfg.out} could not be written ({exc.strerror or exc}); "
-                     f"the previous one is intact and training goes on")
+                out.warn(f"checkpoint {cfg.out} could not be written ({exc.strerror or exc}); "
+                         f"the previous one is intact and training goes on")
             else:
                 if on_checkpoint is not None:
                     on_checkpoint(path, self.metadata())
@@ -796,3 +346,116 @@ class Trainer:
         if self.optimum is None or v["score"] < self.optimum:
             return False
         return v.get("random_optimal_share", 1.0) >= self.cfg.val_bar
+
+
+class Schedule:
+    """When a run validates (every ``eval_every`` moves, or ``eval_every_episodes`` games), adds a
+    snapshot to the opponent pool, and stops (``total_steps``, ``total_episodes``, the stop event)."""
+
+    def __init__(self, cfg: TrainConfig, step: int, games: int) -> None:
+        self.cfg = cfg
+        self.next_eval = (step // cfg.eval_every + 1) * cfg.eval_every
+        self.next_snapshot = (step // cfg.snapshot_every + 1) * cfg.snapshot_every
+        self.by_games = cfg.eval_every_episodes > 0
+        self.next_eval_games = (games // max(cfg.eval_every_episodes, 1) + 1) * cfg.eval_every_episodes
+
+    def out_of_games(self, games: int) -> bool:
+        return bool(self.cfg.total_episodes) and games >= self.cfg.total_episodes
+
+    def moves_left(self, step: int, games: int, stop_event: threading.Event) -> int:
+        """Moves the run may still start (0 once it must stop)."""
+        if stop_event.is_set() or self.out_of_games(games):
+            return 0
+        return self.cfg.total_steps - step
+
+    def snapshot_due(self, step: int) -> bool:
+        if step < self.next_snapshot:
+            return False
+        self.next_snapshot += self.cfg.snapshot_every
+        return True
+
+    def eval_due(self, step: int, games: int, stop_event: threading.Event) -> bool:
+        """A validation is due (it also is when the run is about to stop); advances the schedule."""
+        due = games >= self.next_eval_games if self.by_games else step >= self.next_eval
+        if not (due or self.stops(games, stop_event) or step >= self.cfg.total_steps):
+            return False
+        while self.next_eval <= step:
+            self.next_eval += self.cfg.eval_every
+        while self.by_games and self.next_eval_games <= games:
+            self.next_eval_games += self.cfg.eval_every_episodes
+        return True
+
+    def stops(self, games: int, stop_event: threading.Event) -> bool:
+        """The run stops after this validation (the episode limit or the stop event)."""
+        return self.out_of_games(games) or stop_event.is_set()
+
+
+class _Learner:
+    """Gradient updates as moves come in: ``updates_per_step`` per ``num_envs`` moves, shared by the
+    banks, once ``learning_starts`` moves are made and the buffer holds enough; logs their losses."""
+
+    def __init__(self, trainer: Trainer, buf: ReplayBuffer, log: MetricsLog, banks: int) -> None:
+        cfg = trainer.cfg
+        self.trainer, self.buf, self.log, self.banks = trainer, buf, log, banks
+        self.min_fill = max(cfg.batch_size, min(cfg.learning_starts, cfg.buffer_size // 2))
+        self.owed = 0.0
+        self.loss = float("nan")
+        self.losses: list[float] = []
+        self.qs: list[float] = []
+
+    def learn(self, eps: float, start_step: int, started: float) -> None:
+        t, cfg = self.trainer, self.trainer.cfg
+        if t.step < cfg.learning_starts or self.buf.size < self.min_fill:
+            return
+        self.owed += cfg.updates_per_step / self.banks
+        due = int(self.owed)
+        self.owed -= due
+        for _ in range(due):
+            self.loss, qmean = t.update(self.buf.sample(cfg.batch_size, cfg.mirror))
+            self.losses.append(self.loss)
+            self.qs.append(qmean)
+        if due and t.updates % 100 < due:
+            for name, value in (("losses/td_loss", float(np.mean(self.losses))),
+                                ("losses/q_values", float(np.mean(self.qs))), ("charts/epsilon", eps),
+                                ("charts/SPS", (t.step - start_step) / max(time.perf_counter() - started, 1e-9))):
+                self.log.log(t.step, t.games_played, name, value)
+            self.losses.clear()
+            self.qs.clear()
+
+
+class _RunOutput:
+    """A run's progress bar and warnings (each warning once: a full disk stays full)."""
+
+    def __init__(self, step: int, total: int, progress: bool, on_warning: Callable[[str], None] | None,
+                 desc: str) -> None:
+        self.warnings: list[str] = []
+        self.on_warning = on_warning
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=min(step, total), unit="move", dynamic_ncols=True, desc=desc)
+        self.started = time.perf_counter()
+
+    def warn(self, message: str) -> None:
+        if message in self.warnings:
+            return
+        self.warnings.append(message)
+        if self.on_warning is not None:
+            self.on_warning(message)
+        elif self.bar is not None:
+            self.bar.write(f"warning: {message}", file=sys.stderr)
+        else:
+            print(f"warning: {message}", file=sys.stderr, flush=True)
+
+    def advance(self, moves: int) -> None:
+        if self.bar is not None:
+            self.bar.update(min(moves, self.bar.total - self.bar.n))
+
+    def show(self, score: str, eps: float, loss: float) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix(score=score, eps=f"{eps:.2f}", loss=f"{loss:.3g}", refresh=False)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

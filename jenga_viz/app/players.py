@@ -57,17 +57,39 @@ def load_agent(path: str | Path, levels: int | None = None, kind: str | None = "
 
 
 def describe(agent: Any, source: str) -> str:
+    """One line for the page: where the agent comes from, how it was trained, and how well it
+    plays from random positions of its height (checked by the solver), from its checkpoint's metadata."""
     md = getattr(agent, "metadata", {}) or {}
     parts = [f"DQN from {source}"]
     trained, validated = md.get("trained_on"), md.get("validated_on")
     if trained:
-        fine = "fine-tuned" if trained == "pybullet" and "pybullet" in source and "shipped" in source else "trained"
-        parts.append(f"{fine} on {trained}" + (f", validated on {validated}" if validated else ""))
+        init = md.get("init")
+        if init == "none":
+            how = f"trained on {trained} from scratch"
+        elif isinstance(init, dict) or md.get("fine_tuned_from"):
+            how = f"fine-tuned on {trained}"
+        else:
+            how = f"trained on {trained}"
+        parts.append(how + (f", validated on {validated}" if validated else ""))
     if md.get("step") is not None:
-        parts.append(f"step {md['step']}")
+        parts.append(f"{md['step']:,} moves" if md.get("init") == "none" else f"step {md['step']}")
     if md.get("validation_score") is not None:
         parts.append(f"validation {md['validation_score']}")
+    parts.extend(filter(None, [random_starts_line(md)]))
     return ", ".join(parts)
+
+
+def random_starts_line(md: dict) -> str | None:
+    """How the agent does from random positions of its height: the shipped evaluation (``eval
+    --start random``) where its checkpoint records one, else its last validation's."""
+    rs = md.get("random_starts")
+    if isinstance(rs, dict) and isinstance(rs.get("optimal_share"), (int, float)):
+        return (f"optimal from {100 * rs['optimal_share']:.1f} % of {rs.get('positions')} random positions "
+                f"(checked by the solver)")
+    share = (md.get("validation_details") or {}).get("random_optimal_share")
+    if isinstance(share, (int, float)):
+        return f"optimal from {100 * share:.1f} % of its random validation positions (checked by the solver)"
+    return None
 
 
 def _info(agent: Any, source: str, version: int) -> AgentInfo:

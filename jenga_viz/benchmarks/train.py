@@ -1,13 +1,16 @@
-"""``jenga-viz bench train``: wall seconds from scratch to the first checkpoint whose greedy
-game reaches the solver's optimum (e.g. 50 of 50 moves on 10 levels), tuned preset, counting
-only checkpoints after at least ``min_updates`` (1,000) gradient updates -- the trainer's
-own stopping rule, since an untrained network can play one perfect game by luck.
+"""``jenga-viz bench train``: wall seconds, CPU seconds, moves and updates from scratch to the
+first checkpoint at the optimum, as the trainer's own stopping rule counts it: the greedy game
+from a fresh tower makes the solver's optimum (e.g. 50 of 50 moves on 10 levels), the preset's
+random validation positions are played to the optimum too, and at least ``min_updates``
+gradient updates were made (an untrained network can play one perfect game by luck). On the
+rules engine with the tuned preset; ``--physics pybullet --from-scratch``: on pybullet with the
+physics preset (validated on pybullet); ``--init CKPT``: from a checkpoint's weights.
 
 The clock starts before the network is built and stops when that checkpoint is on disk.
-Several repeats (different seeds) give a median. Wall seconds move with the machine's load;
-the process's CPU seconds over the same span (``cpu_seconds``) do not, much.
+Several repeats (seeds ``0..N-1``) give medians. Wall seconds move with the machine's load;
+CPU seconds (this process and its workers) over the same span do not, much.
 
-``--physics pybullet``: training moves per second on pybullet (teleport) with 1 and 2
+``--physics pybullet`` without ``--from-scratch``: training moves per second on pybullet (teleport) with 1 and 2
 worker processes (``--workers-list``) and the same ``--envs`` towers, tuned preset, learning
 from move ``--learning-starts``; the clock runs from the first move to the last (the
 workers are started and their towers built before it starts; no validation). With 4 or
@@ -33,7 +36,15 @@ from pathlib import Path
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--levels", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=3, help="runs (seeds 0..N-1; pybullet: rounds of every worker count); the median is reported")
-    parser.add_argument("--max-steps", type=int, default=400_000, help="give up after this many environment steps")
+    parser.add_argument("--max-steps", type=int, default=None,
+                        help="give up after this many environment moves (default 400,000 on the rules, 20,000 on pybullet)")
+    parser.add_argument("--preset", choices=("tuned", "physics", "seed", "fc"), default=None,
+                        help="the learning algorithm (default: tuned on the rules, physics on pybullet)")
+    parser.add_argument("--from-scratch", action=argparse.BooleanOptionalAction, default=None,
+                        help="pybullet: time training from scratch to the optimum (moves, updates, wall and CPU "
+                             "seconds) instead of the moves/s of 1 and 2 workers")
+    parser.add_argument("--init", type=Path, default=None,
+                        help="time training from this checkpoint's weights to the optimum instead of from scratch")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules",
                         help="pybullet: training moves/s with 1 and 2 worker processes instead")
@@ -81,54 +92,74 @@ def _latency(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from jenga_viz.agent.train import Trainer, make_config
-
     if args.threads < 1:
         raise ValueError(f"--threads must be >= 1, got {args.threads}")
     if args.latency:
         return _latency(args)
     if args.repeats < 1:
         raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
-    if args.physics == "pybullet":
+    if args.from_scratch and args.init:
+        raise ValueError("--from-scratch and --init both say where training starts: give one")
+    if args.physics == "pybullet" and not (args.from_scratch or args.init):
         return _pybullet(args)
+    if args.physics == "rules" and args.from_scratch is False:
+        raise ValueError("--from-scratch is for --physics pybullet (the rules benchmark always starts from scratch)")
+    return _to_optimum(args)
+
+
+def _to_optimum(args: argparse.Namespace) -> int:
+    """Seeds ``0..repeats-1``: wall and CPU seconds, moves and updates from scratch (or ``--init``) to
+    the first checkpoint at the optimum, as the trainer's own stopping rule counts it: the
+    fresh tower at the solver's optimum, the preset's random validation positions too, and at
+    least the preset's ``min_updates`` gradient updates."""
+    import torch
+
+    from jenga_viz.agent.train import DEFAULT_PRESET, Trainer, make_config
+    from jenga_viz.benchmarks.procfs import tree_cpu_seconds
+
+    preset = args.preset or DEFAULT_PRESET[args.physics]
+    world = {} if args.physics == "rules" else dict(physics="pybullet", workers=os.cpu_count() or 1)
+    max_steps = args.max_steps or (400_000 if args.physics == "rules" else 20_000)
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for seed in range(args.repeats):
             out = Path(tmp) / f"bench-{seed}.safetensors"
-            reached_at: list[float] = []
-            cpu_at: list[float] = []
-            start, cpu_start = time.perf_counter(), time.process_time()
-            cfg = make_config("tuned", levels=args.levels, seed=seed, total_steps=args.max_steps,
-                              stop_at_optimum=True, out=str(out), threads=args.threads)
-            trainer = Trainer(cfg)
+            reached: dict = {}
+            start, cpu_start = time.perf_counter(), tree_cpu_seconds(os.getpid())
+            cfg = make_config(preset, levels=args.levels, seed=seed, total_steps=max_steps, stop_at_optimum=True,
+                              out=str(out), threads=args.threads, **world,
+                              **({"learning_starts": 0} if args.init else {}))
+            trainer = Trainer(cfg, init=args.init)
 
             def on_checkpoint(path: Path, meta: dict, trainer=trainer, start=start, cfg=cfg,
-                              cpu_start=cpu_start) -> None:
-                # A checkpoint counts once it is learnt (>= min_updates), as the trainer's stop rule:
-                # an untrained network can play one perfect game by luck.
-                if (not reached_at and meta["validation_score"] == trainer.optimum
-                        and meta["updates"] >= cfg.min_updates):
-                    reached_at.append(time.perf_counter() - start)
-                    cpu_at.append(time.process_time() - cpu_start)
+                              cpu_start=cpu_start, reached=reached) -> None:
+                v = trainer.last_validation or {}
+                if not reached and trainer.at_optimum(v) and meta["updates"] >= cfg.min_updates:
+                    reached.update(seconds=time.perf_counter() - start,
+                                   cpu_seconds=tree_cpu_seconds(os.getpid()) - cpu_start, moves=meta["step"],
+                                   updates=meta["updates"], games=meta["games"])
 
             summary = trainer.run(on_checkpoint=on_checkpoint)
-            runs.append({"seed": seed, "seconds": reached_at[0] if reached_at else None,
-                         "cpu_seconds": cpu_at[0] if cpu_at else None,
-                         "reached": bool(reached_at), "steps": summary["steps"], "updates": summary["updates"],
-                         "games": summary["games"], "greedy_moves": (summary["validation"] or {}).get("moves"),
-                         "optimum": summary["optimum"]})
+            runs.append({"seed": seed, "reached": bool(reached), **reached, "steps_run": summary["steps"],
+                         "greedy_moves": (summary["validation"] or {}).get("score"), "optimum": summary["optimum"],
+                         "random_optimal_share": (summary["validation"] or {}).get("random_optimal_share")})
             if not args.json:
                 r = runs[-1]
-                print(f"seed {seed}: {'%.1f s (%.1f s CPU)' % (r['seconds'], r['cpu_seconds']) if r['reached'] else 'not reached'} "
-                      f"({r['steps']} steps, {r['updates']} updates, greedy {r['greedy_moves']}/{r['optimum']})")
-    done = [r["seconds"] for r in runs if r["reached"]]
+                print(f"seed {seed}: " + (f"{r['seconds']:.1f} s ({r['cpu_seconds']:.1f} s CPU), {r['moves']} moves, "
+                                          f"{r['updates']} updates" if r["reached"] else
+                                          f"not reached in {r['steps_run']} moves") +
+                      f" (greedy {r['greedy_moves']}/{r['optimum']})", flush=True)
+    done = [r for r in runs if r["reached"]]
+    every = len(done) == len(runs)
+
+    def median(key: str) -> float | None:
+        return statistics.median(r[key] for r in done) if every else None
+
     result = {
-        "target": "train", "levels": args.levels, "preset": "tuned", "repeats": args.repeats,
-        "median_seconds": statistics.median(done) if len(done) == len(runs) else None,
-        "median_cpu_seconds": (statistics.median(r["cpu_seconds"] for r in runs)
-                               if len(done) == len(runs) else None),
+        "target": "train", "physics": args.physics, "levels": args.levels, "preset": preset,
+        "init": str(args.init) if args.init else None, "repeats": args.repeats,
+        "median_seconds": median("seconds"), "median_cpu_seconds": median("cpu_seconds"),
+        "median_moves": median("moves"), "median_updates": median("updates"),
         "reached": len(done), "runs": runs,
         "machine": {"cpus": os.cpu_count(), "torch_threads": args.threads, "load_avg": os.getloadavg(),
                     "processor": platform.processor() or platform.machine(), "torch": torch.__version__},
@@ -136,7 +167,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"median {result['median_seconds']} s over {args.repeats} runs ({len(done)} reached the optimum)")
+        print(f"median {result['median_seconds']} s, {result['median_moves']} moves over {args.repeats} runs "
+              f"({len(done)} reached the optimum)")
     return 0
 
 

@@ -60,6 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None,
                         help="checkpoint path (default runs/dqn-levels-NN.safetensors, or runs/versus.safetensors)")
     parser.add_argument("--metrics", type=Path, default=None, help="metrics CSV (default: beside the checkpoint)")
+    parser.add_argument("--tensorboard", type=Path, default=None, metavar="DIR",
+                        help="also write the metrics (the same CleanRL names) to TensorBoard in DIR; needs "
+                             "pip install 'jenga-viz[tensorboard]'")
     parser.add_argument("--resume", action="store_true",
                         help="continue from --out: network, target network, optimizer, step and game counts")
     parser.add_argument("--init", type=Path, default=None,
@@ -110,6 +113,11 @@ def run(args: argparse.Namespace) -> int:
         cfg = make_config(preset, mode, **overrides)
     except ValueError as exc:  # the config's field names, said as the flags that set them
         raise ValueError(_as_flags(str(exc))) from None
+    if args.tensorboard is not None:
+        from jenga_viz.agent.train import tensorboard_writer
+
+        tensorboard_writer()  # refused before training if the package is missing
+        cfg.tensorboard = str(args.tensorboard)
     made = _check_outputs(out, metrics, default_name)
     try:
         trainer = Trainer(cfg, resume=out if args.resume else None, init=args.init, progress=not args.no_progress)
