@@ -9,8 +9,8 @@ Q-values are from the view of the player to move, +1 a win, -1 a loss).
 * :meth:`Agent.q_values` gives the Q-value of every legal move of a :class:`Tower`,
   :meth:`Agent.ranked_moves` the legal moves best first, :meth:`Agent.best_move` the
   greedy one (never an illegal move), :meth:`Agent.best_moves` many towers at once;
-* :func:`default_checkpoint` names the shipped checkpoint (``$JENGA_VIZ_CHECKPOINTS``
-  or the repository's ``checkpoints/``);
+* :func:`default_checkpoint` names the shipped checkpoint (``$JENGA_VIZ_CHECKPOINTS``,
+  else the package's ``checkpoints/``: :func:`jenga_viz.resources.shipped_dir`);
 * :class:`AgentHolder` lets one thread swap in a newer agent while others keep using
   the one they already got (an :class:`Agent` is never mutated after loading).
 """
@@ -30,6 +30,7 @@ from jenga_viz.agent.encoding import towers_to_arrays
 from jenga_viz.agent.network import QNetwork
 from jenga_viz.agent.play import q_values as network_q_values
 from jenga_viz.agent.targets import MASK_VALUE
+from jenga_viz.resources import shipped_dir
 from jenga_viz.tower import Move, Tower, move_from_action
 
 __all__ = ["Agent", "AgentHolder", "CheckpointError", "SHIPPED_LEVELS", "checkpoint_dir", "default_checkpoint"]
@@ -43,9 +44,10 @@ VERSUS_LEVELS = range(2, 19)
 
 
 def checkpoint_dir() -> Path:
-    """Where the shipped checkpoints are looked for: ``$JENGA_VIZ_CHECKPOINTS``, else ``checkpoints/``."""
+    """Where the shipped checkpoints are looked for: ``$JENGA_VIZ_CHECKPOINTS``, else the shipped
+    ``checkpoints/`` (in the installed wheel, or the checkout's)."""
     env = os.environ.get("JENGA_VIZ_CHECKPOINTS")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "checkpoints"
+    return Path(env) if env else shipped_dir("checkpoints")
 
 
 def default_checkpoint(levels: int | None = None, kind: str = "solo", physics: str = "rules") -> Path:

@@ -10,13 +10,13 @@ only blocks whose colour changes).
 from __future__ import annotations
 
 import threading
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import trimesh
 
 from jenga_viz.app import geometry as geo
+from jenga_viz.resources import shipped_dir
 
 #: Light wood tones (RGB), one picked per block so the tower looks like real wood.
 WOOD_TONES = np.array([
@@ -24,7 +24,7 @@ WOOD_TONES = np.array([
     (215, 178, 128), (226, 190, 142), (196, 154, 104), (219, 181, 131),
 ], dtype=np.uint8)
 GREY = (128, 128, 128)
-STATIC_DIR = Path(__file__).resolve().parents[2] / "static"
+STATIC_DIR = shipped_dir("static")
 # A block counts as at rest, and is not sent, until it has moved 0.25 mm or turned
 # ~0.17 degrees from the pose last *sent* (under half a pixel in the default view). The
 # simulated tower shivers by ~0.1 mm a frame while it settles (about 3 mm/s, which the
