@@ -2,18 +2,17 @@
 
 ``import jenga_viz`` loads the rules only (numpy): the environments, and with them
 gymnasium and pettingzoo, load on first use of ``jenga_viz.JengaEnv`` /
-``jenga_viz.versus_env`` or on ``import jenga_viz.envs``, which registers
-``jenga_viz/Jenga-v0`` with Gymnasium. When gymnasium is already imported
-(``import gymnasium, jenga_viz``) the registration happens at once, so
-``gymnasium.make("jenga_viz/Jenga-v0")`` works as the README shows;
-``gymnasium.make("jenga_viz.envs:jenga_viz/Jenga-v0")`` works whatever was imported.
+``jenga_viz.versus_env`` or on ``import jenga_viz.envs``. ``jenga_viz/Jenga-v0`` is
+registered with Gymnasium whichever is imported first: at once when gymnasium is loaded
+already, else the moment it is (:mod:`jenga_viz.registration`), so
+``import jenga_viz, gymnasium; gymnasium.make("jenga_viz/Jenga-v0")`` works in any order.
 """
 
 from __future__ import annotations
 
-import sys
 from typing import Any
 
+from jenga_viz.registration import register_on_import
 from jenga_viz.tower import Tower, action_index, move_from_action
 
 __all__ = ["Tower", "action_index", "move_from_action", "JengaEnv", "VersusEnv", "versus_env", "register_envs",
@@ -32,5 +31,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'jenga_viz' has no attribute {name!r}")
 
 
-if "gymnasium" in sys.modules:  # gymnasium is loaded already: registering costs nothing more
-    from jenga_viz import envs as _envs  # noqa: F401  (importing it registers jenga_viz/Jenga-v0)
+register_on_import()

@@ -18,6 +18,7 @@ import numpy as np
 from gymnasium import spaces
 
 from jenga_viz.physics_preview import EXTRACT_MODES
+from jenga_viz.registration import ENV_ID, register
 from jenga_viz.tower import (
     SLOT_BITS,
     STABILITY_MODELS,
@@ -30,7 +31,6 @@ from jenga_viz.tower import (
     versus_outcome,
 )
 
-ENV_ID = "jenga_viz/Jenga-v0"
 OBSERVATIONS: tuple[str, ...] = ("occupancy", "direction")
 PHYSICS: tuple[str, ...] = ("rules", "pybullet")
 
@@ -40,12 +40,12 @@ _EMPTY_ROW = bytes(3)
 
 
 def register_envs() -> None:
-    """Register ``jenga_viz/Jenga-v0`` with Gymnasium (idempotent)."""
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="jenga_viz.envs:JengaEnv")
+    """Register ``jenga_viz/Jenga-v0`` with Gymnasium (idempotent; ``import jenga_viz`` already
+    sees to it whatever the import order, :mod:`jenga_viz.registration`)."""
+    register(gymnasium)
 
 
-register_envs()  # importing this module is what makes gymnasium.make(ENV_ID) work
+register_envs()  # gymnasium is loaded now: the registration is certain, whatever came first
 
 
 def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:

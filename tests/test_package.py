@@ -146,3 +146,38 @@ def test_the_checkout_finds_its_own_folders() -> None:
     assert shipped_dir("static") == REPO / "static"
     with pytest.raises(ValueError, match="no shipped folder 'docs'"):
         shipped_dir("docs")
+
+
+# --- Gymnasium, in any import order ------------------------------------------------------------
+
+MAKE = ("env = gymnasium.make('jenga_viz/Jenga-v0', levels=18, observation='direction')\n"
+        "obs, info = env.reset(seed=0, options={'layout': '001 111 011 010 101'})\n"
+        "print('made', obs.shape, int(info['action_mask'].sum()))")
+
+
+@pytest.mark.parametrize("imports", [
+    ["import jenga_viz", "import gymnasium"],
+    ["import gymnasium", "import jenga_viz"],
+    ["import jenga_viz", "from gymnasium import spaces", "import gymnasium"],  # a submodule first
+    ["import jenga_viz", "import pettingzoo", "import gymnasium"],              # gymnasium through another package
+    ["import jenga_viz.envs", "import gymnasium"],
+])
+def test_gymnasium_makes_the_environment_in_any_import_order(imports: list[str], tmp_path: Path) -> None:
+    first, rest = imports[0], imports[1:]
+    code = (f"import sys\n{first}\n"
+            f"print('loaded', *[m for m in {HEAVY + ('gymnasium',)!r} if m in sys.modules])\n"
+            + "\n".join(rest) + "\n" + MAKE)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert done.returncode == 0, done.stderr
+    loaded, made = done.stdout.splitlines()
+    if first == "import jenga_viz":  # the rules only: none of the heavy libraries, nor gymnasium
+        assert loaded == "loaded", f"`import jenga_viz` loaded {loaded.split()[1:]}"
+    assert made == "made (2, 52, 3) 5"  # 5 legal moves in the seed's Figure 1
+
+
+def test_the_import_check_sees_a_heavy_module(tmp_path: Path) -> None:
+    """Guards the test above: its report does name what an import loaded."""
+    code = f"import sys\nimport jenga_viz.agent.api\nprint(*[m for m in {HEAVY!r} if m in sys.modules])"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "torch" in done.stdout.split()
