@@ -6,7 +6,7 @@ ARGS ?=
 PYTEST_ARGS ?=
 N ?= 5
 
-.PHONY: serve test test-slow test-repeat screenshot clean
+.PHONY: serve test test-slow test-repeat screenshot demo clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -51,6 +51,11 @@ test-repeat: $(VENV)/.installed-test /usr/bin/chromium
 # Rewrite docs/screenshot.png (the README's) from the browser test.
 screenshot: $(VENV)/.installed-test /usr/bin/chromium
 	JENGA_VIZ_UPDATE_SCREENSHOT=1 $(BIN)/python -m pytest tests/test_browser.py -k play_a_game $(PYTEST_ARGS)
+
+# Rewrite docs/demo.gif (the README's animated picture): a real `jenga-viz serve` and chromium,
+# the agent playing a pybullet game with the Q-values overlay on (make demo ARGS="--moves 10").
+demo: $(VENV)/.installed-test /usr/bin/chromium
+	$(BIN)/python scripts/demo.py --out docs/demo.gif $(ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis
