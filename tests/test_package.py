@@ -181,3 +181,88 @@ def test_the_import_check_sees_a_heavy_module(tmp_path: Path) -> None:
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "torch" in done.stdout.split()
+
+
+# --- the front door: the README and the pages it links -------------------------------------------
+
+README = REPO / "README.md"
+DEMO = REPO / "docs" / "demo.gif"
+
+
+def test_the_readme_is_short_and_shows_the_agent_playing() -> None:
+    import re
+
+    from PIL import Image
+
+    text = README.read_text()
+    assert len(text.splitlines()) <= 200, f"README.md has {len(text.splitlines())} lines"
+    assert "](docs/demo.gif)" in text, "the README does not show the animated demo"
+    assert DEMO.stat().st_size <= 3_000_000, f"docs/demo.gif is {DEMO.stat().st_size / 1e6:.1f} MB"
+    with Image.open(DEMO) as gif:
+        assert gif.format == "GIF" and gif.n_frames >= 10, "docs/demo.gif is not an animation"
+        played = 0
+        for i in range(gif.n_frames):
+            gif.seek(i)
+            played += gif.info.get("duration", 0)
+    assert played >= 5000, f"docs/demo.gif plays for {played} ms"
+    for command in ("make serve", "make test", "make test-slow", "make demo"):  # the two commands, the slow checks
+        assert re.search(rf"(?<![\w-]){re.escape(command)}(?![\w-])", text), f"the README does not show {command}"
+
+
+@pytest.mark.parametrize("page", ["README.md", "docs/results.md", "docs/install.md", "docs/rules.md"])
+def test_the_front_pages_name_no_issue_numbers(page: str) -> None:
+    import re
+
+    text = (REPO / page).read_text()
+    assert not re.findall(r"\bissues? #?\d+|\(issue", text, re.IGNORECASE)
+
+
+def _slug(heading: str) -> str:
+    """GitHub's anchor for a heading: lower case, punctuation dropped, spaces to hyphens."""
+    import re
+
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_every_link_of_the_readme_and_docs_leads_somewhere() -> None:
+    import re
+
+    pages = [README, *sorted((REPO / "docs").glob("*.md"))]
+    broken = []
+    for page in pages:
+        for target in re.findall(r"\]\(([^)\s]+)\)", page.read_text()):
+            if target.startswith(("http://", "https://", "mailto:")):
+                continue
+            path, _, anchor = target.partition("#")
+            linked = page.parent / path if path else page
+            if not linked.exists():
+                broken.append(f"{page.name}: {target} (no such file)")
+            elif anchor and linked.suffix == ".md" and anchor not in {
+                    _slug(h) for h in re.findall(r"^#+ (.*)$", linked.read_text(), re.MULTILINE)}:
+                broken.append(f"{page.name}: {target} (no such heading)")
+    assert not broken, "\n".join(broken)
+
+
+def test_make_demo_rewrites_the_readme_s_picture() -> None:
+    if shutil.which("make") is None:
+        pytest.skip("make is not installed")
+    done = subprocess.run(["make", "-n", "demo"], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert "scripts/demo.py --out docs/demo.gif" in done.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.browser
+@pytest.mark.timeout(600)
+def test_the_demo_script_records_a_real_game(tmp_path: Path) -> None:
+    """scripts/demo.py against a real server and chromium: one agent move, as an animated GIF."""
+    from PIL import Image
+
+    if not os.path.exists("/usr/bin/chromium"):
+        pytest.skip("Debian chromium is not installed at /usr/bin/chromium (make test installs it as root)")
+    out = tmp_path / "demo.gif"
+    done = subprocess.run([sys.executable, str(REPO / "scripts" / "demo.py"), "--out", str(out), "--moves", "1"],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=540)
+    assert done.returncode == 0, done.stdout + done.stderr
+    with Image.open(out) as gif:
+        assert gif.n_frames >= 3 and out.stat().st_size <= 3_000_000
