@@ -117,12 +117,15 @@ def dismiss_notifications(page) -> None:
     for _ in range(10):
         n = notes.count()
         if n == 0:
-            return
+            break
         try:
             notes.first.locator("button").first.click(timeout=2000)
             expect(notes).to_have_count(n - 1, timeout=5000)
         except (Error, AssertionError):
             pass  # it closed by itself meanwhile, or is still leaving: look again
+    expect(notes).to_have_count(0, timeout=10_000)
+    # Two more painted frames: the screencast's first frame is the page without them.
+    page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(() => r())))")
 
 
 def record(levels: int, moves: int, fps: float, speed: float, server_log: Path) -> list[tuple[float, Image.Image]]:
