@@ -1,14 +1,16 @@
 #!/usr/bin/env python
 """The seed's Figure 8, rerun: a DQN trained from scratch in pybullet on a 10-level tower.
 
-For each preset (``seed``: the paper's algorithm; ``tuned``: the shipped agents') this
-trains from scratch on pybullet (teleport moves, seeded block variation), exactly as
-``jenga-viz train --physics pybullet`` sets it up (2 towers per worker at least, learning
-after 500 moves), for ``--episodes`` games, validating every ``--every`` games with greedy
-games on pybullet towers of fixed physics seeds (``validate.VALIDATION_SEEDS``). It writes
+For each preset (``seed``: the paper's algorithm; ``fc``: the first shipped agents' preset;
+``physics``: today's default on pybullet) this trains from scratch on pybullet (teleport
+moves, seeded block variation), as ``jenga-viz train --physics pybullet`` sets it up (the
+``seed`` and ``fc`` presets: 2 towers per worker at least, learning after 500 moves; the
+``physics`` preset: its own four towers and schedule), for ``--episodes`` games, validating
+every ``--every`` games with greedy games on pybullet towers of fixed physics seeds
+(``validate.VALIDATION_SEEDS``). It writes
 
-* ``docs/figure8-pybullet-10-levels.png``: validation return and greedy moves on pybullet
-  against episodes, both presets;
+* ``docs/figure8-pybullet-10-levels.png``: greedy moves on pybullet against episodes and
+  against moves, every preset;
 * ``docs/figure8-pybullet.json``: every validation, wall times, the command and the machine.
 
 Validations before the first gradient update (the first 500 moves are random play) score
@@ -38,8 +40,9 @@ def train(preset: str, levels: int, episodes: int, every: int, workers: int, see
     from jenga_viz.agent.train import Trainer, make_config
 
     out = out_dir / f"figure8-{preset}.safetensors"
-    cfg = make_config(preset, levels=levels, physics="pybullet", workers=workers, num_envs=max(2, workers),
-                      learning_starts=500, total_episodes=episodes, eval_every_episodes=every,
+    towers = {} if preset == "physics" else dict(num_envs=max(2, workers), learning_starts=500)
+    cfg = make_config(preset, levels=levels, physics="pybullet", workers=workers, **towers,
+                      total_episodes=episodes, eval_every_episodes=every,
                       eval_every=10**9, total_steps=10**9, seed=seed, out=str(out),
                       metrics=str(out.with_suffix(".csv")))
     trainer = Trainer(cfg)
@@ -47,7 +50,8 @@ def train(preset: str, levels: int, episodes: int, every: int, workers: int, see
     summary = trainer.run()
     wall = time.perf_counter() - start
     history = [{"episodes": h["games"], "steps": h["step"], "greedy_moves": h["eval/greedy_moves"],
-                "greedy_return": h["eval/greedy_return"], "min_moves": h.get("min_moves")}
+                "greedy_return": h["eval/greedy_return"], "min_moves": h.get("min_moves"),
+                "random_optimal_share": h.get("random_optimal_share")}
                for h in trainer.history]
     run = {"preset": preset, "levels": levels, "episodes": summary["games"], "steps": summary["steps"],
            "updates": summary["updates"], "wall_s": wall, "optimum": summary["optimum"],
@@ -61,7 +65,15 @@ def derive(run: dict) -> dict:
     moves = [h["greedy_moves"] for h in history]
     learnt = [h for h in history if h["steps"] > run.get("learning_starts", 500)]
     best_learnt = max((h["greedy_moves"] for h in learnt), default=None)
+    at_optimum = [h for h in learnt if h["greedy_moves"] >= run["optimum"]]
     return dict(run, best_greedy_moves=max(moves), final_greedy_moves=moves[-1],
+                first_episode_at_optimum=at_optimum[0]["episodes"] if at_optimum else None,
+                first_move_at_optimum=at_optimum[0]["steps"] if at_optimum else None,
+                validations_at_optimum_after_first=(sum(h["greedy_moves"] >= run["optimum"] for h in learnt
+                                                        if h["steps"] >= at_optimum[0]["steps"])
+                                                    if at_optimum else 0),
+                validations_after_first=(sum(h["steps"] >= at_optimum[0]["steps"] for h in learnt)
+                                         if at_optimum else 0),
                 first_episode_at_best=next(h["episodes"] for h in history if h["greedy_moves"] == max(moves)),
                 best_after_learning=best_learnt,
                 first_episode_at_best_after_learning=next((h["episodes"] for h in learnt
@@ -75,26 +87,22 @@ def plot(runs: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_r, ax_m) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (ax_e, ax_s) = plt.subplots(1, 2, figsize=(11, 4))
     for run in runs:
-        x = [h["episodes"] for h in run["history"]]
-        ax_r.plot(x, [h["greedy_return"] for h in run["history"]], marker=".", label=f"{run['preset']} preset")
-        ax_m.plot(x, [h["greedy_moves"] for h in run["history"]], marker=".", label=f"{run['preset']} preset")
+        y = [h["greedy_moves"] for h in run["history"]]
+        ax_e.plot([h["episodes"] for h in run["history"]], y, marker=".", label=f"{run['preset']} preset")
+        ax_s.plot([h["steps"] for h in run["history"]], y, marker=".", label=f"{run['preset']} preset")
     opt = runs[0]["optimum"]
-    ax_m.axhline(opt, color="grey", ls="--", lw=1, label=f"optimum ({opt})")
-    start = runs[0].get("first_learnt_episode")
-    if start is not None:
-        for ax in (ax_r, ax_m):  # before this: the untrained network (random play fills the buffer)
-            ax.axvline(start - 5, color="black", ls=":", lw=1,
-                       label=f"first update (move {runs[0].get('learning_starts', 500)})" if ax is ax_m else None)
-    ax_r.set(xlabel="episodes (games)", ylabel="validation return (seed's reward)",
-             title="Validation reward on pybullet")
-    ax_m.set(xlabel="episodes (games)", ylabel="greedy moves before collapse",
-             title="Greedy moves on pybullet")
+    for ax in (ax_e, ax_s):
+        ax.axhline(opt, color="grey", ls="--", lw=1, label=f"optimum ({opt})")
+    # Before move 500 every preset plays at random (the untrained network's greedy game is luck).
+    ax_s.axvline(500, color="black", ls=":", lw=1, label="first update (move 500)")
+    ax_e.set(xlabel="episodes (games)", ylabel="greedy moves before collapse", title="Greedy moves on pybullet, by games")
+    ax_s.set(xlabel="pybullet moves", ylabel="greedy moves before collapse", title="... and by moves")
     seeds = ", ".join(map(str, runs[0]["validation_seeds"]))
     fig.suptitle(f"Figure 8 rerun: DQN trained from scratch in pybullet, {runs[0]['levels']} levels "
                  f"(mean of greedy games on physics seeds {seeds})", fontsize=10)
-    for ax in (ax_r, ax_m):
+    for ax in (ax_e, ax_s):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
@@ -108,7 +116,7 @@ def main() -> int:
     p.add_argument("--every", type=int, default=10, help="validate every this many episodes")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--presets", nargs="+", default=["seed", "tuned"])
+    p.add_argument("--presets", nargs="+", default=["seed", "fc", "physics"])
     p.add_argument("--out", type=Path, default=REPO / "docs")
     p.add_argument("--replot", type=Path, default=None, help="redraw from this recorded JSON (no training)")
     args = p.parse_args()

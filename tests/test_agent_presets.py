@@ -22,14 +22,14 @@ def test_the_physics_preset_is_the_pybullet_default_and_says_what_it_is():
     cfg = make_config("physics", levels=10, physics="pybullet")
     assert (cfg.num_envs, cfg.learning_starts, cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps) == (4, 500, 0.5, 0.02, 4000)
     assert (cfg.eval_every, cfg.total_steps, cfg.updates_per_step, cfg.batch_size) == (500, 10_000, 1, 128)
-    assert cfg.mirror and cfg.double and cfg.huber and cfg.n_step == 3 and cfg.optimizer == "adam" and cfg.lr == 3e-4
+    assert cfg.mirror and cfg.double and cfg.huber and cfg.n_step == 3 and cfg.optimizer == "adam" and cfg.lr == 1e-4
     assert (cfg.p_random_start, cfg.val_positions, cfg.val_bar, cfg.min_updates) == (0.5, 200, 1.0, 100)
     net = cfg.net_config()
     assert (net.head, net.takeable, net.counts, net.move_features, net.channels, net.hidden) == \
         ("shared", True, True, False, 4, 96)
     tuned = make_config("tuned", levels=10)
     differs = {k for k in PRESETS["physics"]["solo"] if getattr(cfg, k) != getattr(tuned, k)}
-    assert differs == {"num_envs", "learning_starts", "eps_decay_steps", "eval_every", "mirror", "total_steps"}
+    assert differs == {"num_envs", "learning_starts", "lr", "eps_decay_steps", "eval_every", "mirror", "total_steps"}
 
 
 @pytest.mark.parametrize("levels", [5, 10, 18])

@@ -259,7 +259,8 @@ SHARED_SOLO = dict(head="shared", dueling=False, local_head=False, takeable=True
 #: shipped rules agents' (solo: ``checkpoints/dqn-levels-NN``; versus: ``checkpoints/versus``), half
 #: their games from random reachable positions and validated on random positions too.
 #: ``physics``: the shipped pybullet agents', ``tuned`` for a budget of thousands of moves: four
-#: towers in two banks, learning after 500 moves, exploration decaying over 4,000, mirror images.
+#: towers in two banks, learning after 500 moves, exploration decaying over 4,000, mirror images,
+#: and a learning rate of 1e-4 (at 3e-4 the greedy game fell back while exploration was high).
 #: ``fc``: the first shipped agents' (the seed's fully connected head with a dueling and a
 #: per-level head, fresh towers only), kept for the studies that used it.
 #: A validation at the optimum counts after 100 updates in ``tuned`` and ``physics`` (1,000
@@ -286,7 +287,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                      eps_start=0.5, eps_end=0.02, eps_decay_steps=20_000, target_update=250, eval_every=2_000),
     },
 }
-PRESETS["physics"] = {"solo": dict(PRESETS["tuned"]["solo"], num_envs=4, learning_starts=500,
+PRESETS["physics"] = {"solo": dict(PRESETS["tuned"]["solo"], num_envs=4, learning_starts=500, lr=1e-4,
                                    eps_decay_steps=4_000, eval_every=500, mirror=True, total_steps=10_000)}
 #: The preset each world trains with unless told otherwise.
 DEFAULT_PRESET = {"rules": "tuned", "pybullet": "physics"}

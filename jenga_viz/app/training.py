@@ -35,8 +35,16 @@ __all__ = ["TrainerService", "TrainingState", "TrainingListener", "TOTAL_STEPS",
 
 #: What the page's trainer can learn on.
 TRAIN_PHYSICS = ("rules", "pybullet")
-#: pybullet runs: few towers, frequent validations (as ``jenga-viz train --physics pybullet``).
-PYBULLET_OPTIONS: dict[str, Any] = dict(num_envs=2, eval_every=200, learning_starts=500, workers=0)
+#: pybullet runs: the physics preset (as ``jenga-viz train --physics pybullet``), its towers in the
+#: trainer's own process.
+PYBULLET_OPTIONS: dict[str, Any] = dict(workers=0)
+
+
+def preset_for(physics: str) -> str:
+    """The preset the page trains with on ``physics`` (``jenga-viz train``'s default there)."""
+    from jenga_viz.agent.train import DEFAULT_PRESET
+
+    return DEFAULT_PRESET[physics]
 
 #: Environment moves a background run may take (it is meant to run as long as the server).
 TOTAL_STEPS = 50_000_000
@@ -149,7 +157,7 @@ class TrainerService:
     def _config(self):
         from jenga_viz.agent.train import make_config
 
-        return make_config("tuned", **self._config_options())
+        return make_config(preset_for(self.physics), **self._config_options())
 
     def _config_options(self) -> dict[str, Any]:
         kw: dict[str, Any] = dict(levels=self.levels, total_steps=TOTAL_STEPS, out=str(self.out), threads=1, nice=10,
@@ -339,7 +347,7 @@ def _child_main(options: dict[str, Any], resume: str | None, messages: Any, stop
         from jenga_viz.agent.train import Trainer, make_config
 
         try:
-            trainer = Trainer(make_config("tuned", **options), resume=resume)
+            trainer = Trainer(make_config(preset_for(options.get("physics", "rules")), **options), resume=resume)
         except ValueError as exc:
             messages.put(("cannot_start", str(exc)))
             return
