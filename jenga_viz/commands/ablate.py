@@ -18,8 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, default=3, help="seeds per setting (default 3)")
     parser.add_argument("--episodes", type=int, default=250, help="training games per run (the seed: ~250)")
     parser.add_argument("--eval-every", type=int, default=10, help="greedy validation game every N games")
-    parser.add_argument("--preset", choices=("seed", "tuned"), default="seed",
-                        help="seed: the paper's algorithm (default); tuned: the shipped agents' settings")
+    parser.add_argument("--preset", choices=("seed", "fc", "tuned"), default="seed",
+                        help="seed: the paper's algorithm (default); fc: the first shipped agents' (the seed's fully "
+                             "connected head, dueling and a per-level head); tuned: today's shipped agents'")
     parser.add_argument("--out", type=Path, default=Path("docs"), help="folder for the table and plots")
     parser.add_argument("--sarsa", action="store_true", help="also run the tabular SARSA baseline")
     parser.add_argument("--sarsa-levels", type=int, nargs="+", default=[3, 4, 5, 6, 8, 10])
