@@ -97,6 +97,14 @@ class TowerState:
     moves: int = 0     #: moves made in this game
     ret: float = 0.0   #: return so far in this game
     physics_seed: int = 0
+    #: Flat actions whose careful push stopped in this position (not offered again until a block comes out).
+    tried: tuple[int, ...] = ()
+
+    def action_mask(self, h_max: int) -> np.ndarray:
+        """The legal moves of this position, less the careful pushes that stopped here."""
+        mask = self.tower.action_mask(h_max)
+        mask[list(self.tried)] = False
+        return mask
 
 
 @dataclass
@@ -112,18 +120,22 @@ class ShardStep:
 
 
 def play_move(sim: Any, action: int, h_max: int, moves: int, game: str = "solo",
-              preset: str = "local") -> tuple[float, bool, bool]:
-    """Play flat ``action`` in pybullet tower ``sim`` (the ``moves``-th move of its game):
-    ``(reward, game over, fell)``. The physics decides the fall, the rules the rest; solo
-    games score by the seed's reward, versus games by the outcome from the mover's view."""
-    result = sim.extract(move_from_action(int(action), h_max))
+              preset: str = "local", extract: str = "teleport", careful: bool = False) -> tuple[float, bool, bool, bool]:
+    """Play flat ``action`` in pybullet tower ``sim`` (the ``moves``-th move of its game) as ``extract``
+    (``careful`` pushes stop when the tower answers): ``(reward, game over, fell, stopped)``. The
+    physics decides the fall, the rules the rest; solo games score by the seed's reward, versus
+    games by the outcome from the mover's view. A careful push that stops makes no move: reward 0,
+    the position unchanged."""
+    result = sim.extract(move_from_action(int(action), h_max), mode=extract, careful=careful)
+    if result.abandoned and not result.collapsed:
+        return 0.0, False, False, True
     after = sim.tower
     verdict = versus_outcome(after, fell=result.collapsed)
     if game == "solo":
         r = reward(after, moves, verdict.over and not verdict.mover_lost, preset)
     else:
         r = -1.0 if verdict.mover_lost else (1.0 if verdict.over else 0.0)
-    return float(r), bool(verdict.over), bool(after.collapsed or result.collapsed)
+    return float(r), bool(verdict.over), bool(after.collapsed or result.collapsed), False
 
 
 class TowerShard:
@@ -131,7 +143,8 @@ class TowerShard:
 
     def __init__(self, ids: Sequence[int], levels: Sequence[int], h_max: int, stability: str = "zwick",
                  game: str = "solo", reward_preset: str = "local", seed: int = 0,
-                 restore: Sequence[TowerState] | None = None, p_random_start: float = 0.0) -> None:
+                 restore: Sequence[TowerState] | None = None, p_random_start: float = 0.0,
+                 extract: str = "teleport", careful: bool = False) -> None:
         from jenga_viz.physics import PhysicsTower  # lazy: the module imports without pybullet
 
         self._cls = PhysicsTower
@@ -139,13 +152,14 @@ class TowerShard:
         self.levels = [int(v) for v in levels]
         self.h_max, self.stability, self.game, self.preset, self.seed = h_max, stability, game, reward_preset, seed
         self.p_random_start = float(p_random_start)
+        self.extract, self.careful = extract, bool(careful)
         self.sims: list[Any] = []
         self.states: list[TowerState] = []
         try:
             for k, i in enumerate(self.ids):
                 if restore is not None:
                     st = restore[k]
-                    self.states.append(TowerState(st.tower, st.game, st.moves, st.ret, st.physics_seed))
+                    self.states.append(TowerState(st.tower, st.game, st.moves, st.ret, st.physics_seed, st.tried))
                     self.sims.append(self._cls.from_tower(st.tower, seed=st.physics_seed))
                 else:
                     self._new_game(k, i, 1)
@@ -194,13 +208,17 @@ class TowerShard:
             if active is not None and not active[k]:
                 continue
             st = self.states[k]
-            moves = st.moves + 1
-            r, over, fell = play_move(self.sims[k], int(actions[k]), self.h_max, moves, self.game, self.preset)
+            r, over, fell, stopped = play_move(self.sims[k], int(actions[k]), self.h_max, st.moves + 1, self.game,
+                                               self.preset, self.extract, self.careful)
+            if stopped:  # no move made; stuck when every legal block has stopped in this position
+                st = TowerState(st.tower, st.game, st.moves, st.ret, st.physics_seed, (*st.tried, int(actions[k])))
+                over = not st.action_mask(self.h_max).any()
+            else:
+                st = TowerState(self.sims[k].tower, st.game, st.moves + 1, st.ret + r, st.physics_seed)
             rewards[k], dones[k] = r, over
-            st = TowerState(self.sims[k].tower, st.game, moves, st.ret + r, st.physics_seed)
             self.states[k] = st
-            if over:
-                ended.append((self.ids[k], moves - fell, st.ret, fell, st.tower))
+            if over:  # (tower, moves it stood -- a toppling move counted in st.moves does not --, ...)
+                ended.append((self.ids[k], st.moves - fell, st.ret, fell, st.tower))
                 self._new_game(k, self.ids[k], st.game + 1)
         return ShardStep(rewards, dones, list(self.states), ended)
 
@@ -322,13 +340,15 @@ class ShardPool:
 
     def __init__(self, n: int, levels: Sequence[int], h_max: int, stability: str = "zwick", game: str = "solo",
                  reward_preset: str = "local", seed: int = 0, workers: int = 1, backend: str = "process",
-                 ray_address: str | None = None, p_random_start: float = 0.0) -> None:
+                 ray_address: str | None = None, p_random_start: float = 0.0, extract: str = "teleport",
+                 careful: bool = False) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         workers = min(check_workers(workers), n)
         self.n, self.backend = n, backend
         self.common = dict(levels=list(levels), h_max=h_max, stability=stability, game=game,
-                           reward_preset=reward_preset, seed=seed, p_random_start=p_random_start)
+                           reward_preset=reward_preset, seed=seed, p_random_start=p_random_start, extract=extract,
+                           careful=careful)
         self.splits = [list(map(int, part)) for part in np.array_split(np.arange(n), workers)]
         self._inflight: dict[int, dict[int, list[Any]]] = {}  # ticket -> shard -> [future, step args]
         self._next_ticket = 0

@@ -12,7 +12,7 @@ import pytest
 from jenga_viz import rollouts
 from jenga_viz.agent.play import PhysicsGames
 from jenga_viz.cli import main
-from jenga_viz.tower import Tower
+from jenga_viz.tower import Tower, action_index
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -333,3 +333,33 @@ def test_bench_train_on_pybullet_times_rounds_of_one_and_two_workers(capsys):
     assert out["ratios_2_to_1"] == pytest.approx(ratios)
     assert out["ratio_2_to_1"] == pytest.approx(sum(ratios) / 2)  # the median of two rounds
     assert out["goal_ratio_ge_1_6"] == (out["ratio_2_to_1"] >= 1.6)
+
+
+def test_a_careful_push_that_stops_is_no_move_and_is_not_offered_again():
+    """Training with careful pushes: a push that stops makes no move (reward 0, the same position), its
+    block leaves the legal moves until a block comes out, and then it is offered again."""
+    h = Tower.initial(12).h_max
+    shard = rollouts.TowerShard([0], [12], h, seed=0, extract="push", careful=True)
+    try:
+        # Seed 0's tower is built from its training seed; find a tight block by trying the middle levels.
+        start = shard.states[0].tower
+        for move in [(6, 0), (6, 2), (5, 0), (7, 0), (4, 0), (8, 2)]:
+            action = action_index(move, h)
+            step = shard.step([action])
+            st = step.states[0]
+            if st.tried:
+                break
+            start = st.tower  # a block came out: try the next from there
+        else:
+            pytest.fail("no careful push stopped on this tower")
+        assert step.rewards == [0.0] and step.dones == [False] and not step.ended
+        assert st.tower == start and st.tried == (action,)
+        mask = st.action_mask(h)
+        assert not mask[action] and mask.sum() == start.action_mask(h).sum() - 1
+        # A block that comes out clears the list: the stopped one is offered again.
+        safe = next(m for m in start.safe_moves() if action_index(m, h) != action)
+        after = shard.step([action_index(safe, h)]).states[0]
+        if after.tower != start:  # it came out (it may stop too)
+            assert after.tried == () and after.action_mask(h)[action] == after.tower.action_mask(h)[action]
+    finally:
+        shard.close()

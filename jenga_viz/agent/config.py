@@ -40,6 +40,11 @@ class TrainConfig:
     workers: int = 0
     #: pybullet: run the workers as Ray actors on this cluster (``local``: a Ray started here; None: processes).
     ray: str | None = None
+    #: pybullet: how blocks come out (``teleport``, ``push``, ``tap``, ``feel``; the validation games
+    #: play the same way) and whether pushes are careful (they stop when the tower answers: no move
+    #: is made, the reward is 0, and the block is not offered again until another comes out).
+    extract: str = "teleport"
+    careful: bool = False
     #: pybullet (solo): physics seeds of the validation games (see ``validate.VALIDATION_SEEDS``).
     val_seeds: tuple[int, ...] = VALIDATION_SEEDS
     #: Directional channel (seed section 5.2).
@@ -166,6 +171,11 @@ class TrainConfig:
             raise ValueError(f"workers must be a whole number from 0 to 256, got {self.workers!r}")
         if self.physics != "pybullet" and (self.workers or self.ray):
             raise ValueError("workers and ray step pybullet towers: they need physics='pybullet'")
+        from jenga_viz.physics_preview import check_extract_mode
+
+        check_extract_mode(self.extract, self.careful)
+        if self.physics != "pybullet" and self.extract != "teleport":
+            raise ValueError(f"extract {self.extract!r} moves blocks in the physics: it needs physics='pybullet'")
         if not self.val_seeds or not all(isinstance(v, int) and not isinstance(v, bool) for v in self.val_seeds):
             raise ValueError(f"val_seeds must be one or more whole numbers, got {self.val_seeds!r}")
         self.val_seeds = tuple(self.val_seeds)

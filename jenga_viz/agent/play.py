@@ -27,6 +27,7 @@ import torch
 
 from jenga_viz.agent.encoding import encode
 from jenga_viz.positions import RandomStart, random_start
+from jenga_viz.rollouts import TowerState
 from jenga_viz.agent.targets import greedy_actions
 from jenga_viz.batched import BatchedTowers
 from jenga_viz.tower import PATTERN_CENTRE_ONLY, PATTERN_SIDES_ONLY, Tower, reward_config
@@ -184,8 +185,9 @@ class PhysicsGames:
 
     def __init__(self, n: int, levels: Sequence[int], h_max: int, stability: str = "zwick", game: str = "solo",
                  reward_preset: str = "local", p_random_start: float = 0.0, seed: int = 0, workers: int = 0,
-                 backend: str = "process", ray_address: str | None = None, banks: int | None = None) -> None:
-        from jenga_viz.rollouts import ShardPool  # lazy: pybullet only when asked for
+                 backend: str = "process", ray_address: str | None = None, banks: int | None = None,
+                 extract: str = "teleport", careful: bool = False) -> None:
+        from jenga_viz.rollouts import ShardPool
 
         if game not in GAMES:
             raise ValueError(f"game must be one of {', '.join(GAMES)}, got {game!r}")
@@ -199,7 +201,8 @@ class PhysicsGames:
         self.rng = np.random.default_rng(seed)
         self.pool = ShardPool(n, self.levels, h_max, stability, game, reward_preset, seed,
                               workers=max(1, workers), backend=backend if workers else "local",
-                              ray_address=ray_address, p_random_start=p_random_start)
+                              ray_address=ray_address, p_random_start=p_random_start, extract=extract,
+                              careful=careful)
 
     @property
     def moves(self) -> np.ndarray:
@@ -210,16 +213,17 @@ class PhysicsGames:
         """Games started so far (every tower's current one included)."""
         return sum(st.game for st in self.pool.states)
 
-    def _arrays(self, towers: Sequence[Tower]) -> tuple[np.ndarray, np.ndarray]:
+    def _arrays(self, states: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
+        """Patterns and legal moves (less the careful pushes that stopped there) of each tower's state."""
         pats = np.zeros((self.n, self.h_max), dtype=np.uint8)
         masks = np.zeros((self.n, 3 * self.h_max), dtype=bool)
-        for i, t in enumerate(towers):
-            pats[i, : t.height] = t.levels[: self.h_max]
-            masks[i] = t.action_mask(self.h_max)
+        for i, st in enumerate(states):
+            pats[i, : st.tower.height] = st.tower.levels[: self.h_max]
+            masks[i] = st.action_mask(self.h_max)
         return pats, masks
 
     def observe(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._arrays([st.tower for st in self.pool.states])
+        return self._arrays(self.pool.states)
 
     def random_actions(self, rows: np.ndarray | None = None) -> np.ndarray:
         """A uniformly random legal action per tower (-1 where none), or per tower of ``rows``."""
@@ -227,7 +231,7 @@ class PhysicsGames:
         out = np.full(len(picked), -1, dtype=np.int64)
         for i, k in enumerate(picked):
             st = self.pool.states[k]
-            legal = np.flatnonzero(st.tower.action_mask(self.h_max))
+            legal = np.flatnonzero(st.action_mask(self.h_max))
             if legal.size:
                 out[i] = self.rng.choice(legal)
         return out
@@ -241,15 +245,15 @@ class PhysicsGames:
         rewards = np.zeros(self.n, dtype=np.float32)
         done = np.zeros(self.n, dtype=bool)
         finished = []
-        final: dict[int, Tower] = {}
+        final: dict[int, Any] = {}
         for ids, res in self.pool.collect(ticket):
             rewards[ids] = res.rewards
             done[ids] = res.dones
             for i, moves, ret, fell, tower in res.ended:
                 finished.append((i, moves, ret, fell))
-                final[i] = tower
+                final[i] = TowerState(tower, 0)
         # The positions the moves led to, before any finished game was reset (for the buffer).
-        pats, masks = self._arrays([final.get(i, st.tower) for i, st in enumerate(self.pool.states)])
+        pats, masks = self._arrays([final.get(i, st) for i, st in enumerate(self.pool.states)])
         finished.sort()
         return EnvStep(pats, masks, rewards, done, finished)
 

@@ -77,7 +77,8 @@ def make_games(cfg: TrainConfig) -> Games:
         return RulesGames(cfg.num_envs, cfg.heights, cfg.h_max, cfg.stability, **kw)
     workers = cfg.workers or (1 if cfg.ray else 0)
     return PhysicsGames(cfg.num_envs, cfg.heights, cfg.h_max, cfg.stability, **kw, workers=workers,
-                        backend="ray" if cfg.ray else "process", ray_address=cfg.ray)
+                        backend="ray" if cfg.ray else "process", ray_address=cfg.ray, extract=cfg.extract,
+                        careful=cfg.careful)
 
 
 def make_validator(cfg: TrainConfig) -> Validator:
@@ -85,7 +86,8 @@ def make_validator(cfg: TrainConfig) -> Validator:
     engine, or pybullet towers with fixed seeds), or the value kept (versus, by the solver)."""
     if cfg.mode == "solo":
         if cfg.physics == "pybullet":
-            return PhysicsGreedyGames(cfg.levels, cfg.val_seeds, cfg.stability, cfg.reward_preset, cfg.val_positions)
+            return PhysicsGreedyGames(cfg.levels, cfg.val_seeds, cfg.stability, cfg.reward_preset, cfg.val_positions,
+                                      cfg.extract, cfg.careful)
         return GreedyGame(cfg.levels, cfg.stability, cfg.reward_preset, cfg.val_positions)
     return ValueKept(cfg.heights, cfg.val_per_height)
 

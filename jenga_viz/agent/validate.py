@@ -172,9 +172,10 @@ def _random_measures(random: RandomStarts | None, net: torch.nn.Module) -> dict[
 
 @torch.no_grad()
 def play_greedy_pybullet(net: torch.nn.Module, levels: int, seed: int, stability: str = "zwick",
-                         reward_preset: str = "local") -> dict[str, Any]:
-    """One greedy game on a fresh pybullet tower (physics seed ``seed``, teleport moves):
-    moves (that left it standing), the seed's return, collapsed."""
+                         reward_preset: str = "local", extract: str = "teleport", careful: bool = False) -> dict[str, Any]:
+    """One greedy game on a fresh pybullet tower (physics seed ``seed``, moves as ``extract``; a careful
+    push that stops is not tried again in that position): moves (that left it standing), the seed's
+    return, collapsed, and the careful pushes that stopped."""
     from jenga_viz.agent.api import Agent
     from jenga_viz.agent.driver import PhysicsWorld, greedy, play_game
     from jenga_viz.physics import PhysicsTower
@@ -183,14 +184,17 @@ def play_greedy_pybullet(net: torch.nn.Module, levels: int, seed: int, stability
     total = [0.0]
 
     def score(move: Move, played: Any, record: Any) -> None:
+        if played.abandoned:
+            return
         done = played.collapsed or not played.tower.has_safe_move()
         total[0] += reward(played.tower, len(record.history), done and not played.collapsed, reward_preset)
 
     try:
-        record = play_game(PhysicsWorld(sim), greedy(Agent(net, {"kind": "solo"})), on_move=score)  # type: ignore[arg-type]
+        record = play_game(PhysicsWorld(sim, extract, careful), greedy(Agent(net, {"kind": "solo"})),  # type: ignore[arg-type]
+                           on_move=score)
     finally:
         sim.close()
-    return {"moves": record.moves, "return": total[0], "collapsed": record.collapsed}
+    return {"moves": record.moves, "return": total[0], "collapsed": record.collapsed, "abandoned": record.abandoned}
 
 
 class PhysicsGreedyGames:
@@ -200,16 +204,19 @@ class PhysicsGreedyGames:
     world = "pybullet"
 
     def __init__(self, levels: int, seeds: Sequence[int] = VALIDATION_SEEDS, stability: str = "zwick",
-                 reward_preset: str = "local", random_positions: int = 0) -> None:
+                 reward_preset: str = "local", random_positions: int = 0, extract: str = "teleport",
+                 careful: bool = False) -> None:
         from jenga_viz.solver import max_moves
 
         if not seeds:
             raise ValueError("pybullet validation needs at least one seed")
         self.levels, self.stability, self.reward_preset = levels, stability, reward_preset
         self.seeds = [int(s) for s in seeds]
+        self.extract, self.careful = extract, careful
         self.optimum = max_moves(Tower.initial(levels, stability)) if stability == "zwick" else None
+        how = f"{'careful ' if careful else ''}{extract}"
         self.description = (f"mean moves of {len(self.seeds)} greedy games from fresh {levels}-level pybullet "
-                            f"towers (teleport, physics seeds {', '.join(map(str, self.seeds))})")
+                            f"towers ({how}, physics seeds {', '.join(map(str, self.seeds))})")
         # Off the fresh tower's line the rules engine judges (a pybullet game per position would cost minutes).
         self.random = RandomStarts(levels, random_positions, stability=stability,
                                    reward_preset=reward_preset) if random_positions else None
@@ -218,13 +225,14 @@ class PhysicsGreedyGames:
 
     def validate(self, net: torch.nn.Module) -> dict[str, Any]:
         def play() -> dict[str, Any]:
-            games = [play_greedy_pybullet(net, self.levels, s, self.stability, self.reward_preset)
-                     for s in self.seeds]
+            games = [play_greedy_pybullet(net, self.levels, s, self.stability, self.reward_preset, self.extract,
+                                          self.careful) for s in self.seeds]
             moves = float(np.mean([g["moves"] for g in games]))
             ret = float(np.mean([g["return"] for g in games]))
             return {"score": moves, "eval/greedy_moves": moves, "eval/greedy_return": ret, "moves": moves,
                     "return": ret, "min_moves": min(g["moves"] for g in games),
-                    "collapsed": float(np.mean([g["collapsed"] for g in games])), **_random_measures(self.random, net)}
+                    "collapsed": float(np.mean([g["collapsed"] for g in games])),
+                    "abandoned": float(np.mean([g["abandoned"] for g in games])), **_random_measures(self.random, net)}
         return _eval_mode(net, play)
 
 

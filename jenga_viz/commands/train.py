@@ -37,6 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ray", default=None, metavar="ADDRESS",
                         help="pybullet: run the workers as Ray actors on the cluster at ADDRESS (HOST:PORT, "
                              "ray://HOST:PORT, or local); needs pip install -e \".[cluster]\"")
+    parser.add_argument("--extract", choices=("teleport", "push", "tap", "feel"), default=None,
+                        help="pybullet: how blocks come out (default teleport; push: a slow push, careful unless "
+                             "--no-careful; tap: a push at 2 m/s; feel: a careful push, and a tap when it stops); "
+                             "validation games play the same way")
+    parser.add_argument("--careful", action=argparse.BooleanOptionalAction, default=None,
+                        help="pybullet, push: a push stops when the tower answers (no move is made, reward 0, and "
+                             "the block is not offered again until another comes out; default on)")
     parser.add_argument("--dir", action=argparse.BooleanOptionalAction, default=True,
                         help="directional input channel (default on)")
     parser.add_argument("--heu", action=argparse.BooleanOptionalAction, default=True,
@@ -102,6 +109,13 @@ def run(args: argparse.Namespace) -> int:
                      threads=args.threads, eval_every=args.eval_every, lr=args.lr, total_steps=args.steps,
                      eps_start=args.eps_start, eps_end=args.eps_end)
     preset = args.preset or ("physics" if args.physics == "pybullet" and mode == "solo" else "tuned")
+    if (args.extract is not None or args.careful is not None) and args.physics != "pybullet":
+        raise ValueError("--extract and --careful move blocks in the physics: add --physics pybullet")
+    if args.careful is not None and args.extract != "push":
+        raise ValueError("--careful is for --extract push (a teleport cannot feel the tower, a tap is over before it "
+                         "answers, and feel is careful already)")
+    if args.extract is not None:
+        overrides.update(extract=args.extract, careful=args.extract == "push" and args.careful is not False)
     if args.physics == "pybullet":  # each move is a simulation: few towers, frequent checkpoints
         overrides.update(workers=workers, ray=args.ray, learning_starts=0 if args.init else None)
         if preset == "physics":  # the preset's own schedule, with a tower for every worker
