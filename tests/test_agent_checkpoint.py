@@ -388,8 +388,11 @@ def test_eval_checked_needs_pybullet(capsys):
 
 
 @pytest.mark.parametrize("levels", [10, 18])
-def test_shipped_pybullet_agents_were_fine_tuned_and_validated_on_pybullet(levels):
-    """checkpoints/dqn-pybullet-levels-NN: fine-tuned from the rules agent, judged on pybullet; still optimal on the rules."""
+def test_shipped_pybullet_agents_were_trained_and_validated_on_pybullet(levels):
+    """checkpoints/dqn-pybullet-levels-NN: trained on pybullet from scratch (its held-out pybullet games at the
+    optimum) or fine-tuned from the rules agent (no worse there than the rules agent), judged on pybullet on
+    seeds neither training nor validation used; optimal on the rules from the fresh tower and from >= 99 % of
+    500 random positions."""
     path = default_checkpoint(levels, physics="pybullet")
     if not path.exists():
         pytest.skip(f"no pybullet agent shipped for {levels} levels")
@@ -397,11 +400,17 @@ def test_shipped_pybullet_agents_were_fine_tuned_and_validated_on_pybullet(level
     agent = Agent.load(path, levels=levels)
     md = agent.metadata
     assert md["trained_on"] == "pybullet" and md["validated_on"] == "pybullet"
-    assert md["fine_tuned_from"] == f"dqn-levels-{levels:02d}.safetensors"
     held_out = set().union(*(e["seeds"] for e in md["held_out_evaluation"]))
     assert not held_out & set(md["validation_seeds"]) and max(held_out) < 1_000_000  # training seeds are >= 1e6
-    pybullet, rules = md["held_out_evaluation"]
-    assert pybullet["mean_moves"] >= rules["mean_moves"]
+    if md.get("init") == "none":
+        assert "fine_tuned_from" not in md
+        (pybullet,) = md["held_out_evaluation"]
+        assert pybullet["physics"] == "pybullet" and pybullet["mean_moves"] == pybullet["optimum"]
+    else:
+        assert md["fine_tuned_from"] == f"dqn-levels-{levels:02d}.safetensors"
+        pybullet, rules = md["held_out_evaluation"]
+        assert pybullet["mean_moves"] >= rules["mean_moves"]
+    assert md["random_starts"]["optimal_share"] >= 0.99 and md["random_starts"]["positions"] == 500
     tower, moves = Tower.initial(levels), 0
     while tower.has_safe_move():
         tower = tower.play(agent.best_move(tower))

@@ -652,7 +652,7 @@ def test_two_training_servers_never_share_a_checkpoint_file(make_app):
 
 
 def test_pybullet_games_play_the_shipped_pybullet_agent_and_say_so(tmp_path, monkeypatch):
-    """In a pybullet game the agent fine-tuned on pybullet plays where one is shipped; else the rules agent."""
+    """In a pybullet game the agent trained on pybullet plays where one is shipped; else the rules agent."""
     import shutil
 
     from jenga_viz.agent.api import checkpoint_dir
@@ -663,14 +663,15 @@ def test_pybullet_games_play_the_shipped_pybullet_agent_and_say_so(tmp_path, mon
         shutil.copy(checkpoint_dir() / name, tmp_path / name)
     ck = read_checkpoint(tmp_path / "dqn-levels-04.safetensors")
     save_checkpoint(tmp_path / "dqn-pybullet-levels-04.safetensors", ck.net,
-                    dict(ck.metadata, trained_on="pybullet", validated_on="pybullet", validation_score=14.0))
+                    dict(ck.metadata, trained_on="pybullet", validated_on="pybullet", validation_score=14.0,
+                         init="none"))
     monkeypatch.setenv("JENGA_VIZ_CHECKPOINTS", str(tmp_path))
     slot = AgentSlot()
     rules = slot.load(tmp_path / "dqn-levels-04.safetensors", "shipped dqn-levels-04.safetensors", levels=4,
                       shipped=True)
     physical = slot.for_levels(4, physics=True)
     assert physical is not rules and "dqn-pybullet-levels-04" in physical.label
-    assert "fine-tuned on pybullet, validated on pybullet" in physical.label
+    assert "trained on pybullet from scratch, validated on pybullet" in physical.label
     assert slot.for_levels(4) is rules and "dqn-pybullet" not in rules.label
     # No pybullet agent shipped for 5 levels: the rules agent plays the pybullet game.
     assert "dqn-levels-05" in slot.for_levels(5, physics=True).label
