@@ -20,13 +20,19 @@ from gymnasium import spaces
 from jenga_viz.physics_preview import EXTRACT_MODES
 from jenga_viz.tower import (
     SLOT_BITS,
+    SOLO_GOES_ON,
     STABILITY_MODELS,
+    Move,
+    SoloOutcome,
     Tower,
     direction_channel,
     h_max_for,
+    move_from_action,
     pattern_to_digits,
     reward as seed_reward,
     reward_config,
+    solo_outcome,
+    versus_illegal,
     versus_outcome,
 )
 
@@ -78,7 +84,14 @@ class Outcome(NamedTuple):
 
 
 _STOOD = Outcome(False, False, False, None)
-_GOAL = Outcome(False, False, True, None)
+
+
+def _legal(verdict: SoloOutcome, fell_reason: str | None = None) -> Outcome:
+    """The :class:`Outcome` of a legal move, from the rules' solo verdict (``fell_reason``: the
+    physics' words for a fall)."""
+    if verdict is SOLO_GOES_ON:
+        return _STOOD
+    return Outcome(False, verdict.fell, verdict.goal, fell_reason or verdict.reason if verdict.fell else None)
 
 
 class _Game:
@@ -125,7 +138,7 @@ class _Game:
         if tower.block_count > 3 * self.levels:
             raise ValueError(f"layout {layout!r} has {tower.block_count} blocks; a {self.levels}-level "
                              f"environment holds at most {3 * self.levels}: pass levels={tower.initial_levels} or more")
-        if not tower.has_safe_move():
+        if tower.is_terminal():
             raise ValueError(f"layout {layout!r} is already over: no move keeps it standing")
         return tower
 
@@ -156,37 +169,40 @@ class _Game:
             cells[i - 3:i] = _ROW_BYTES[levels[k]] if k < len(levels) else _EMPTY_ROW
 
     # moves ------------------------------------------------------------------------
-    def move_of(self, action: Any) -> tuple[int, int] | None:
-        """The ``(level, slot)`` a flat action names, or None when it is outside the board."""
+    def action_of(self, action: Any) -> int | None:
+        """``action`` as a flat index of this board, or None when it names none (a whole float counts)."""
         try:
             a = int(action)
         except (TypeError, ValueError):
             return None
         if not 0 <= a < 3 * self.h_max or a != action:
             return None
-        row, slot = divmod(a, 3)
-        return self.h_max - 1 - row, slot
+        return a
+
+    def move_of(self, action: Any) -> Move | None:
+        """The ``(level, slot)`` a flat action names, or None when it is outside the board."""
+        a = self.action_of(action)
+        return None if a is None else move_from_action(a, self.h_max)
 
     def illegal_reason(self, action: Any) -> str | None:
         """Why ``action`` is not a legal move now, or None if it is."""
-        move = self.move_of(action)
-        if move is None:
+        a = self.action_of(action)
+        if a is None:
             return f"action {action!r} is not a whole number in 0..{3 * self.h_max - 1}"
-        if self.mask[(self.h_max - 1 - move[0]) * 3 + move[1]]:
+        if self.mask[a]:
             return None
-        return self.tower.forbidden_reason(move) or f"action {action} is not legal here"
+        return self.tower.forbidden_reason(move_from_action(a, self.h_max)) or f"action {action} is not legal here"
 
     def step_rules(self, action: Any) -> Outcome:
         """Play ``action`` under the rules model."""
-        move = self.move_of(action)
-        if move is None or not self.mask[(self.h_max - 1 - move[0]) * 3 + move[1]]:
+        a = self.action_of(action)
+        if a is None or not self.mask[a]:
             return Outcome(True, True, False, self.illegal_reason(action))
+        move = move_from_action(a, self.h_max)
         before = self.tower
         after = before.play(move)  # the mask said legal, so this validates once and cannot raise
         self.apply(before, after, move[0])
-        if after.collapsed:
-            return Outcome(False, True, False, after.failure)
-        return _STOOD if after.has_safe_move() else _GOAL
+        return _legal(solo_outcome(after))
 
     def apply(self, before: Tower, after: Tower, level: int) -> None:
         """Record the move ``before -> after`` that pulled from ``level``."""
@@ -280,7 +296,7 @@ class JengaEnv(gymnasium.Env):
     * ``observation`` ("occupancy" | "direction"): see Observation Space.
     * ``render_mode`` (None | "ansi"): "ansi" makes :meth:`render` return the tower as text.
     * ``physics_seed_variation`` (bool, default True): pybullet only, per-block size and
-      friction variation (seeded from ``reset(seed=...)``).
+      mass variation (seeded from ``reset(seed=...)``; friction is the same for every block).
     * ``extract`` ("teleport" | "push" | "tap" | "feel", default "teleport"): pybullet only, how a
       block comes out (:meth:`jenga_viz.physics.PhysicsTower.extract`): lifted out, pushed
       at 50 mm/s (tight blocks drag the tower), tapped out at 2 m/s, or felt (a careful
@@ -400,9 +416,8 @@ class JengaEnv(gymnasium.Env):
         # block is placed when the tower stood, and collapsed is the physics' call.
         after = self._sim.tower
         game.apply(before, after, move[0])
-        if result.collapsed:
-            return Outcome(False, True, False, f"the simulated tower fell: {result.reason or after.failure}")
-        return _STOOD if after.has_safe_move() else _GOAL
+        return _legal(solo_outcome(after, fell=result.collapsed),
+                      f"the simulated tower fell: {result.reason or after.failure}")
 
 
 # --- two players ---------------------------------------------------------------------
@@ -521,20 +536,16 @@ class VersusEnv(AECEnv):  # type: ignore[misc,valid-type]
         out = self._game.step_rules(action)
         self._clear_rewards()
         other = self.possible_agents[1 - self.possible_agents.index(agent)]
-        loser = None
-        if out.illegal:  # the board is unchanged and the player who sent it loses
-            loser, reason = agent, out.reason
-        else:  # the rules' two-player verdict on a legal move
-            verdict = versus_outcome(self._game.tower)
-            if verdict.over:
-                loser, reason = (agent if verdict.mover_lost else other), verdict.reason
-        if loser is not None:
+        # An illegal action leaves the board unchanged and its sender loses; else the rules' verdict.
+        verdict = versus_illegal(out.reason or "illegal action") if out.illegal else versus_outcome(self._game.tower)
+        if verdict.over:
+            loser = agent if verdict.mover_lost else other
             self.winner = other if loser == agent else agent
-            self.rewards[self.winner] = 1
-            self.rewards[loser] = -1
+            mover_return, other_return = verdict.returns
+            self.rewards[agent], self.rewards[other] = int(mover_return), int(other_return)
             self.terminations = {a: True for a in self.agents}
             for a in self.agents:
-                self.infos[a] = {"winner": self.winner, "loser": loser, "reason": reason,
+                self.infos[a] = {"winner": self.winner, "loser": loser, "reason": verdict.reason,
                                  "illegal": out.illegal, "moves": self._game.moves}
         self.agent_selection = self._selector.next()
         self._accumulate_rewards()

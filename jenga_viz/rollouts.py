@@ -33,7 +33,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from jenga_viz.tower import Tower, move_from_action, reward, versus_outcome
+from jenga_viz.tower import Tower, move_from_action, reward, solo_outcome, versus_outcome
 
 __all__ = ["TowerShard", "TowerState", "ShardStep", "ShardPool", "BACKENDS", "MAX_WORKERS", "check_workers",
            "check_ray_address", "tower_seed", "play_move", "die_with_parent", "FAILURES"]
@@ -119,9 +119,9 @@ def play_move(sim: Any, action: int, h_max: int, moves: int, game: str = "solo",
     after = sim.tower
     verdict = versus_outcome(after, fell=result.collapsed)
     if game == "solo":
-        r = reward(after, moves, verdict.over and not verdict.mover_lost, preset)
+        r = reward(after, moves, solo_outcome(after, fell=result.collapsed).goal, preset)
     else:
-        r = -1.0 if verdict.mover_lost else (1.0 if verdict.over else 0.0)
+        r = verdict.returns[0]
     return float(r), bool(verdict.over), bool(after.collapsed or result.collapsed)
 
 

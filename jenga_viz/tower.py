@@ -303,6 +303,12 @@ class Tower:
                     if _zwick_stands_after_removal(self.levels[k] & ~(1 << s))]
         return [m for m in self.legal_moves() if not self.play(m).collapsed]
 
+    def is_terminal(self) -> bool:
+        """Whether the game is over here (OpenSpiel's ``is_terminal``, pgx's ``terminated``): the
+        tower fell, or no legal move keeps it standing. Solo and two-player games end alike;
+        what the end returns is :func:`solo_outcome`'s and :func:`versus_outcome`'s."""
+        return not self.has_safe_move()
+
     def has_safe_move(self) -> bool:
         """Whether some legal move keeps the tower standing (the game can go on)."""
         if self.collapsed:
@@ -459,7 +465,45 @@ def direction_channel(h_max: int) -> np.ndarray:
     return np.repeat(rows[:, None], 3, axis=1).astype(np.uint8)
 
 
-# --- the two-player game -------------------------------------------------------------
+# --- the end of a game ----------------------------------------------------------------
+# Solo and two-player games end at the same positions (the tower fell, or no legal move keeps
+# it standing); what differs is what the end returns. Every loop in the project asks here
+# (OpenSpiel's ``is_terminal``/``returns``, pgx's ``terminated``/``rewards``); the batched
+# engine's ``collapsed``/``goal`` are the vectorised form (``tests/test_batched.py``).
+
+#: A two-player game's returns, from one player's view: lost, won, still going on.
+VERSUS_LOSS, VERSUS_WIN, VERSUS_ONGOING = -1.0, 1.0, 0.0
+
+
+class SoloOutcome(NamedTuple):
+    """The single-player verdict on one move: the game ends when the tower falls, or when it
+    stands with no safe move left (the goal state, which the seed's reward pays for)."""
+
+    #: the game ended with this move
+    over: bool
+    #: ... because the tower fell (False: it stands)
+    fell: bool
+    #: ... standing, with no safe move left (the seed's goal)
+    goal: bool
+    #: why the tower fell (None when it stands)
+    reason: str | None
+
+
+SOLO_GOES_ON = SoloOutcome(False, False, False, None)
+
+
+def solo_outcome(after: Tower, fell: bool | None = None) -> SoloOutcome:
+    """How a solo game stands once a move left the tower as ``after``.
+
+    ``fell`` overrides ``after.collapsed`` when something else decided the fall (the
+    physics); whether a safe move is left is the rules'.
+    """
+    if after.collapsed if fell is None else fell:
+        return SoloOutcome(True, True, False, after.failure)
+    if not after.has_safe_move():
+        return SoloOutcome(True, False, True, None)
+    return SOLO_GOES_ON
+
 
 class VersusOutcome(NamedTuple):
     """The two-player verdict on one move: whoever topples the tower loses, and so does a
@@ -471,6 +515,16 @@ class VersusOutcome(NamedTuple):
     mover_lost: bool
     #: why it ended (None while it goes on)
     reason: str | None
+    #: the loser's side of it: why the tower fell when the mover toppled it (None: the rules
+    #: gave no reason), or what the opponent is left with ("no legal move", "only toppling moves")
+    loser_reason: str | None = None
+
+    @property
+    def returns(self) -> tuple[float, float]:
+        """(the mover's return, the opponent's): -1 for the loser, +1 for the winner, 0 while it goes on."""
+        if not self.over:
+            return VERSUS_ONGOING, VERSUS_ONGOING
+        return (VERSUS_LOSS, VERSUS_WIN) if self.mover_lost else (VERSUS_WIN, VERSUS_LOSS)
 
 
 VERSUS_GOES_ON = VersusOutcome(False, False, None)
@@ -481,17 +535,21 @@ def versus_outcome(after: Tower, fell: bool | None = None) -> VersusOutcome:
 
     ``fell`` overrides ``after.collapsed`` when something else decided the fall (the
     physics); the rest is the rules'. Every two-player game in the project (the
-    environments, evaluation, the web app, games on pybullet) ends here; the batched
-    engine's ``collapsed``/``goal`` are its vectorised form (``tests/test_batched.py``).
+    environments, evaluation, the web app, games on pybullet) ends here.
     """
     fell = after.collapsed if fell is None else bool(fell)
     if fell:
         why = f" ({after.failure})" if after.failure else ""
-        return VersusOutcome(True, True, f"the mover toppled the tower{why}")
+        return VersusOutcome(True, True, f"the mover toppled the tower{why}", after.failure)
     if not after.has_safe_move():
         left = "no legal move" if not after.legal_moves() else "only toppling moves"
-        return VersusOutcome(True, False, f"the opponent is left with {left}")
+        return VersusOutcome(True, False, f"the opponent is left with {left}", left)
     return VERSUS_GOES_ON
+
+
+def versus_illegal(reason: str) -> VersusOutcome:
+    """The verdict on an action that is not a legal move: the player who sent it loses."""
+    return VersusOutcome(True, True, reason, reason)
 
 
 # --- reward (seed section 5.3) ------------------------------------------------------

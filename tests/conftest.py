@@ -60,7 +60,7 @@ def random_positions():
             for _ in range(int(rng.integers(0, 60))):
                 legal = t.legal_moves()
                 nxt = t.play(legal[rng.integers(len(legal))])
-                if nxt.collapsed or not nxt.has_safe_move():
+                if nxt.is_terminal():
                     break
                 t = nxt
             out.append(t)

@@ -6,7 +6,7 @@ import pytest
 
 from jenga_viz.agent.ablation import PAPER_TABLE1, run_one, table_markdown
 from jenga_viz.agent.sarsa import SarsaAgent, reachable_states, train_sarsa
-from jenga_viz.tower import Tower, reward
+from jenga_viz.tower import Tower, reward, solo_outcome
 
 
 def _brute_reachable(levels: int) -> int:
@@ -39,7 +39,7 @@ def test_sarsa_td_update_by_hand():
     moves = agent.episode(3)
     # the first update: Q[s, a] = 0 + 0.5 * (r + 0.9 * Q[s', a'] - 0), with Q[s', a'] = 0 then
     s2 = s.play(a)
-    r = reward(s2, 1, not s2.collapsed and not s2.has_safe_move())
+    r = reward(s2, 1, solo_outcome(s2).goal)
     assert agent.q[s.levels][a] == pytest.approx(0.5 * r)
     assert moves >= 1
 

@@ -9,7 +9,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jenga_viz.batched import BatchedTowers, _com_safe_slots, _com_stands
-from jenga_viz.tower import Tower, action_index, h_max_for, move_from_action, stability_failure, versus_outcome
+from jenga_viz.tower import (
+    Tower,
+    action_index,
+    h_max_for,
+    move_from_action,
+    solo_outcome,
+    stability_failure,
+    versus_outcome,
+)
 
 
 def expected_safe_mask(tower: Tower, h_max: int) -> np.ndarray:
@@ -93,7 +101,7 @@ def test_random_games_match_tower(data: st.DataObject, stability: str, levels: i
                 after = Tower(t.levels, stability, collapsed=True)
                 assert result.illegal[i]
             assert result.collapsed[i] == after.collapsed
-            assert result.goal[i] == (not after.collapsed and not after.has_safe_move())
+            assert result.goal[i] == solo_outcome(after).goal
             if not result.illegal[i]:
                 # The two-player verdict, vectorised: collapsed = the mover lost, goal = the opponent lost.
                 verdict = versus_outcome(after)
@@ -127,7 +135,7 @@ def test_long_safe_games_match_tower(stability: str) -> None:
         for i in range(n):
             towers[i] = towers[i].play(move_from_action(int(actions[i]), bt.h_max))
             moves[i] += 1
-            assert result.goal[i] == (not towers[i].collapsed and not towers[i].has_safe_move())
+            assert result.goal[i] == solo_outcome(towers[i]).goal
         assert_matches(bt, towers, moves)
         goals += int(result.goal.sum())
         done = result.collapsed | result.goal

@@ -9,6 +9,7 @@ import pytest
 
 from jenga_viz.tower import (
     REWARD_PRESETS,
+    SOLO_GOES_ON,
     VERSUS_GOES_ON,
     RewardConfig,
     Tower,
@@ -18,6 +19,8 @@ from jenga_viz.tower import (
     move_from_action,
     parse_layout,
     reward,
+    solo_outcome,
+    versus_illegal,
     versus_outcome,
 )
 
@@ -148,6 +151,31 @@ def test_two_player_outcome_of_a_played_game() -> None:
     # The physics may overrule the fall, never the rest.
     assert versus_outcome(t.play((0, 0)), fell=True).mover_lost
     assert not versus_outcome(Tower.initial(4).play((0, 0)), fell=False).over
+
+
+def test_the_rules_end_the_game_and_say_what_it_returns() -> None:
+    """A played game, the end asked of the rules after each move (solo and two-player)."""
+    t = Tower.from_layout("111 010 110")          # top first; the only safe move is (0, 0)
+    assert not t.is_terminal() and solo_outcome(t) == SOLO_GOES_ON
+    assert versus_outcome(t).returns == (0.0, 0.0)
+    goal = t.play((0, 0))                         # stands, and every pull left topples
+    assert goal.is_terminal() and not goal.collapsed
+    assert solo_outcome(goal) == (True, False, True, None)
+    won = versus_outcome(goal)
+    assert won.returns == (1.0, -1.0) and won.loser_reason == "only toppling moves"
+    fell = t.play((0, 1))                         # level 0 left on one side block
+    assert fell.is_terminal()
+    assert solo_outcome(fell) == (True, True, False, "level 0 holds one side block (100)")
+    lost = versus_outcome(fell)
+    assert lost.returns == (-1.0, 1.0) and lost.loser_reason == "level 0 holds one side block (100)"
+    # The physics can overrule the fall (either way), never whether a safe move is left.
+    assert solo_outcome(goal, fell=True) == (True, True, False, None)
+    assert solo_outcome(Tower.initial(4).play((0, 0)), fell=False) == SOLO_GOES_ON
+    assert solo_outcome(goal, fell=False).goal
+    # Nothing legal at all: the loser's reason says so.
+    done = Tower.from_layout("110 111")
+    assert not done.legal_moves() and versus_outcome(done).loser_reason == "no legal move"
+    assert versus_illegal("action 99 is out of range").returns == (-1.0, 1.0)
 
 
 def test_max_levels_bounds_every_game() -> None:

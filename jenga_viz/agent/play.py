@@ -28,7 +28,7 @@ import torch
 from jenga_viz.agent.encoding import encode
 from jenga_viz.agent.targets import greedy_actions
 from jenga_viz.batched import BatchedTowers
-from jenga_viz.tower import PATTERN_CENTRE_ONLY, PATTERN_SIDES_ONLY, Tower, reward_config
+from jenga_viz.tower import PATTERN_CENTRE_ONLY, PATTERN_SIDES_ONLY, VERSUS_LOSS, VERSUS_ONGOING, VERSUS_WIN, Tower, reward_config
 
 __all__ = ["GAMES", "EnvStep", "Games", "RulesGames", "PhysicsGames", "Seats", "seed_rewards", "versus_rewards",
            "q_values"]
@@ -49,7 +49,7 @@ def seed_rewards(patterns: np.ndarray, moves: np.ndarray, fell: np.ndarray, goal
 
 def versus_rewards(fell: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """The two-player outcome from the mover's view: -1 toppled, +1 the opponent has no safe move, else 0."""
-    return np.where(fell, -1.0, np.where(goal, 1.0, 0.0)).astype(np.float32)
+    return np.where(fell, VERSUS_LOSS, np.where(goal, VERSUS_WIN, VERSUS_ONGOING)).astype(np.float32)
 
 
 @torch.no_grad()
@@ -123,7 +123,7 @@ class RulesGames:
             for _ in range(int(rng.integers(0, 4 * tower.height + 1))):
                 safe = tower.safe_moves()
                 nxt = tower.play(safe[rng.integers(len(safe))]) if safe else tower
-                if not nxt.has_safe_move():
+                if nxt.is_terminal():
                     break
                 tower = nxt
         self.towers.set_tower(i, tower)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jenga_viz.tower import Move, Tower, reward
+from jenga_viz.tower import Move, Tower, reward, solo_outcome
 
 __all__ = ["SarsaAgent", "SarsaResult", "train_sarsa", "reachable_states"]
 
@@ -69,10 +69,10 @@ class SarsaAgent:
         while True:
             s2 = s.play(a)
             t += 1
-            goal = not s2.collapsed and not s2.has_safe_move()
-            r = reward(s2, t, goal, preset)
+            end = solo_outcome(s2)
+            r = reward(s2, t, end.goal, preset)
             row = self._row(s)
-            if s2.collapsed or goal:
+            if end.over:
                 row[a] += self.alpha * (r - row[a])
                 return t - s2.collapsed
             a2 = self.act(s2)
@@ -82,7 +82,7 @@ class SarsaAgent:
     def play(self, levels: int) -> int:
         """Greedy moves from a fresh tower (the table grows for states it has not seen)."""
         s, n = Tower.initial(levels), 0
-        while s.has_safe_move():
+        while not s.is_terminal():
             s = s.play(self.greedy(s))
             if s.collapsed:
                 break

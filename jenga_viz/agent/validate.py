@@ -162,7 +162,7 @@ def _random_game_positions(levels: int, rng: np.random.Generator, count: int,
     while len(out) < count:
         t = Tower.initial(levels)
         game: list[Tower] = []
-        while not t.collapsed and t.has_safe_move():
+        while not t.is_terminal():
             game.append(t)
             moves = t.safe_moves() if safe_only else t.legal_moves()
             t = t.play(moves[rng.integers(len(moves))])
