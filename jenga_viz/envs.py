@@ -17,7 +17,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from jenga_viz.physics_preview import EXTRACT_MODES
+from jenga_viz.extraction import Extraction
 from jenga_viz.tower import (
     SLOT_BITS,
     SOLO_GOES_ON,
@@ -317,8 +317,10 @@ class JengaEnv(gymnasium.Env):
                  extract: str = "teleport") -> None:
         self._game = _Game(levels, stability, observation)
         self.physics = _check_choice("physics", physics, PHYSICS)
-        self.extract = _check_choice("extract mode", extract, EXTRACT_MODES)
-        if physics == "rules" and extract != "teleport":
+        #: How pybullet takes a block out (``extract`` is its name).
+        self.extraction = Extraction.of(extract)
+        self.extract = self.extraction.mode
+        if physics == "rules" and self.extraction is not Extraction.TELEPORT:
             raise ValueError(f"extract={extract!r} is for physics='pybullet': the rules engine has no blocks to push")
         self._rules = physics == "rules"
         self.reward_config = reward_config(reward)
@@ -411,7 +413,7 @@ class JengaEnv(gymnasium.Env):
             return Outcome(True, True, False, reason)
         move = game.move_of(action)
         before = game.tower
-        result = self._sim.extract(move, mode=self.extract)
+        result = self._sim.extract(move, mode=self.extraction.mode, careful=self.extraction.careful)
         # PhysicsTower keeps its rules state in step with the simulation's verdict: the
         # block is placed when the tower stood, and collapsed is the physics' call.
         after = self._sim.tower

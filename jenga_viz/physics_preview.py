@@ -23,30 +23,13 @@ import threading
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
-from typing import Any, Callable, Literal, Protocol
+from typing import Any, Callable, Protocol
 
+# How a block comes out is one value (``jenga_viz.extraction``); its names are kept here for imports.
+from .extraction import EXTRACT_MODES, PUSHED_MODES, ExtractMode, check_extract_mode  # noqa: F401
 from .tower import Move, is_whole
 
 log = logging.getLogger(__name__)
-
-#: How a block comes out (:meth:`~jenga_viz.physics.PhysicsTower.extract`): lifted out at
-#: once, pushed steadily (the only one that can be careful), tapped out in a flick, or felt
-#: (a careful push, and a tap when the tower answers).
-ExtractMode = Literal["teleport", "push", "tap", "feel"]
-EXTRACT_MODES: tuple[str, ...] = ("teleport", "push", "tap", "feel")
-#: The modes where the pusher drives the block out (a push force is measured and shown).
-PUSHED_MODES: tuple[str, ...] = ("push", "tap", "feel")
-
-_NOT_CAREFUL = {"teleport": "a teleport cannot feel the tower", "tap": "a tap is over before the tower answers",
-                "feel": "a feel move is careful already (its push stops, then it taps)"}
-
-
-def check_extract_mode(mode: object, careful: bool) -> None:
-    """Raise ``ValueError`` unless ``mode`` is one of :data:`EXTRACT_MODES` and ``careful`` fits it."""
-    if mode not in EXTRACT_MODES:
-        raise ValueError(f"unknown extract mode {mode!r}: choose {', '.join(map(repr, EXTRACT_MODES))}")
-    if careful and mode != "push":
-        raise ValueError(f"careful=True is for push moves: {_NOT_CAREFUL[str(mode)]}")
 
 
 class Previewable(Protocol):

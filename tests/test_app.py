@@ -403,7 +403,7 @@ def test_watch_mode_plays_on_its_own(make_app):
 def _expected_q_paint(session) -> tuple[list[tuple[int, int, int]], list[str]]:
     """What the overlay must show for the session's position, worked out from the loaded agent:
     each block's colour (legal: red..green by Q over this position's range; else grey) and the top three."""
-    from jenga_viz.app.panels import q_colour
+    from jenga_viz.app.overlays import q_colour
     from jenga_viz.app.session import fmt_move
     from jenga_viz.app.scene import GREY
 

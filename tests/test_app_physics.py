@@ -13,7 +13,7 @@ import re
 
 import pytest
 
-from jenga_viz.app.panels import RISK_FALLS, RISK_PENDING
+from jenga_viz.app.overlays import RISK_FALLS, RISK_PENDING
 from jenga_viz.app.scene import GREY
 from test_app import block_name, connect, idle, wait_notification
 
@@ -202,12 +202,12 @@ def test_a_stuck_checked_agent_tries_tight_blocks_and_then_says_so(app_factory):
         tower = session.tower
         p.press("Agent move")  # six tight blocks tried, none came out
         idle(p, session, lambda: "careful pushes all stopped" in p.status(), 120)
-        assert len(session._abandoned) == 6
+        assert len(session.game.tried) == 6
         mark = p.mark()
         p.press("Agent move")  # the rest
         notice = wait_notification(p, "The agent is stuck", mark, 120)
         idle(p, session)
-        assert "stopped at a tight block" in notice["body"] and len(session._abandoned) == 8
+        assert "stopped at a tight block" in notice["body"] and len(session.game.tried) == 8
         assert ALL_STOPPED in p.status() and "Moves: 7" in p.status() and len(session.moves) == 7
         assert session.tower == tower and not tower.collapsed
         p.set_value("GuiDropdownMessage", "Mode", "Watch")
@@ -247,9 +247,9 @@ def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_fac
     used to take its turn all the same); when every push the agent tries stops, it cannot finish
     its turn and you win (this layout, seed 0: after you pull (4, 1), all 8 stop; the agent's
     turn is not capped at Agent move's six tries, so it is played out)."""
-    from jenga_viz.app import session as session_module
+    from jenga_viz.app import game as game_module, session as session_module
 
-    assert session_module.MAX_AGENT_TRIES < 8  # the cap that Agent move has and the turn must not
+    assert game_module.MAX_AGENT_TRIES < 8  # the cap that Agent move has and the turn must not
     p, session = versus_on(app_factory, "DQN", TIGHT_LAYOUT)
     with p:
         p.click_node(block_name(session, (0, 1)))  # tight: stops, and it is still your turn
@@ -259,7 +259,7 @@ def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_fac
         idle(p, session, lambda: "you win" in p.status(), 180)  # what the tab shows, not just the session
         assert [who for _, who in session.moves] == ["you"] and not session.tower.collapsed
         assert session.game_over == f"{session_module.ALL_STOPPED} It cannot finish its turn: you win"
-        assert len(session._abandoned) == 8  # it tried every one
+        assert len(session.game.tried) == 8  # it tried every one
 
 
 def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_factory, monkeypatch):
@@ -267,9 +267,9 @@ def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_fa
     push it could try stops at a tight block. There is no pass in Jenga: even with Agent move's
     cap at one try, the opponent's turn goes on through all 8 and, stuck, it loses (it used to
     pass the turn back after six stopped pushes: "Your turn again")."""
-    from jenga_viz.app import session as session_module
+    from jenga_viz.app import game as game_module, session as session_module
 
-    monkeypatch.setattr(session_module, "MAX_AGENT_TRIES", 1)
+    monkeypatch.setattr(game_module, "MAX_AGENT_TRIES", 1)
     p, session = versus_on(app_factory, "random", TIGHT_LAYOUT)
     with p:
         mark = p.mark()
@@ -285,5 +285,5 @@ def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_fa
         assert not any("Try another" in text for text in sent)
         assert "Your turn again" not in p.status() and [who for _, who in session.moves] == ["you"]
         assert session.game_over == f"{session_module.ALL_STOPPED} It cannot finish its turn: you win"
-        assert len(session._abandoned) == 8 and not session.tower.collapsed
+        assert len(session.game.tried) == 8 and not session.tower.collapsed
         assert "8 careful pushes stopped at tight blocks in this position." in p.status()

@@ -241,7 +241,7 @@ def test_risk_paints_the_blocks_and_says_how_many_moves_topple(app, browser):
     legal = session.tower.legal_moves()
     # A fresh tower: every pull stands (the line says so once every move has been previewed).
     wait_text(page, f"Preview: 0 of {len(legal)} moves topple", timeout=120, exact=True)
-    from jenga_viz.app.panels import RISK_PENDING
+    from jenga_viz.app.overlays import RISK_PENDING
     from jenga_viz.app.scene import wood_tone
 
     painted = [(i, session.scene.colour_of(i)) for i, s in enumerate(session.backend.block_slots()) if s in legal]

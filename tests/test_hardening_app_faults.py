@@ -160,7 +160,7 @@ def test_training_can_be_restarted_from_the_page_after_an_error(app_factory, fai
 def _settled(app, timeout: float = 20.0) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if not app.sessions and app.physics_games == 0 and not live_games():
+        if not app.sessions and not app.connecting and app.physics_games == 0 and not live_games():
             return True
         time.sleep(0.1)
     return False
@@ -168,12 +168,15 @@ def _settled(app, timeout: float = 20.0) -> bool:
 
 def test_a_tab_closed_while_its_game_is_built_leaves_nothing_behind(app_factory) -> None:
     """viser runs connect and disconnect as separate jobs: a tab that goes away while its
-    physics game is still starting must not keep a session, a physics slot or a process."""
+    physics game is still starting must not keep a session, a physics slot or a process.
+    Each tab is closed once the server is building its game (a fresh tower settles for
+    seconds), and the server must say it closed that game when it was built."""
     app = app_factory(physics="pybullet", levels=4, physics_cap=1)
-    for delay in (0.05, 0.15, 0.3, 0.5, 0.8):
+    for k in range(1, 4):
         p = Probe("127.0.0.1", app.config.port)
-        time.sleep(delay)
+        p.wait_until(lambda: app.connecting == 1, 30)  # inside the window: its game is being built
         p.close()
+        p.wait_until(lambda: app.closed_while_building == k and not app.connecting, 60)
     assert _settled(app), (list(app.sessions), app.physics_games, live_games())
     p, session = connect(app)  # and the one physics slot is free for the next tab
     try:

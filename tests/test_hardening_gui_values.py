@@ -24,6 +24,7 @@ from jenga_viz.app.players import STRENGTHS  # noqa: E402
 from jenga_viz.app.probe import Probe  # noqa: E402
 from jenga_viz.app.server import start_on_free_port  # noqa: E402
 from jenga_viz.app.session import SPEED_MAX, SPEED_MIN  # noqa: E402
+from jenga_viz.extraction import EXTRACT_MODES  # noqa: E402
 from jenga_viz.tower import Tower  # noqa: E402
 
 pytestmark = pytest.mark.timeout(300)
@@ -120,8 +121,8 @@ def test_dropdowns_take_one_of_their_options_and_refuse_the_rest(live, value) ->
                 assert session.tower == before[0]
             if label == "Mode" and value != "Solo":
                 session.set_mode("Solo")  # Watch would start playing on its own
-                if session._watch_thread is not None:
-                    session._watch_thread.join(10)
+                if session.watch.thread is not None:
+                    session.watch.thread.join(10)
         else:
             note = refusal_seen(p, mark)
             assert note["title"] == f"{label} not changed", note
@@ -140,7 +141,7 @@ def test_new_game_starts_only_a_valid_game(live, levels, physics, extract) -> No
     session.new_game(levels, physics, extract)
     ok_levels = is_valid_number(levels, MIN_LEVELS, MAX_LEVELS, integral=True)
     ok_engine = isinstance(physics, str) and physics == "rules" and isinstance(extract, str) and \
-        extract in ("teleport", "push")
+        extract in EXTRACT_MODES
     if ok_levels and ok_engine:
         assert session.tower == Tower.initial(int(levels)) and session.moves == []
         assert session.new_game_levels == int(levels)

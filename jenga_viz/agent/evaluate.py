@@ -7,7 +7,7 @@ from typing import Callable
 import numpy as np
 
 from jenga_viz.agent.api import Agent
-from jenga_viz.physics_preview import EXTRACT_MODES
+from jenga_viz.extraction import Extraction
 from jenga_viz.tower import Tower, stability_failure
 
 __all__ = ["evaluate", "play_game"]
@@ -38,9 +38,7 @@ def play_game(agent: Agent, levels: int, physics: str = "rules", seed: int = 0,
     """
     from jenga_viz.solver import max_moves
 
-    if extract not in EXTRACT_MODES:
-        raise ValueError(f"extract must be one of {', '.join(EXTRACT_MODES)}, got {extract!r}")
-    careful = extract == "push" if careful is None else bool(careful) and extract == "push"
+    careful = Extraction.chosen(extract, extract == "push" if careful is None else bool(careful)).careful
     tower = Tower.initial(levels, stability)
     physical = None
     if physics == "pybullet":

@@ -7,9 +7,13 @@ move as it plays out. The rules engine (``Tower``) always decides what is legal;
 pybullet only decides whether the tower stood. The rules view's animation is
 scripted (pull, lift, place; a tipping fall on collapse), and says so in the UI.
 
-A backend has one owner (the game session holds a lock around every call):
-a pybullet client is never touched from two threads. The web app's pybullet games run
-``PhysicsBackend`` in a child process (``physics_process.ProcessPhysicsBackend``).
+A backend has one owner: the tab's lock is held around every move (``play``) and every
+rebuild, so moves never interleave. The Risk overlay's previews run on a thread of their
+own, without that lock: ``PhysicsBackend.preview`` plays its copies under the
+``PhysicsTower``'s own lock, and ``ProcessPhysicsBackend`` keeps one call on its pipe at a
+time (a background preview gives way to a move), so a pybullet client is still never
+touched from two threads. The web app's pybullet games run ``PhysicsBackend`` in a child
+process (``physics_process.ProcessPhysicsBackend``).
 """
 
 from __future__ import annotations
@@ -21,7 +25,8 @@ from typing import Callable, Protocol
 import numpy as np
 
 from jenga_viz.app import geometry as geo
-from jenga_viz.physics_preview import EXTRACT_MODES, MovePreview
+from jenga_viz.extraction import Extraction
+from jenga_viz.physics_preview import MovePreview
 from jenga_viz.tower import Move, Tower, place_on_top
 
 FrameSink = Callable[[np.ndarray, np.ndarray], None]
@@ -54,8 +59,14 @@ class MoveOutcome:
 
 
 class Backend(Protocol):
+    """What a session reads and calls on the thing that moves its blocks (see the module docstring)."""
+
     name: str
+    #: The rules state the blocks show.
     tower: Tower
+    #: How the next move (and preview) takes a block out; set between moves. The rules view
+    #: keeps it but has no blocks to push.
+    extraction: Extraction
 
     def block_dimensions(self) -> np.ndarray: ...
     def block_slots(self) -> list[tuple[int, int]]: ...
@@ -86,8 +97,9 @@ class RulesBackend:
 
     name = RULES
 
-    def __init__(self, tower: Tower, seconds: float = 1.0) -> None:
+    def __init__(self, tower: Tower, seconds: float = 1.0, extraction: Extraction = Extraction.TELEPORT) -> None:
         self.tower = tower
+        self.extraction = extraction
         self.seconds = seconds
         self._slots = geo.tower_slots(tower)
         self._pos, self._quat = geo.poses_for_slots(self._slots)
@@ -195,14 +207,10 @@ class PhysicsBackend:
 
     name = PHYSICS
 
-    def __init__(self, tower: Tower, extract_mode: str = "teleport", seed: int = 0, careful: bool = True) -> None:
+    def __init__(self, tower: Tower, extraction: Extraction = Extraction.TELEPORT, seed: int = 0) -> None:
         from jenga_viz.physics import PhysicsTower  # imported late: pybullet is heavy
 
-        if extract_mode not in EXTRACT_MODES:
-            raise ValueError(f"unknown extraction mode {extract_mode!r}: choose one of {', '.join(EXTRACT_MODES)}")
-        self.extract_mode = extract_mode
-        #: Pushes stop when the tower answers (the page's default); see PhysicsTower.extract.
-        self.careful = careful
+        self.extraction = extraction
         self._sim = PhysicsTower.from_tower(tower, seed=seed)
 
     @property
@@ -220,11 +228,6 @@ class PhysicsBackend:
         pos, quat = self._sim.poses()
         return np.asarray(pos, dtype=float), np.asarray(quat, dtype=float)
 
-    @property
-    def careful_push(self) -> bool:
-        """Whether a move now is a careful push."""
-        return self.extract_mode == "push" and self.careful
-
     def preview(self, moves: list[Move] | None, on_result: PreviewSink | None = None,
                 background: bool = False, cancelled: Callable[[], bool] | None = None) -> dict[Move, MovePreview]:
         """Each move played in a copy of the world, the way :meth:`play` would play it now.
@@ -232,8 +235,9 @@ class PhysicsBackend:
         The copies run at :data:`PREVIEW_NICE` more niceness: on a busy machine the server's
         answers to clicks and the moves being shown come first.
         """
-        return self._sim.preview(moves, mode=self.extract_mode, careful=self.careful_push, on_result=on_result,
-                                 cancelled=cancelled, nice=PREVIEW_NICE)
+        e = self.extraction
+        return self._sim.preview(moves, mode=e.mode, careful=e.careful, on_result=on_result, cancelled=cancelled,
+                                 nice=PREVIEW_NICE)
 
     def play(self, move: Move, on_frame: FrameSink, fps: float, on_push: PushSink | None = None) -> MoveOutcome:
         require_legal(self._sim.tower, move)
@@ -244,10 +248,10 @@ class PhysicsBackend:
             frames += 1
             on_frame(np.asarray(pos, dtype=float), np.asarray(quat, dtype=float))
 
-        if self.extract_mode == "teleport":
+        e = self.extraction
+        if not e.pushed:  # a teleport: nothing to see in the simulation, so show the hand
             self._show_hand(move, sink, fps)
-        result = self._sim.extract(move, mode=self.extract_mode, on_frame=sink, fps=fps, careful=self.careful_push,
-                                   on_push=on_push)
+        result = self._sim.extract(move, mode=e.mode, on_frame=sink, fps=fps, careful=e.careful, on_push=on_push)
         after = self._sim.tower
         rules_fell = bool(result.rules_collapsed)
         note = ""

@@ -5,11 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES
+from jenga_viz.app.backends import PHYSICS, RULES
+from jenga_viz.app.game import MODES
+from jenga_viz.extraction import Extraction
 
 __all__ = ["AppConfig", "MODES", "MIN_LEVELS", "MAX_LEVELS", "AGENT_CHOICES"]
 
-MODES = ("Solo", "Versus", "Watch")
 MIN_LEVELS, MAX_LEVELS = 3, 18
 #: Which trained agent a tab plays with: the best validated so far, or the trainer's latest.
 AGENT_CHOICES = ("best", "latest")
@@ -42,8 +43,7 @@ class AppConfig:
             raise ValueError(f"--port {self.port} is out of range: choose 1 to 65535")
         if self.physics not in (PHYSICS, RULES):
             raise ValueError(f"--physics {self.physics!r}: choose pybullet or rules")
-        if self.extract not in EXTRACT_MODES:
-            raise ValueError(f"--extract {self.extract!r}: choose one of {', '.join(EXTRACT_MODES)}")
+        Extraction.of(self.extract)
         if self.train_physics not in ("rules", "pybullet"):
             raise ValueError(f"--train-physics {self.train_physics!r}: choose rules or pybullet")
         if self.physics_cap < 0:

@@ -8,6 +8,7 @@ one-way.
 from __future__ import annotations
 
 from jenga_viz.app.backends import PHYSICS, RULES, Backend, RulesBackend
+from jenga_viz.extraction import Extraction
 from jenga_viz.tower import Tower
 
 __all__ = ["make_backend", "physics_available"]
@@ -22,15 +23,13 @@ def physics_available() -> str | None:
     return None
 
 
-def make_backend(kind: str, tower: Tower, extract_mode: str = "teleport", seed: int = 0,
-                 careful: bool = True) -> Backend:
-    """A backend of ``kind`` (``"pybullet"`` or ``"rules"``) mirroring ``tower``; ``careful``: pushes stop
-    when the tower answers."""
+def make_backend(kind: str, tower: Tower, extraction: Extraction = Extraction.TELEPORT, seed: int = 0) -> Backend:
+    """A backend of ``kind`` (``"pybullet"`` or ``"rules"``) mirroring ``tower``, taking blocks out by ``extraction``."""
     if kind == PHYSICS:
         # In a child process: pybullet holds the GIL while it steps (see physics_process).
         from jenga_viz.app.physics_process import ProcessPhysicsBackend
 
-        return ProcessPhysicsBackend(tower, extract_mode, seed, careful)
+        return ProcessPhysicsBackend(tower, extraction, seed)
     if kind == RULES:
-        return RulesBackend(tower)
+        return RulesBackend(tower, extraction=extraction)
     raise ValueError(f"unknown physics {kind!r}: choose pybullet or rules")

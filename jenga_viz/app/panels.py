@@ -10,66 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES
+from jenga_viz.app.backends import PHYSICS, RULES
 from jenga_viz.app.config import AGENT_CHOICES, MAX_LEVELS, MIN_LEVELS, MODES
 from jenga_viz.app.players import STRENGTHS
+from jenga_viz.extraction import EXTRACT_MODES
 
-__all__ = ["Panels", "q_colour", "legend_html", "risk_colour", "risk_legend_html", "MODES", "MIN_LEVELS",
-           "MAX_LEVELS"]
-
-
-def q_colour(t: float) -> tuple[int, int, int]:
-    """0 (lowest Q) red -> 0.5 yellow -> 1 (highest Q) green."""
-    t = float(min(1.0, max(0.0, t)))
-    stops = np.array([(205, 45, 40), (240, 205, 60), (45, 170, 70)], dtype=float)
-    seg = min(1, int(t * 2))
-    local = t * 2 - seg
-    c = stops[seg] + (stops[seg + 1] - stops[seg]) * local
-    return tuple(int(round(v)) for v in c)
-
-
-def legend_html(lo: float, hi: float) -> str:
-    stops = ", ".join(f"rgb{q_colour(t)}" for t in (0.0, 0.5, 1.0))
-    return (
-        "<div style='font-size:0.8em'>"
-        f"<div style='height:10px;border-radius:3px;background:linear-gradient(to right, {stops})'></div>"
-        f"<div style='display:flex;justify-content:space-between'><span>Q {lo:.2f}</span><span>{hi:.2f}</span></div>"
-        "<div><span style='display:inline-block;width:10px;height:10px;background:rgb(128,128,128)'></span>"
-        " forbidden</div></div>"
-    )
-
-
-#: Risk overlay colours: stands (green, to yellow as the tower moves more), abandoned, falls, waiting.
-RISK_STANDS, RISK_SHAKEN, RISK_ABANDONED, RISK_FALLS, RISK_PENDING = (
-    (45, 170, 70), (240, 205, 60), (230, 140, 40), (205, 45, 40), (175, 190, 210))
-#: A move that shifts the tower this far (mm) or more is painted fully yellow.
-RISK_SHAKEN_MM = 3.0
-
-
-def risk_colour(collapsed: bool, abandoned: bool, drift_mm: float) -> tuple[int, int, int]:
-    """A previewed move's colour: red falls, orange abandoned, green to yellow by how far the tower moved."""
-    if collapsed:
-        return RISK_FALLS
-    if abandoned:
-        return RISK_ABANDONED
-    t = min(1.0, max(0.0, drift_mm / RISK_SHAKEN_MM))
-    return tuple(int(round(a + (b - a) * t)) for a, b in zip(RISK_STANDS, RISK_SHAKEN))
-
-
-def risk_legend_html(push: bool) -> str:
-    def swatch(colour: tuple[int, int, int], text: str) -> str:
-        return (f"<div><span style='display:inline-block;width:10px;height:10px;background:rgb{colour}'></span>"
-                f" {text}</div>")
-
-    shade = ", ".join(f"rgb{c}" for c in (RISK_STANDS, RISK_SHAKEN))
-    return ("<div style='font-size:0.8em'>"
-            f"<div style='height:10px;border-radius:3px;background:linear-gradient(to right, {shade})'></div>"
-            f"<div style='display:flex;justify-content:space-between'><span>stands, tower still</span>"
-            f"<span>moved {RISK_SHAKEN_MM:.0f} mm</span></div>"
-            + swatch(RISK_FALLS, "topples the tower")
-            + (swatch(RISK_ABANDONED, "a careful push would stop (tight block)") if push else "")
-            + swatch(RISK_PENDING, "being previewed")
-            + swatch((128, 128, 128), "forbidden") + "</div>")
+__all__ = ["Panels", "MODES", "MIN_LEVELS", "MAX_LEVELS"]
 
 
 class Panels:

@@ -32,7 +32,6 @@ from typing import Any
 import numpy as np
 
 from jenga_viz.app.backends import (
-    EXTRACT_MODES,
     PHYSICS,
     FrameSink,
     MoveOutcome,
@@ -41,6 +40,7 @@ from jenga_viz.app.backends import (
     PushSink,
     require_legal,
 )
+from jenga_viz.extraction import Extraction
 from jenga_viz.physics_preview import MovePreview
 from jenga_viz.physics import PhysicsError
 from jenga_viz.tower import Move, Tower
@@ -104,7 +104,7 @@ def _set_body_pose(backend: PhysicsBackend, body: int, position: Any, xyzw: Any)
                                           physicsClientId=sim._client)
 
 
-def _serve(conn: Connection, tower: Tower, extract_mode: str, seed: int, careful: bool = True) -> None:
+def _serve(conn: Connection, tower: Tower, extraction: Extraction, seed: int) -> None:
     """The child: one PhysicsBackend, driven by messages until the pipe closes.
 
     A preview answers move by move (``preview_result``) and ends with ``preview_done``;
@@ -118,7 +118,7 @@ def _serve(conn: Connection, tower: Tower, extract_mode: str, seed: int, careful
     # so the server still stops it when it exits.
     multiprocessing.current_process().daemon = False
     try:
-        backend = PhysicsBackend(tower, extract_mode, seed, careful)
+        backend = PhysicsBackend(tower, extraction, seed)
     except Exception as exc:
         conn.send(_error(exc))
         return
@@ -133,8 +133,7 @@ def _serve(conn: Connection, tower: Tower, extract_mode: str, seed: int, careful
             if op == "close":
                 return
             if op == "play":
-                _, move, fps, mode, careful = msg
-                backend.extract_mode, backend.careful = mode, careful
+                _, move, fps, backend.extraction = msg
                 try:
                     out = backend.play(move, lambda pos, quat: conn.send(("frame", pos, quat)), fps,
                                        on_push=lambda at, q, force: conn.send(("push", at, q, force)))
@@ -143,8 +142,7 @@ def _serve(conn: Connection, tower: Tower, extract_mode: str, seed: int, careful
                     continue
                 conn.send(("done", out, backend.block_slots(), backend.poses()))
             elif op == "preview":
-                _, moves, mode, careful = msg
-                backend.extract_mode, backend.careful = mode, careful
+                _, moves, backend.extraction = msg
                 try:
                     got = backend.preview(moves, lambda m, p: conn.send(("preview_result", m, p)),
                                           cancelled=conn.poll)
@@ -175,13 +173,12 @@ class ProcessPhysicsBackend:
 
     name = PHYSICS
 
-    def __init__(self, tower: Tower, extract_mode: str = "teleport", seed: int = 0, careful: bool = True) -> None:
-        if extract_mode not in EXTRACT_MODES:
-            raise ValueError(f"unknown extraction mode {extract_mode!r}: choose one of {', '.join(EXTRACT_MODES)}")
+    def __init__(self, tower: Tower, extraction: Extraction = Extraction.TELEPORT, seed: int = 0) -> None:
         if not isinstance(tower, Tower):
             raise ValueError(f"a physics game needs a Tower, got {type(tower).__name__}")
-        self.extract_mode = extract_mode
-        self.careful = careful
+        if not isinstance(extraction, Extraction):
+            raise ValueError(f"a physics game needs an Extraction, got {extraction!r}")
+        self.extraction = extraction
         self.tower = tower
         self._lock = threading.Lock()
         #: Set by a move (or a foreground preview) that wants the pipe: a background preview stops.
@@ -190,7 +187,7 @@ class ProcessPhysicsBackend:
         self.previews_given_way = 0
         ctx = _mp_context()
         self._conn, child_end = ctx.Pipe(duplex=True)
-        self._proc = ctx.Process(target=_serve, args=(child_end, tower, extract_mode, int(seed), bool(careful)),
+        self._proc = ctx.Process(target=_serve, args=(child_end, tower, extraction, int(seed)),
                                  name=PROCESS_NAME, daemon=True)
         try:
             self._proc.start()
@@ -226,7 +223,7 @@ class ProcessPhysicsBackend:
     def play(self, move: Move, on_frame: FrameSink, fps: float, on_push: PushSink | None = None) -> MoveOutcome:
         require_legal(self.tower, move)
         with self._pipe(foreground=True):
-            self._send(("play", (int(move[0]), int(move[1])), float(fps), self.extract_mode, self.careful))
+            self._send(("play", (int(move[0]), int(move[1])), float(fps), self.extraction))
             while True:
                 reply = self._receive(REPLY_TIMEOUT_S, "play the move")
                 if reply[0] in ("frame", "push"):
@@ -261,7 +258,7 @@ class ProcessPhysicsBackend:
             moves = [(int(m[0]), int(m[1])) for m in moves]
         out: dict[Move, MovePreview] = {}
         with self._pipe(foreground=not background):
-            self._send(("preview", moves, self.extract_mode, self.careful))
+            self._send(("preview", moves, self.extraction))
             cancelled = False
             while True:
                 if background and not cancelled and self._wanted.is_set():

@@ -311,3 +311,22 @@ def value_kept_note(before: Tower, after: Tower) -> str:
         return ("By the solver, the agent kept its winning position." if kept
                 else "By the solver, the agent gave away a winning position.")
     return "By the solver, the agent was in a losing position: perfect play beats it from here."
+
+
+def agent_panel_text(info: AgentInfo, latest: AgentInfo | None, training: bool) -> str:
+    """The Agent folder's text: the agent that plays (``info``) and, when the server trains, the
+    trainer's ``latest`` checkpoint beside it."""
+    text = f"**Agent:** {info.label}"
+    if info.metadata:
+        md = info.metadata
+        text += f"\n\nversion {info.version} · levels {md.get('levels', '?')} · step {md.get('step', '?')}" \
+                f" · validation score {md.get('validation_score', '?')}"
+    if training:
+        if latest is None:
+            text += "\n\nLatest trainer checkpoint: none yet"
+        else:
+            md = latest.metadata
+            text += (f"\n\nLatest trainer checkpoint: step {md.get('step', '?')} · validation score "
+                     f"{md.get('validation_score', '?')}"
+                     + (" (playing it)" if info is latest else " (not playing: the agent above plays)"))
+    return text

@@ -72,6 +72,9 @@ class JengaApp:
         self._lock = threading.Lock()
         self._physics_holders: set[int] = set()
         self._gone: set[int] = set()  # tabs that disconnected before their session was registered
+        self._connecting: set[int] = set()  # tabs whose game is being built
+        #: Tabs that went away while their game was being built (each closed once it was).
+        self.closed_while_building = 0
         self._physics_missing = physics_available()
         self._load_start_agent()
 
@@ -161,14 +164,23 @@ class JengaApp:
         with self._lock:
             return len(self._physics_holders)
 
+    @property
+    def connecting(self) -> int:
+        """How many tabs' games are being built right now."""
+        with self._lock:
+            return len(self._connecting)
+
     def _on_connect(self, client) -> None:
         cid = client.client_id
+        with self._lock:
+            self._connecting.add(cid)
         try:
             session = GameSession(client, self)
         except Exception as exc:  # one tab failing to start must not take the server down
             self.release_physics_id(cid)
             with self._lock:
                 self._gone.discard(cid)
+                self._connecting.discard(cid)
             client.add_notification("This tab could not start a game", f"{type(exc).__name__}: {exc}. "
                                     "Reload the page to try again.", color="red")
             raise
@@ -182,6 +194,9 @@ class JengaApp:
                 self.sessions[cid] = session
         if gone:
             session.close()
+        with self._lock:
+            self._connecting.discard(cid)
+            self.closed_while_building += gone
 
     def _on_disconnect(self, client) -> None:
         with self._lock:

@@ -32,7 +32,7 @@ from typing import Any
 from jenga_viz.benchmarks.load import ServerProcess
 from jenga_viz.benchmarks.procfs import tree_cpu_seconds
 from jenga_viz.commands.args import seed_type
-from jenga_viz.physics_preview import EXTRACT_MODES
+from jenga_viz.extraction import EXTRACT_MODES
 
 POSE = ("SetPositionMessage", "SetOrientationMessage")
 

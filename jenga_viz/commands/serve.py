@@ -9,7 +9,7 @@ import threading
 from pathlib import Path
 
 from jenga_viz.commands.args import bounded_int
-from jenga_viz.physics_preview import EXTRACT_MODES
+from jenga_viz.extraction import EXTRACT_MODES
 
 #: glibc's mallopt(M_ARENA_MAX, 2): viser's and pybullet's many threads otherwise each keep a
 #: malloc arena, and a server under load grew 36-72 % in memory over a minute (bench load);
