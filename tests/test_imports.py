@@ -132,18 +132,56 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
-#: Circles known and owned elsewhere, each to be removed here once it is gone (the test says so).
-#: physics.py and physics_preview.py (the move preview, issue 12) import each other lazily and
-#: under TYPE_CHECKING: MovePreview lives in physics.py, preview_moves in physics_preview.py.
-KNOWN_CYCLES: list[list[str]] = []
-
-
 def test_the_package_imports_without_circles() -> None:
-    found = cycles(import_graph())
-    new = [c for c in found if c not in KNOWN_CYCLES]
-    assert new == [], f"import circles: {new}"
-    gone = [c for c in KNOWN_CYCLES if c not in found]
-    assert gone == [], f"these circles are gone: remove them from KNOWN_CYCLES: {gone}"
+    assert cycles(import_graph()) == [], "import circles (lazy and TYPE_CHECKING imports count)"
+
+
+def reachable(graph: dict[str, set[str]], start: str) -> set[str]:
+    """Every package module ``start`` imports, directly or through others (``start`` included)."""
+    seen, todo = {start}, [start]
+    while todo:
+        for dep in graph.get(todo.pop(), ()):
+            if dep not in seen:
+                seen.add(dep)
+                todo.append(dep)
+    return seen
+
+
+def imports_of(module: str, root: Path = PACKAGE) -> set[str]:
+    """The top-level names of everything ``module``'s source imports (package and third party)."""
+    path = root.parent / (module.replace(".", "/") + ".py")
+    if not path.exists():
+        path = root.parent / module.replace(".", "/") / "__init__.py"
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names.update(a.name.split(".")[0] for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_the_layers_point_one_way() -> None:
+    """The rules import nothing of the package; the agent never imports the app; the tab's game
+    (app/game.py) is plain Python: neither it nor anything it imports, however lazily, imports viser."""
+    graph = import_graph()
+    assert graph["jenga_viz.tower"] == set()
+    agent_to_app = {m: sorted(d for d in deps if d.startswith("jenga_viz.app"))
+                    for m, deps in graph.items() if m.startswith("jenga_viz.agent")}
+    assert {m: d for m, d in agent_to_app.items() if d} == {}
+    closure = reachable(graph, "jenga_viz.app.game")
+    assert "jenga_viz.app.session" not in closure and "jenga_viz.app.scene" not in closure
+    assert sorted(m for m in closure if "viser" in imports_of(m)) == []
+    # ... and at run time: importing it loads no viser.
+    assert "viser" not in _loaded_after("import jenga_viz.app.game")
+
+
+def test_the_layer_checks_see_what_they_look_for() -> None:
+    """Guards the test above: the walkers do find an app import and a viser import."""
+    graph = import_graph()
+    assert "jenga_viz.app.game" in reachable(graph, "jenga_viz.app.session")
+    assert "viser" in imports_of("jenga_viz.app.server")  # a lazy import, inside JengaApp.start
+    assert "jenga_viz.tower" in graph["jenga_viz.envs"]
 
 
 def test_the_walker_finds_a_circle_through_a_type_checking_import(tmp_path: Path) -> None:

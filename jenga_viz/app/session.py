@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import random
 import threading
-import time
 from collections.abc import Callable
 from typing import Protocol
 
@@ -22,7 +21,8 @@ from jenga_viz.app import players, settings
 from jenga_viz.app.backends import PHYSICS, RULES
 from jenga_viz.app.config import AppConfig
 from jenga_viz.app.display import DISPLAY_FPS, MoveDisplay, MoveTiming  # noqa: F401 - DISPLAY_FPS, MoveTiming: for importers
-from jenga_viz.app.game import ALL_STOPPED, MAX_AGENT_TRIES, Mode, Role, TabGame, Turn, TurnResult, fmt_move  # noqa: F401
+from jenga_viz.app.game import ALL_STOPPED, MAX_AGENT_TRIES, Mode, TabGame, fmt_move  # noqa: F401
+from jenga_viz.app.moves import TabMoves
 from jenga_viz.app.overlays import Overlays
 from jenga_viz.app.panels import Panels
 from jenga_viz.app.scene import TowerScene
@@ -77,7 +77,8 @@ class GameSession:
                                    lambda: self.turns.stopping, lambda: self.closed, self._say_meanwhile,
                                    self._after_move)
         self.timing = self.display.timing
-        self.watch = WatchRunner(self._watch_step, lambda: self.game.over is not None, self._watch_restart,
+        self.play = TabMoves(self.game, self.tab, self.display, self.notify, self._refresh, self._simulation_failed)
+        self.watch = WatchRunner(self.play.watch_step, lambda: self.game.over is not None, self._watch_restart,
                                  lambda: self.speed, alive, name)
         self._wire(self.panels)
         self._start(Tower.initial(cfg.levels), self._claim_engine(cfg.physics))
@@ -217,96 +218,13 @@ class GameSession:
                     "from the rules state before the move.", "red", 12)
         self._start(before, self.backend.name, self.game.history, self.game.moves)
 
-    # moves ------------------------------------------------------------------------
-    def _begin_move(self, in_watch: str) -> bool:
-        """Take the lock for a move, or refuse (busy, game over, Watch mode) and return False."""
-        self.timing.started = time.perf_counter()
-        if not self.tab.take():
-            return False
-        if self.game.over is not None:
-            self.notify("Game over", f"{self.game_over}. Press New game or Undo.", "yellow")
-        elif self.mode == Mode.WATCH:
-            self.notify("Watch mode", in_watch)
-        else:
-            return True
-        self.busy.release()
-        return False
-
+    # moves (moves.py) -------------------------------------------------------------
     def _on_block_click(self, body: int) -> None:
-        if not self._begin_move("The agent is playing; switch Mode to Solo or Versus to play yourself."):
-            return
-        try:
-            slots = self.game.tower_slots()
-            if not 0 <= body < len(slots):
-                return
-            why = self.tower.forbidden_reason(slots[body])
-            if why is not None:
-                self.notify("You can't take that block", f"{why[0].upper()}{why[1:]}.", "red", 5)
-                return
-            if self.mode != Mode.VERSUS:
-                self._play(slots[body])
-                return
-            with self.turns.turn() as stop:  # your move, then the agent's turn: New game etc. stop it
-                # A push that stopped at a tight block is no move: it is still your turn.
-                if self._play(slots[body]) and self.game.over is None and not stop.is_set():
-                    self._agent_turn(Role.OPPONENT, stop)
-        finally:
-            self.busy.release_if_mine()
-
-    def _play(self, move: Move) -> bool:
-        """Your move; True when the block came out (the tower stood or fell)."""
-        result = self.game.play(move, "you", self.display)
-        if result.error is not None:
-            self._simulation_failed(result.error, result.before)
-        return result.made
+        self.play.click(body)
 
     def agent_move(self) -> None:
         """The "Agent move" button: the agent's greedy move (random legal for the fallback)."""
-        if not self._begin_move("The agent is already playing on its own."):
-            return
-        try:
-            with self.turns.turn() as stop:
-                turn = self._agent_turn(Role.HELPER, stop)
-                if turn is None:
-                    return
-                if turn.end is Turn.NO_MOVE:
-                    self.notify("No move", "There is no legal move left.")
-                elif turn.end is Turn.STUCK:
-                    self.notify("The agent is stuck", "Every block it could pull has stopped at a tight block or "
-                                "would topple the tower. Try a block yourself.")
-                elif turn.end is Turn.MOVED and self.mode == Mode.VERSUS and self.game.over is None \
-                        and not stop.is_set():
-                    self._agent_turn(Role.OPPONENT, stop)  # the agent moved for you; now it is its own turn
-        finally:
-            self.busy.release_if_mine()
-
-    def _agent_turn(self, role: Role, stop: threading.Event) -> TurnResult | None:
-        """The agent's turn, try by try (the lock given back between tries); None when it was stopped."""
-        before = self.tower
-        turn = self.turns.play(self.game.agent_turn(role, self.display), stop)
-        if turn is None:
-            return None
-        if turn.end is Turn.FAILED:  # a move or the physics check failed: the world is broken
-            self._simulation_failed(turn.error, turn.rebuild_from)
-            return turn
-        self.game.conclude(turn, role, before)
-        self._refresh()
-        return turn
-
-    def _watch_step(self, stop: threading.Event) -> bool:
-        """One Watch move (False: the tab was busy; the runner tries again)."""
-        if not self.busy.acquire(timeout=0.5):
-            return False
-        if self.turns.running:  # a turn still stopping: not ours to play in
-            self.busy.release()
-            return stop.wait(0.1) and False
-        try:
-            with self.turns.turn() as turn_stop:
-                if not stop.is_set() and self.game.over is None:
-                    self._agent_turn(Role.WATCHER, turn_stop)
-        finally:
-            self.busy.release_if_mine()
-        return True
+        self.play.agent_move()
 
     def _watch_restart(self, stop: threading.Event) -> None:
         with self.busy:
