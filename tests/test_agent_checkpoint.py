@@ -391,8 +391,7 @@ def test_eval_checked_needs_pybullet(capsys):
 def test_shipped_pybullet_agents_were_fine_tuned_and_validated_on_pybullet(levels):
     """checkpoints/dqn-pybullet-levels-NN: fine-tuned from the rules agent, judged on pybullet; still optimal on the rules."""
     path = default_checkpoint(levels, physics="pybullet")
-    if not path.exists():
-        pytest.skip(f"no pybullet agent shipped for {levels} levels")
+    assert path.is_file(), f"the shipped pybullet agent for {levels} levels is missing: {path}"
     assert path.stat().st_size < 5 * 1024 * 1024
     agent = Agent.load(path, levels=levels)
     md = agent.metadata

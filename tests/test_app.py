@@ -625,8 +625,7 @@ def test_checkpoint_for_another_height_is_refused_at_start(capsys):
     from jenga_viz.agent.api import default_checkpoint
 
     path = default_checkpoint(4)
-    if not path.exists():
-        pytest.skip(f"no shipped checkpoint at {path}")
+    assert path.is_file(), f"the shipped 4-level agent is missing: {path}"
     assert main(["serve", "--levels", "6", "--physics", "rules", "--port", str(free_port()),
                  "--checkpoint", str(path)]) == 2
     err = capsys.readouterr().err.strip()

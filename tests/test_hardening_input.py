@@ -213,9 +213,14 @@ def test_a_legal_pair_in_a_non_sequence_is_refused_not_a_typeerror(make) -> None
 @settings(max_examples=200, deadline=None)
 @given(tower=played_towers(), move=odd_moves)
 def test_is_legal_and_forbidden_reason_never_raise(tower: Tower, move) -> None:
-    """The app asks ``forbidden_reason`` of whatever a click maps to: it must answer, not raise."""
+    """The app asks ``forbidden_reason`` of whatever a click maps to: it must answer, not raise, and
+    answer right: no reason exactly for the moves ``legal_moves`` lists (judged apart, above), and
+    else one line saying why."""
     reason = tower.forbidden_reason(move)
-    assert (reason is None) == tower.is_legal(move)
+    legal = _is_plain_legal(tower, move)
+    assert (reason is None) == legal, (move, reason)
+    assert tower.is_legal(move) == legal
+    assert legal or (isinstance(reason, str) and one_line(reason))
     assert reason is None or one_line(reason)
 
 

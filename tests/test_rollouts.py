@@ -323,11 +323,20 @@ def test_a_trainer_killed_outright_leaves_no_worker_behind():
 
 
 def test_bench_train_on_pybullet_times_rounds_of_one_and_two_workers(capsys):
+    import time
+
+    started = time.perf_counter()
     assert main(["bench", "train", "--physics", "pybullet", "--levels", "4", "--envs", "2", "--moves", "16",
                  "--learning-starts", "4", "--repeats", "2", "--json"]) == 0
+    elapsed = time.perf_counter() - started
     out = json.loads(capsys.readouterr().out)
     assert [(r["round"], r["workers"]) for r in out["results"]] == [(0, 1), (0, 2), (1, 1), (1, 2)]
     assert all(r["moves"] == 16 and r["moves_per_s"] > 0 for r in out["results"])
+    # The rates are moves per second of this run's own wall clock, read here around the command:
+    # the rounds it timed fit inside it (a rate per CPU second, per millisecond or per round would not).
+    timed = [r["moves"] / r["moves_per_s"] for r in out["results"]]
+    assert timed == pytest.approx([r["wall_s"] for r in out["results"]])
+    assert 0 < sum(timed) <= elapsed, (timed, elapsed)
     rates = {(r["round"], r["workers"]): r["moves_per_s"] for r in out["results"]}
     ratios = [rates[(k, 2)] / rates[(k, 1)] for k in (0, 1)]
     assert out["ratios_2_to_1"] == pytest.approx(ratios)
