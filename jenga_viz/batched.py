@@ -130,6 +130,25 @@ def _com_stands(patterns: np.ndarray, heights: np.ndarray) -> np.ndarray:
     return ~np.any(checked & ~ok, axis=0)
 
 
+def _fails(lo: np.ndarray, hi: np.ndarray, n: np.ndarray, twice_t: np.ndarray) -> np.ndarray:
+    """Levels whose mass above (``n`` blocks, offsets summing to ``twice_t / 2``) lies off their support."""
+    return (lo * n >= twice_t) | (twice_t >= hi * n)
+
+
+def _none_above(bad: np.ndarray) -> np.ndarray:
+    """No level above each one is ``bad`` (level-major arrays)."""
+    return _suffix_after(bad.astype(np.int32)) == 0
+
+
+def _none_below(bad: np.ndarray, odd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(no ``bad`` level below each level k on k's axis, none on the other axis); ``odd``: odd levels."""
+    b = bad.astype(np.int32)
+    even_bad = np.where(odd, 0, b)
+    before_even = _prefix_before(even_bad) == 0
+    before_odd = _prefix_before(b - even_bad) == 0
+    return np.where(odd, before_odd, before_even), np.where(odd, before_even, before_odd)
+
+
 def _com_safe_slots(patterns: np.ndarray, heights: np.ndarray) -> np.ndarray:
     """com model, every legal move at once: ``(m, h)`` uint8, bit ``s`` of level ``k`` set when
     pulling ``(k, s)`` is legal and the tower stands both with the block in hand and once
@@ -168,31 +187,17 @@ def _com_safe_slots(patterns: np.ndarray, heights: np.ndarray) -> np.ndarray:
     e_here = e * axis_of_place                             # placed offset along each level's axis
     twice_t = 2 * t
 
-    def fails(lo_: np.ndarray, hi_: np.ndarray, n_: np.ndarray, twice_: np.ndarray) -> np.ndarray:
-        return (lo_ * n_ >= twice_) | (twice_ >= hi_ * n_)
-
-    def none_above(bad: np.ndarray) -> np.ndarray:
-        return _suffix_after(bad.astype(np.int32)) == 0
-
-    def none_below_same(bad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(no failing level below k on k's axis, none on the other axis)."""
-        b = bad.astype(np.int32)
-        even_bad = np.where(odd, 0, b)
-        before_even = _prefix_before(even_bad) == 0
-        before_odd = _prefix_before(b - even_bad) == 0
-        return np.where(odd, before_odd, before_even), np.where(odd, before_even, before_odd)
-
     # In hand: levels above k unchanged; below k one block (offset c on k's axis) less.
-    above_ok = none_above(fails(lo, hi, n, twice_t) & below_top)
+    above_ok = _none_above(_fails(lo, hi, n, twice_t) & below_top)
     same_rem, other_rem = {}, {}
     for c in (-1, 0, 1):
-        same_rem[c], other_rem[c] = none_below_same(fails(lo, hi, n - 1, twice_t - 2 * c) & below_top)
+        same_rem[c], other_rem[c] = _none_below(_fails(lo, hi, n - 1, twice_t - 2 * c) & below_top, odd)
     # Placed: above k one block more (offset e on L's axis) ...
-    placed_above_ok = none_above(fails(lo, hi, n + 1, twice_t + 2 * e_here) & below_place)
+    placed_above_ok = _none_above(_fails(lo, hi, n + 1, twice_t + 2 * e_here) & below_place)
     # ... below k as many blocks, shifted by -c (on k's axis) + e (on L's axis).
     same_sh, other_sh = {}, {}
     for d in (-2, -1, 0, 1, 2):
-        same_sh[d], other_sh[d] = none_below_same(fails(lo, hi, n, twice_t + 2 * d) & below_place)
+        same_sh[d], other_sh[d] = _none_below(_fails(lo, hi, n, twice_t + 2 * d) & below_place, odd)
     d_other = e * ~axis_of_place                           # levels off k's axis see only the placement
     other_ok = np.zeros((h, m), dtype=bool)
     for d in (-1, 0, 1):
@@ -205,7 +210,7 @@ def _com_safe_slots(patterns: np.ndarray, heights: np.ndarray) -> np.ndarray:
         pulled = p & np.uint8(~(1 << s) & 0xFF)
         plo, phi = _LO[pulled], _HI[pulled]
         ok = base_ok & (p >> s & 1).astype(bool) & same_rem[c]
-        ok &= ~fails(plo, phi, n, twice_t) & ~fails(plo, phi, n + 1, twice_t + 2 * e_here)
+        ok &= ~_fails(plo, phi, n, twice_t) & ~_fails(plo, phi, n + 1, twice_t + 2 * e_here)
         d_same = -c + e_here                               # levels on k's axis: pull and placement
         same_ok = np.zeros((h, m), dtype=bool)
         for d in (-2, -1, 0, 1, 2):

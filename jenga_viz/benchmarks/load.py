@@ -343,110 +343,129 @@ def growth_pct(start: float | None, end: float | None) -> float | None:
     return round(100 * (end - start) / start, 1) if start and end else None
 
 
+def _drive(clients: int, seconds: float, server: "ServerProcess", seed: int) -> dict[str, Any]:
+    """Open the tabs, let them play until the deadline, and read the server at the deadline (while
+    every tab is still open) and once they have gone: the raw readings :func:`measure` reports."""
+    probe_cls = _make_probe_class()
+    r: dict[str, Any] = {"idle": proc_status(server.pid)}
+    sampler = Sampler(server.pid)
+    stats = [TabStats() for _ in range(clients)]
+    ready = threading.Barrier(clients + 1)
+    deadline_box = {"t": time.perf_counter() + 10**6}
+    threads = [threading.Thread(target=_tab, args=(probe_cls, server.port, deadline_box, seed * 1000 + i, stats[i],
+                                                   ready), daemon=True, name=f"tab-{i}") for i in range(clients)]
+    # Deadline fixed once every tab is connected (connecting 20 tabs takes a while).
+    t_connect = time.perf_counter()
+    for th in threads:
+        th.start()
+    try:
+        ready.wait(180)
+    except threading.BrokenBarrierError:
+        pass
+    r["connect_s"] = time.perf_counter() - t_connect
+    r["start"], r["start_tree"] = proc_status(server.pid), tree_memory(server.pid)
+    cpu0, tree_cpu0, t0 = proc_cpu_seconds(server.pid), tree_cpu_seconds(server.pid), time.perf_counter()
+    sampler.t0 = time.perf_counter()
+    sampler.start()
+    deadline = time.perf_counter() + seconds
+    deadline_box["t"] = deadline  # the tabs read it on every turn of their loop
+    time.sleep(max(0.0, deadline - time.perf_counter()))
+    # "End" is read at the deadline, while every tab is still open (and its physics
+    # process running), so start and end describe the same set of games.
+    alive = server.alive()
+    r["end"] = proc_status(server.pid) if alive else {}
+    r["end_tree"] = tree_memory(server.pid) if alive else {}
+    r["cpu"] = (proc_cpu_seconds(server.pid) - cpu0) if alive else None
+    r["tree_cpu"] = (tree_cpu_seconds(server.pid) - tree_cpu0) if alive else None
+    r["elapsed"] = time.perf_counter() - t0
+    sampler.stop()
+    for th in threads:
+        th.join(60)
+    r["alive"] = alive and server.alive()
+    # Memory once every tab has gone: what the server keeps (a leak) vs what it was holding for them.
+    time.sleep(5.0)
+    r["after"] = proc_status(server.pid) if server.alive() else {}
+    r["after_tree"] = tree_memory(server.pid) if server.alive() else {}
+    r["tracebacks"] = server.tracebacks()
+    r["log"] = None
+    if r["tracebacks"]:  # keep the evidence: the server's temporary folder goes with it
+        fd, r["log"] = tempfile.mkstemp(prefix="jenga-bench-load-", suffix=".log")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(server.stderr())
+    r["stats"], r["samples"] = stats, sampler.samples
+    return r
+
+
+def _mean_pct(samples: list[dict[str, Any]], key: str) -> float | None:
+    return round(statistics.fmean(s[key] for s in samples), 1) if samples else None
+
+
+def _server_figures(r: dict[str, Any]) -> dict[str, Any]:
+    """The server process alone: memory, threads, CPU, exceptions."""
+    samples, start, end, after = r["samples"], r["start"], r["end"], r["after"]
+    head, tail = samples[: max(1, len(samples) // 10)], samples[-max(1, len(samples) // 10):]
+    start_rss, end_rss = start.get("VmRSS", 0) / 1024, end.get("VmRSS", 0) / 1024
+    return {
+        "alive_at_end": r["alive"],
+        "rss_mb_idle": round(r["idle"].get("VmRSS", 0) / 1024, 1),
+        "rss_mb_start": round(start_rss, 1), "rss_mb_end": round(end_rss, 1),
+        "rss_growth_pct": growth_pct(start_rss, end_rss),
+        "rss_mb_after_tabs_closed": round(after.get("VmRSS", 0) / 1024, 1),
+        "rss_mb_peak": round(max((x["rss_mb"] for x in samples), default=0.0), 1),
+        # RSS swings by +-100 MB while tabs stream moves: the last quarter's median is steadier than one sample.
+        "rss_mb_median_last_quarter": round(statistics.median(x["rss_mb"] for x in samples[-max(1, len(samples) // 4):]), 1)
+        if samples else None,
+        "threads_start": start.get("Threads"), "threads_end": end.get("Threads"),
+        "cpu_pct_mean": round(100 * r["cpu"] / r["elapsed"], 1) if r["cpu"] is not None else None,
+        "cpu_pct_first_10pct": _mean_pct(head, "cpu_pct"),
+        "cpu_pct_last_10pct": _mean_pct(tail, "cpu_pct"),
+        "server_exceptions": len(r["tracebacks"]), "exception_lines": sorted(set(r["tracebacks"]))[:10],
+        "server_log": r["log"],
+    }
+
+
+def _tree_figures(r: dict[str, Any]) -> dict[str, Any]:
+    """The server with its physics processes (each pybullet game is a child process)."""
+    samples, start_tree, end_tree, after_tree = r["samples"], r["start_tree"], r["end_tree"], r["after_tree"]
+    head, tail = samples[: max(1, len(samples) // 10)], samples[-max(1, len(samples) // 10):]
+    start_pss, end_pss = start_tree.get("pss_mb", 0.0), end_tree.get("pss_mb", 0.0)
+    return {
+        "processes_start": start_tree.get("processes"), "processes_end": end_tree.get("processes"),
+        "processes_after_tabs_closed": after_tree.get("processes"),
+        "pss_mb_start": start_pss, "pss_mb_end": end_pss,
+        "pss_growth_pct": growth_pct(start_pss, end_pss),
+        "pss_mb_after_tabs_closed": after_tree.get("pss_mb"),
+        "pss_mb_peak": round(max((x["tree_pss_mb"] for x in samples), default=0.0), 1),
+        "cpu_pct_mean": round(100 * r["tree_cpu"] / r["elapsed"], 1) if r["tree_cpu"] is not None else None,
+        "cpu_pct_first_10pct": _mean_pct(head, "tree_cpu_pct"),
+        "cpu_pct_last_10pct": _mean_pct(tail, "tree_cpu_pct"),
+    }
+
+
 def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0) -> dict[str, Any]:
     """Run the load; returns the figures (see the module docstring)."""
     if clients < 1 or clients > 200:
         raise ValueError(f"--clients {clients}: choose 1 to 200")
     if not 1 <= seconds <= 3600:
         raise ValueError(f"--seconds {seconds}: choose 1 to 3600")
-    probe_cls = _make_probe_class()
     info = machine()
     server = ServerProcess(server_args)
     try:
-        idle = proc_status(server.pid)
-        sampler = Sampler(server.pid)
-        stats = [TabStats() for _ in range(clients)]
-        ready = threading.Barrier(clients + 1)
-        far = time.perf_counter() + 10**6
-        deadline_box = {"t": far}
-        threads = []
-        for i in range(clients):
-            th = threading.Thread(target=_tab, args=(probe_cls, server.port, deadline_box, seed * 1000 + i, stats[i],
-                                                     ready), daemon=True, name=f"tab-{i}")
-            threads.append(th)
-        # Deadline fixed once every tab is connected (connecting 20 tabs takes a while).
-        t_connect = time.perf_counter()
-        for th in threads:
-            th.start()
-        try:
-            ready.wait(180)
-        except threading.BrokenBarrierError:
-            pass
-        connect_s = time.perf_counter() - t_connect
-        start, start_tree = proc_status(server.pid), tree_memory(server.pid)
-        cpu0, tree_cpu0, t0 = proc_cpu_seconds(server.pid), tree_cpu_seconds(server.pid), time.perf_counter()
-        sampler.t0 = time.perf_counter()
-        sampler.start()
-        deadline = time.perf_counter() + seconds
-        deadline_box["t"] = deadline  # the tabs read it on every turn of their loop
-        time.sleep(max(0.0, deadline - time.perf_counter()))
-        # "End" is read at the deadline, while every tab is still open (and its physics
-        # process running), so start and end describe the same set of games.
-        alive = server.alive()
-        end = proc_status(server.pid) if alive else {}
-        end_tree = tree_memory(server.pid) if alive else {}
-        cpu = (proc_cpu_seconds(server.pid) - cpu0) if alive else None
-        tree_cpu = (tree_cpu_seconds(server.pid) - tree_cpu0) if alive else None
-        elapsed = time.perf_counter() - t0
-        sampler.stop()
-        for th in threads:
-            th.join(60)
-        alive = alive and server.alive()
-        # Memory once every tab has gone: what the server keeps (a leak) vs what it was holding for them.
-        time.sleep(5.0)
-        after = proc_status(server.pid) if server.alive() else {}
-        after_tree = tree_memory(server.pid) if server.alive() else {}
-        tracebacks = server.tracebacks()
-        log = None
-        if tracebacks:  # keep the evidence: the server's temporary folder goes with it
-            fd, log = tempfile.mkstemp(prefix="jenga-bench-load-", suffix=".log")
-            with os.fdopen(fd, "w") as fh:
-                fh.write(server.stderr())
+        r = _drive(clients, seconds, server, seed)
     finally:
         server.stop()
+    stats, samples = r["stats"], r["samples"]
     all_lat = [x for s in stats for v in s.latency_ms.values() for x in v]
-    samples = sampler.samples
-    start_rss, end_rss = start.get("VmRSS", 0) / 1024, end.get("VmRSS", 0) / 1024
-    start_pss, end_pss = start_tree.get("pss_mb", 0.0), end_tree.get("pss_mb", 0.0)
-    head = samples[: max(1, len(samples) // 10)]
-    tail = samples[-max(1, len(samples) // 10):]
     errors = [e for s in stats for e in s.errors]
     result = {
-        "clients": clients, "seconds": seconds, "server_args": server_args, "connect_s": round(connect_s, 1),
+        "clients": clients, "seconds": seconds, "server_args": server_args, "connect_s": round(r["connect_s"], 1),
         "actions": sum(s.actions for s in stats), "moves_made": sum(s.moves_made for s in stats),
         "refusals": sum(s.refusals for s in stats), "new_games": sum(s.new_games for s in stats),
         "latency_ms": {"all": _lat(all_lat), **{k: _lat([x for s in stats for x in s.latency_ms[k]])
                                               for k in ("legal", "forbidden", "agent")},
                        "agent_move_starts": _lat([x for s in stats for x in s.agent_move_starts_ms])},
-        "server": {
-            "alive_at_end": alive,
-            "rss_mb_idle": round(idle.get("VmRSS", 0) / 1024, 1),
-            "rss_mb_start": round(start_rss, 1), "rss_mb_end": round(end_rss, 1),
-            "rss_growth_pct": growth_pct(start_rss, end_rss),
-            "rss_mb_after_tabs_closed": round(after.get("VmRSS", 0) / 1024, 1),
-            "rss_mb_peak": round(max((x["rss_mb"] for x in samples), default=0.0), 1),
-            # RSS swings by +-100 MB while tabs stream moves: the last quarter's median is steadier than one sample.
-            "rss_mb_median_last_quarter": round(statistics.median(x["rss_mb"] for x in samples[-max(1, len(samples) // 4):]), 1)
-            if samples else None,
-            "threads_start": start.get("Threads"), "threads_end": end.get("Threads"),
-            "cpu_pct_mean": round(100 * cpu / elapsed, 1) if cpu is not None else None,
-            "cpu_pct_first_10pct": round(statistics.fmean(s["cpu_pct"] for s in head), 1) if samples else None,
-            "cpu_pct_last_10pct": round(statistics.fmean(s["cpu_pct"] for s in tail), 1) if samples else None,
-            "server_exceptions": len(tracebacks), "exception_lines": sorted(set(tracebacks))[:10],
-            "server_log": log,
-        },
-        # The server with its physics processes (each pybullet game is a child process).
-        "tree": {
-            "processes_start": start_tree.get("processes"), "processes_end": end_tree.get("processes"),
-            "processes_after_tabs_closed": after_tree.get("processes"),
-            "pss_mb_start": start_pss, "pss_mb_end": end_pss,
-            "pss_growth_pct": growth_pct(start_pss, end_pss),
-            "pss_mb_after_tabs_closed": after_tree.get("pss_mb"),
-            "pss_mb_peak": round(max((x["tree_pss_mb"] for x in samples), default=0.0), 1),
-            "cpu_pct_mean": round(100 * tree_cpu / elapsed, 1) if tree_cpu is not None else None,
-            "cpu_pct_first_10pct": round(statistics.fmean(s["tree_cpu_pct"] for s in head), 1) if samples else None,
-            "cpu_pct_last_10pct": round(statistics.fmean(s["tree_cpu_pct"] for s in tail), 1) if samples else None,
-        },
+        "server": _server_figures(r),
+        "tree": _tree_figures(r),
         "errors": {"timeouts": sum(s.timeouts for s in stats), "busy_refusals": sum(s.busy for s in stats),
                    "tab_errors": len(errors), "tab_error_lines": sorted(set(errors))[:10]},
         "memory_over_time": [{"t": s["t"], "rss_mb": round(s["rss_mb"], 1), "tree_pss_mb": s["tree_pss_mb"],
@@ -461,7 +480,7 @@ def measure(clients: int, seconds: float, server_args: list[str], seed: int = 0)
         # Memory of everything the server runs: its own and its physics processes' (PSS).
         "memory_growth_le_10pct": result["tree"]["pss_growth_pct"] is not None
         and result["tree"]["pss_growth_pct"] <= 10,
-        "zero_server_exceptions": alive and not tracebacks,
+        "zero_server_exceptions": r["alive"] and not r["tracebacks"],
     }
     return result
 

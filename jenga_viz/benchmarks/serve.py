@@ -70,14 +70,103 @@ def _stream_fps(windows: list[tuple[float, int]]) -> float | None:
     return 1.0 / gap if gap > 0 else None
 
 
+class _Tab:
+    """A Probe tab on the benchmark's server that plays moves and times what comes back."""
+
+    def __init__(self, p: Any, server: Any, levels: int) -> None:
+        from jenga_viz.app.geometry import tower_slots
+        from jenga_viz.tower import Tower
+
+        self.p, self.server, self.levels = p, server, levels
+        self.tower = Tower.initial(levels)
+        self.slots = tower_slots(self.tower)  # body i -> (level, slot), as the server's backends number them
+        self.moves = 0
+
+    def new_game(self) -> None:
+        from jenga_viz.app.geometry import tower_slots
+        from jenga_viz.tower import Tower
+
+        self.p.press("New game")
+        self.p.wait_until(lambda: "Moves: 0" in self.p.status(), 30)
+        self.tower, self.moves = Tower.initial(self.levels), 0
+        self.slots = tower_slots(self.tower)
+
+    def play(self, move) -> tuple[float, list[tuple[float, int]], float, bool]:
+        """Click ``move``'s block: (ms to the first pose update, the pose windows, the server tree's
+        CPU seconds, whether the page says the tower fell)."""
+        from jenga_viz.app.backends import placement
+
+        p = self.p
+        body = self.slots.index(move)
+        mark = p.mark()
+        cpu0 = tree_cpu_seconds(self.server.pid)
+        t0 = time.perf_counter()
+        p.click_node(f"/tower/block_{body}")
+        _, first = p.wait_for(lambda r: r.message["type"] in POSE, 20, mark)
+        latency = (first.at - t0) * 1e3
+        p.wait_until(lambda: f"Moves: {self.moves + 1}" in p.status(), 60)
+        end = p.mark()
+        # Quiet: no pose update for 0.5 s (a fall may go on after the status says so).
+        while True:
+            time.sleep(0.5)
+            if not any(r.message["type"] in POSE for r in p.received[end:]):
+                break
+            end = p.mark()
+        cpu = tree_cpu_seconds(self.server.pid) - cpu0
+        self.moves += 1
+        self.slots[body] = placement(self.tower)
+        self.tower = self.tower.play(move)
+        return latency, _windows(p.received, mark, end), cpu, "fell" in p.status() or "toppled" in p.status()
+
+    def q_overlay_ms(self) -> tuple[float, str]:
+        """Tick Q-values and wait for the first repaint (or the "no agent" text): (ms, which it was)."""
+        p = self.p
+        mark = p.mark()
+        t0 = time.perf_counter()
+        p.set_value("GuiCheckboxMessage", "Q-values", True)
+        _, r = p.wait_for(lambda r: (r.message["type"] == "SceneNodeUpdateMessage" and "color" in r.message["updates"])
+                          or (r.message["type"] == "GuiUpdateMessage" and "Q-values:" in str(r.message["updates"])),
+                          20, mark)
+        p.set_value("GuiCheckboxMessage", "Q-values", False)
+        time.sleep(0.3)
+        return (r.at - t0) * 1e3, "repaint" if r.message["type"] == "SceneNodeUpdateMessage" else "no-agent notice"
+
+
+def _safe_moves(tab: _Tab, moves: int, rng: Any) -> tuple[list[float], list[float], list[int]]:
+    """``moves`` random safe moves (above level 0): click latencies, frame rates, blocks per frame."""
+    latencies, fps, per_frame = [], [], []
+    for _ in range(moves):
+        safe = [m for m in tab.tower.safe_moves() if m[0] >= 1]
+        if not safe:
+            break
+        lat, wins, _, fell = tab.play(rng.choice(safe))
+        latencies.append(lat)
+        f = _stream_fps(wins)
+        if f is not None:
+            fps.append(f)
+        per_frame += [n for _, n in wins]
+        if fell:  # the simulation disagreed with the rules model; start again
+            tab.new_game()
+    return latencies, fps, per_frame
+
+
+def _fall(tab: _Tab, rng: Any) -> dict[str, Any]:
+    """A pull the rules say topples the tower: its frames, frame rate and CPU per frame."""
+    toppling = [m for m in tab.tower.legal_moves() if tab.tower.play(m).collapsed and m[0] >= 1]
+    if not toppling:
+        return {}
+    lat, wins, cpu, fell = tab.play(rng.choice(toppling))
+    frames = len(wins)
+    return {"move_latency_ms": round(lat, 2), "frames": frames, "fps": _rounded(_stream_fps(wins)),
+            "server_cpu_ms_per_frame": round(cpu * 1e3 / frames, 2) if frames else None,
+            "server_cpu_s": round(cpu, 3), "toppled_in_page": fell}
+
+
 def run(args: argparse.Namespace) -> int:
     import random
 
-    from jenga_viz.app.backends import placement
-    from jenga_viz.app.geometry import tower_slots
     from jenga_viz.app.probe import Probe
     from jenga_viz.benchmarks.rules import machine
-    from jenga_viz.tower import Tower
 
     if args.moves < 1:
         raise ValueError("--moves must be >= 1")
@@ -88,73 +177,10 @@ def run(args: argparse.Namespace) -> int:
         with Probe("127.0.0.1", server.port) as p:
             p.wait_until(lambda: "Blocks:" in p.status(), 60)
             agent = next((t for t in p.markdown() if t.startswith("**Agent:**")), "")
-            tower = Tower.initial(args.levels)
-            slots = tower_slots(tower)  # body i -> (level, slot), as the server's backends number them
-
-            def play(move) -> tuple[float, list[tuple[float, int]], float, bool]:
-                nonlocal tower
-                body = slots.index(move)
-                moves_before = tower_moves[0]
-                mark = p.mark()
-                cpu0 = tree_cpu_seconds(server.pid)
-                t0 = time.perf_counter()
-                p.click_node(f"/tower/block_{body}")
-                _, first = p.wait_for(lambda r: r.message["type"] in POSE, 20, mark)
-                latency = (first.at - t0) * 1e3
-                p.wait_until(lambda: f"Moves: {moves_before + 1}" in p.status(), 60)
-                end = p.mark()
-                # Quiet: no pose update for 0.5 s (a fall may go on after the status says so).
-                while True:
-                    time.sleep(0.5)
-                    if not any(r.message["type"] in POSE for r in p.received[end:]):
-                        break
-                    end = p.mark()
-                cpu = tree_cpu_seconds(server.pid) - cpu0
-                wins = _windows(p.received, mark, end)
-                tower_moves[0] += 1
-                dest = placement(tower)
-                tower = tower.play(move)
-                slots[body] = dest
-                return latency, wins, cpu, "fell" in p.status() or "toppled" in p.status()
-
-            tower_moves = [0]
-            latencies, fps, per_frame = [], [], []
-            for _ in range(args.moves):
-                safe = [m for m in tower.safe_moves() if m[0] >= 1]
-                if not safe:
-                    break
-                lat, wins, _, fell = play(rng.choice(safe))
-                latencies.append(lat)
-                f = _stream_fps(wins)
-                if f is not None:
-                    fps.append(f)
-                per_frame += [n for _, n in wins]
-                if fell:  # the simulation disagreed with the rules model; start again
-                    p.press("New game")
-                    p.wait_until(lambda: "Moves: 0" in p.status(), 30)
-                    tower, slots, tower_moves = Tower.initial(args.levels), tower_slots(Tower.initial(args.levels)), [0]
-
-            # Q-value overlay: tick the box, wait for the first repaint (or the "no agent" text).
-            mark = p.mark()
-            t0 = time.perf_counter()
-            p.set_value("GuiCheckboxMessage", "Q-values", True)
-            _, r = p.wait_for(lambda r: (r.message["type"] == "SceneNodeUpdateMessage" and "color" in r.message["updates"])
-                              or (r.message["type"] == "GuiUpdateMessage" and "Q-values:" in str(r.message["updates"])),
-                              20, mark)
-            q_ms = (r.at - t0) * 1e3
-            q_kind = "repaint" if r.message["type"] == "SceneNodeUpdateMessage" else "no-agent notice"
-            p.set_value("GuiCheckboxMessage", "Q-values", False)
-            time.sleep(0.3)
-
-            # A fall: a pull the rules say topples the tower.
-            toppling = [m for m in tower.legal_moves() if tower.play(m).collapsed and m[0] >= 1]
-            fall: dict[str, Any] = {}
-            if toppling:
-                lat, wins, cpu, fell = play(rng.choice(toppling))
-                frames = len(wins)
-                fall = {"move_latency_ms": round(lat, 2), "frames": frames, "fps": _rounded(_stream_fps(wins)),
-                        "server_cpu_ms_per_frame": round(cpu * 1e3 / frames, 2) if frames else None,
-                        "server_cpu_s": round(cpu, 3), "toppled_in_page": fell}
+            tab = _Tab(p, server, args.levels)
+            latencies, fps, per_frame = _safe_moves(tab, args.moves, rng)
+            q_ms, q_kind = tab.q_overlay_ms()
+            fall = _fall(tab, rng)
     finally:
         server.stop()
 
@@ -177,14 +203,18 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        c, f = result["click_to_first_pose_ms"], result["move_fps"]
-        print(f"click -> first pose update: median {c['median']} ms (max {c['max']}; goal <= 100)")
-        print(f"frames/s with motion during ordinary moves: median {f['median']}")
-        print(f"blocks sent per frame: median {result['blocks_per_frame']['median']} of {args.levels * 3}")
-        print(f"Q overlay: {result['q_overlay_ms']['value']} ms ({q_kind})")
-        if fall:
-            print(f"fall: {fall['frames']} frames at {fall['fps']} fps, server CPU {fall['server_cpu_ms_per_frame']} ms/frame")
+        _print(result, args.levels)
     return 0
+
+
+def _print(result: dict[str, Any], levels: int) -> None:
+    c, f, fall = result["click_to_first_pose_ms"], result["move_fps"], result["fall"]
+    print(f"click -> first pose update: median {c['median']} ms (max {c['max']}; goal <= 100)")
+    print(f"frames/s with motion during ordinary moves: median {f['median']}")
+    print(f"blocks sent per frame: median {result['blocks_per_frame']['median']} of {levels * 3}")
+    print(f"Q overlay: {result['q_overlay_ms']['value']} ms ({result['q_overlay_ms']['kind']})")
+    if fall:
+        print(f"fall: {fall['frames']} frames at {fall['fps']} fps, server CPU {fall['server_cpu_ms_per_frame']} ms/frame")
 
 
 def _rounded(x: float | None) -> float | None:

@@ -88,6 +88,61 @@ class _Tee(io.TextIOBase):
             return "".join(self.buf)
 
 
+def _sample_tabs(app: Any, probes: list[Any], minutes: float,
+                 every: float) -> tuple[list[dict[str, Any]], list[int], list[int], list[str]]:
+    """Every ``every`` seconds for ``minutes``: each tab's games (a Moves count that went down is a
+    new game), and this process's memory and threads. Returns (samples, games per tab, moves
+    in each tab's finished games, errors)."""
+    tabs = len(probes)
+    samples: list[dict[str, Any]] = []
+    games, last_moves, moves_total = [0] * tabs, [0] * tabs, [0] * tabs
+    errors: list[str] = []
+    t0 = time.perf_counter()
+    deadline = t0 + minutes * 60
+    while True:
+        now = time.perf_counter()
+        for i, p in enumerate(probes):
+            m = _MOVES.search(p.status())
+            n = int(m.group(1)) if m else last_moves[i]
+            if n < last_moves[i]:
+                games[i] += 1
+                moves_total[i] += last_moves[i]
+            last_moves[i] = n
+            with p._lock:  # keep the probe's memory flat over a long run
+                p.received.clear()
+            if not p._thread.is_alive():
+                errors.append(f"tab {i} disconnected")
+        st = proc_status_self()
+        trainer = app.trainer
+        samples.append({"t": round(now - t0, 1), "rss_mb": round(st.get("VmRSS", 0) / 1024, 1),
+                        "tree_pss_mb": tree_memory(os.getpid())["pss_mb"],
+                        "threads": st.get("Threads"), "games": sum(games),
+                        "checkpoints": trainer.checkpoints if trainer else None})
+        if now >= deadline:
+            return samples, games, moves_total, errors
+        time.sleep(min(every, max(0.0, deadline - now)))
+
+
+def _memory(samples: list[dict[str, Any]], minutes: float) -> dict[str, Any]:
+    """This process's memory, and with its physics processes (PSS: shared pages counted once),
+    after the warm-up (the trainer's replay buffer and the first physics worlds fill the first minute)."""
+    warm_t = min(60.0, 0.2 * minutes * 60)
+    warm = next((x for x in samples if x["t"] >= warm_t), samples[-1]) if samples else {}
+    last = samples[-1] if samples else {}
+    growth = growth_pct(warm.get("rss_mb"), last.get("rss_mb"))
+    return {
+        "memory_mb": {"first": samples[0]["rss_mb"] if samples else None, "after_warmup": warm.get("rss_mb"),
+                      "warmup_s": warm.get("t"),
+                      "end": last.get("rss_mb"), "growth_pct": round(growth, 1) if growth is not None else None,
+                      "max": max((s["rss_mb"] for s in samples), default=None),
+                      "median": statistics.median(s["rss_mb"] for s in samples) if samples else None},
+        "tree_pss_mb": {"first": samples[0]["tree_pss_mb"] if samples else None,
+                        "after_warmup": warm.get("tree_pss_mb"), "end": last.get("tree_pss_mb"),
+                        "growth_pct": growth_pct(warm.get("tree_pss_mb"), last.get("tree_pss_mb")),
+                        "max": max((s["tree_pss_mb"] for s in samples), default=None)},
+    }
+
+
 def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pybullet",
             every: float = 5.0) -> dict[str, Any]:
     if not 0 < minutes <= 24 * 60:
@@ -106,11 +161,6 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
     with contextlib.redirect_stderr(tee), contextlib.redirect_stdout(sys.stderr):
         app = start_on_free_port(levels=levels, train=True, physics=physics, physics_cap=max(tabs, 1))
         probes: list[Probe] = []
-        samples: list[dict[str, Any]] = []
-        games = [0] * tabs
-        last_moves = [0] * tabs
-        moves_total = [0] * tabs
-        errors: list[str] = []
         try:
             for _ in range(tabs):
                 p = Probe("127.0.0.1", app.config.port, timeout=60)
@@ -119,30 +169,7 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
                 p.set_value("GuiDropdownMessage", "Mode", "Watch")
                 probes.append(p)
             running = _counts()
-            t0 = time.perf_counter()
-            deadline = t0 + minutes * 60
-            while True:
-                now = time.perf_counter()
-                for i, p in enumerate(probes):
-                    m = _MOVES.search(p.status())
-                    n = int(m.group(1)) if m else last_moves[i]
-                    if n < last_moves[i]:
-                        games[i] += 1
-                        moves_total[i] += last_moves[i]
-                    last_moves[i] = n
-                    with p._lock:  # keep the probe's memory flat over a long run
-                        p.received.clear()
-                    if not p._thread.is_alive():
-                        errors.append(f"tab {i} disconnected")
-                st = proc_status_self()
-                trainer = app.trainer
-                samples.append({"t": round(now - t0, 1), "rss_mb": round(st.get("VmRSS", 0) / 1024, 1),
-                                "tree_pss_mb": tree_memory(os.getpid())["pss_mb"],
-                                "threads": st.get("Threads"), "games": sum(games),
-                                "checkpoints": trainer.checkpoints if trainer else None})
-                if now >= deadline:
-                    break
-                time.sleep(min(every, max(0.0, deadline - now)))
+            samples, games, moves_total, errors = _sample_tabs(app, probes, minutes, every)
             trainer = app.trainer
             trainer_state = {"checkpoints": trainer.checkpoints if trainer else None,
                              "status": trainer.status if trainer else None,
@@ -159,28 +186,13 @@ def measure(minutes: float, tabs: int = 2, levels: int = 10, physics: str = "pyb
     err_text = tee.text()
     tracebacks = [b.strip().splitlines()[-1] for b in err_text.split("Traceback (most recent call last):")[1:]
                   if b.strip()]
-    # Warm-up: the trainer's replay buffer and the first physics worlds fill in the first minute.
-    warm_t = min(60.0, 0.2 * minutes * 60)
-    warm = next((x for x in samples if x["t"] >= warm_t), samples[-1]) if samples else {}
-    last = samples[-1] if samples else {}
-    growth = growth_pct(warm.get("rss_mb"), last.get("rss_mb"))
-    tree_growth = growth_pct(warm.get("tree_pss_mb"), last.get("tree_pss_mb"))
     games_total = sum(games)
     return {
         "minutes": minutes, "tabs": tabs, "levels": levels, "physics": physics,
         "games": games_total, "games_per_tab": games, "moves_in_finished_games": sum(moves_total),
         "mean_moves_per_game": round(sum(moves_total) / games_total, 1) if games_total else None,
         "trainer": trainer_state,
-        "memory_mb": {"first": samples[0]["rss_mb"] if samples else None, "after_warmup": warm.get("rss_mb"),
-                      "warmup_s": warm.get("t"),
-                      "end": last.get("rss_mb"), "growth_pct": round(growth, 1) if growth is not None else None,
-                      "max": max((s["rss_mb"] for s in samples), default=None),
-                      "median": statistics.median(s["rss_mb"] for s in samples) if samples else None},
-        # This process with its physics processes, as PSS (shared pages counted once).
-        "tree_pss_mb": {"first": samples[0]["tree_pss_mb"] if samples else None,
-                        "after_warmup": warm.get("tree_pss_mb"), "end": last.get("tree_pss_mb"),
-                        "growth_pct": tree_growth,
-                        "max": max((s["tree_pss_mb"] for s in samples), default=None)},
+        **_memory(samples, minutes),
         "memory_over_time": samples[:: max(1, len(samples) // 20)] + ([samples[-1]] if samples else []),
         **{key: {"before": before[key], "running": running[key], "after": after[key]}
            for key in ("pybullet_clients", "physics_processes", "descendant_processes")},
