@@ -400,22 +400,47 @@ def test_watch_mode_plays_on_its_own(make_app):
         p.set_value("GuiDropdownMessage", "Mode", "Solo")
 
 
-def _expected_q_paint(session) -> tuple[list[tuple[int, int, int]], list[str]]:
-    """What the overlay must show for the session's position, worked out from the loaded agent:
-    each block's colour (legal: red..green by Q over this position's range; else grey) and the top three."""
-    from jenga_viz.app.overlays import q_colour
-    from jenga_viz.app.session import fmt_move
+def _expected_q_paint(session) -> tuple[list[tuple[int, int, int]], list[str], list[tuple[int, str]]]:
+    """What the overlay must show for the session's position, worked out from the loaded agent: each
+    block's colour (a legal move that stands: by its rank among those, best green to worst orange; one
+    the rules say topples: red; else grey), the top three listed, and the labels 1, 2, 3 on their blocks."""
+    from jenga_viz.app.overlays import Q_TOPPLES, q_colour
     from jenga_viz.app.scene import GREY
+    from jenga_viz.app.session import fmt_move
 
-    q = session.app.agents.get().agent.q_values(session.tower)
-    lo, hi = min(q.values()), max(q.values())
-    colours = [q_colour((q[tuple(s)] - lo) / (hi - lo)) if tuple(s) in q else GREY
-               for s in session.backend.block_slots()]
+    tower = session.tower
+    q = session.app.agents.get().agent.q_values(tower)
+    stands = {m: v for m, v in q.items() if not tower.play(m).collapsed}
+    rank = {m: 1 + sum(w > v for w in stands.values()) for m, v in stands.items()}
+    worst = max(rank.values())
+    slots = [tuple(s) for s in session.backend.block_slots()]
+    colours = [q_colour(1 - (rank[s] - 1) / (worst - 1)) if s in rank else Q_TOPPLES if s in q else GREY
+               for s in slots]
     top = sorted(q.items(), key=lambda kv: -kv[1])[:3]
-    return colours, [f"{i + 1}. {fmt_move(m)}: {v:.3f}" for i, (m, v) in enumerate(top)]
+    return (colours, [f"{i + 1}. {fmt_move(m)}: {v:.3f}" for i, (m, v) in enumerate(top)],
+            [(slots.index(m), str(i + 1)) for i, (m, _) in enumerate(top)])
 
 
-def test_q_overlay_paints_legal_blocks_greys_forbidden_and_lists_the_top_three(make_app):
+def _labels_sent(p: Probe, since: int = 0) -> dict[str, tuple[str, list[float]]]:
+    """The labels the tab was sent and shows (node name -> its text and position)."""
+    labels: dict[str, dict] = {}
+    for r in p.received[since:]:
+        m = r.message
+        if m["type"] == "LabelMessage":
+            labels[m["name"]] = {"text": m["props"]["text"], "position": None, "visible": True}
+        elif m.get("name") in labels:
+            label = labels[m["name"]]
+            if m["type"] == "SceneNodeUpdateMessage" and "text" in m["updates"]:
+                label["text"] = m["updates"]["text"]
+            elif m["type"] == "SetPositionMessage":
+                label["position"] = list(m["position"])
+            elif m["type"] == "SetSceneNodeVisibilityMessage":
+                label["visible"] = m["visible"]
+    return {k: (v["text"], v["position"]) for k, v in labels.items() if v["visible"]}
+
+
+def test_q_overlay_paints_by_rank_marks_the_top_three_and_greys_forbidden(make_app):
+    from jenga_viz.app.overlays import Q_TOPPLES
     from jenga_viz.app.scene import GREY
 
     app = make_app()  # the shipped 6-level agent
@@ -424,24 +449,59 @@ def test_q_overlay_paints_legal_blocks_greys_forbidden_and_lists_the_top_three(m
         assert not app.agents.get().is_fallback
         p.set_value("GuiCheckboxMessage", "Q-values", True)
         p.wait_until(lambda: any("Top moves (Q)" in t for t in p.markdown()), 10)
-        colours, top = _expected_q_paint(session)
+        colours, top, labels = _expected_q_paint(session)
         shown = next(t for t in p.markdown() if "Top moves (Q)" in t)
         assert all(line in shown for line in top), (top, shown)
         assert [session.scene.colour_of(i) for i in range(len(colours))] == colours
+        assert len(set(colours)) >= 6  # a rank scale: the 15 legal blocks do not share a colour
         slots = session.backend.block_slots()
         assert session.scene.colour_of(slots.index((5, 0))) == GREY       # the top level: forbidden
-        # After a move the top is unfinished, so the level under it turns grey too.
+        assert "rank among the 15 moves that stand" in session.panels.q_legend.content
+        # The labels 1, 2, 3 sit on the agent's top three blocks, the ones the panel lists.
+        p.wait_until(lambda: sorted(t for t, _ in _labels_sent(p).values()) == ["1", "2", "3"], 5)
+        assert session.scene.labels_shown == labels
+        pos, _ = session.backend.poses()
+        for k, (body, text) in enumerate(labels):
+            assert _labels_sent(p)[f"/labels/{k}"] == (text, pytest.approx(list(pos[body]), abs=1e-3))
+        # After a move the top is unfinished, so the level under it turns grey too; level 0 is 101
+        # now, and its side blocks topple the tower: red, off the scale.
         p.click_node(block_name(session, (0, 1)))
         idle(p, session, lambda: "Moves: 1" in p.status())  # the overlay is repainted after the status
-        colours, top = _expected_q_paint(session)
+        colours, top, labels = _expected_q_paint(session)
         assert [session.scene.colour_of(i) for i in range(len(colours))] == colours
         slots = session.backend.block_slots()
         assert session.scene.colour_of(slots.index((5, 0))) == GREY       # under the unfinished top
         assert session.scene.colour_of(slots.index((6, 0))) == GREY       # the new top
+        assert session.scene.colour_of(slots.index((0, 0))) == Q_TOPPLES  # by the rules
         assert all(line in next(t for t in p.markdown() if "Top moves (Q)" in t) for line in top)
+        assert session.scene.labels_shown == labels
         p.set_value("GuiCheckboxMessage", "Q-values", False)
         p.wait_until(lambda: [session.scene.colour_of(i) for i in range(len(colours))] != colours, 5)
         p.wait_until(lambda: not any("Top moves (Q)" in t for t in p.markdown()), 5)  # the list goes too
+        p.wait_until(lambda: _labels_sent(p) == {}, 5)  # and the labels
+        assert session.scene.labels_shown == []
+
+
+def test_inspect_shows_a_blocks_q_value_and_rank_and_pulls_nothing(make_app):
+    app = make_app()
+    p, session = connect(app)
+    with p:
+        start = session.tower
+        q = app.agents.get().agent.q_values(start)
+        second = sorted(q, key=lambda m: -q[m])[1]
+        p.set_value("GuiCheckboxMessage", "Inspect", True)
+        p.wait_until(lambda: session.overlays.inspect_on, 5)
+        p.click_node(block_name(session, second))
+        want = f"Q-value {q[second]:.3f} · rank 2 of {len(q)} legal moves"
+        p.wait_until(lambda: any(want in t for t in p.markdown()), 10)
+        p.click_node(block_name(session, (5, 1)))  # the top level: no Q-value, and still nothing pulled
+        p.wait_until(lambda: any("Not a legal move: level 5 is the top level." in t for t in p.markdown()), 10)
+        barrier(p)
+        assert session.tower == start and session.moves == [] and "Moves: 0" in p.status()
+        p.set_value("GuiCheckboxMessage", "Inspect", False)
+        p.wait_until(lambda: not any("**Inspect:" in t for t in p.markdown()), 5)
+        p.click_node(block_name(session, second))  # Inspect off: a click pulls again
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
 
 
 def test_without_a_trained_agent_the_page_says_so_instead_of_showing_q_values(make_app):
@@ -689,3 +749,23 @@ def test_the_training_line_says_what_the_trainer_learns_on():
     assert "on pybullet, in a child process" in line
     with pytest.raises(ValueError, match="rules or pybullet"):
         TrainerService(4, physics="gazebo")
+
+
+def test_mode_stops_watch_within_a_second_and_says_so(make_app):
+    import time
+
+    app = make_app()
+    p, session = connect(app, fast=False)  # speed 1: a move plays out for a second
+    with p:
+        p.set_value("GuiDropdownMessage", "Mode", "Watch")
+        p.wait_until(lambda: session.turns.running and len(session.moves) >= 1, 20)  # a move in flight
+        t0 = time.perf_counter()
+        p.set_value("GuiDropdownMessage", "Mode", "Solo")
+        p.wait_until(lambda: "Watch stopped." in p.status(), 5)
+        p.wait_until(lambda: not session.turns.running and not session.watch.thread.is_alive(), 5)
+        took = time.perf_counter() - t0
+        assert took <= 1.0, f"Watch took {took:.2f} s to stop"
+        n = len(session.moves)
+        assert "**Solo**" in p.status()
+        barrier(p)
+        assert len(session.moves) == n  # and it makes no more moves

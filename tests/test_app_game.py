@@ -70,13 +70,21 @@ def new_game(tower: Tower, kind: str = RULES, extraction: Extraction = Extractio
 
 
 def play_turn(game: TabGame, role: Role, view: Shown) -> tuple[list, object]:
-    """Run an agent's turn to its end: the stopped tries it yielded, and how it ended."""
-    tries, stopped = game.agent_turn(role, view), []
+    """Run an agent's turn to its end: the stopped tries it yielded, and how it ended. Each try
+    first yields the move it chose, before the move is played (a point where it may be stopped)."""
+    tries, stopped, chosen = game.agent_turn(role, view), [], None
     while True:
         try:
-            stopped.append(next(tries))
+            step = next(tries)
         except StopIteration as end:
             return stopped, end.value
+        if isinstance(step, tuple):
+            assert chosen is None and game.tower.is_legal(step), "one choice per try, a legal one"
+            chosen = step
+        else:
+            assert step.move == chosen and step.stopped
+            stopped.append(step)
+            chosen = None
 
 
 def test_a_solo_game_is_recorded_ends_when_the_tower_falls_and_undoes() -> None:
@@ -180,3 +188,78 @@ def test_agent_move_gives_up_after_its_tries_and_then_is_stuck(monkeypatch) -> N
     assert game.note == ALL_STOPPED and game.over is None and len(game.moves) == 1
     game.set_extraction(Extraction.TAP)  # a tap may take a block a careful push stopped at
     assert game.tried == set() and game.backend.extraction is Extraction.TAP
+
+
+def test_the_q_paint_ranks_the_moves_that_stand_and_keeps_topples_apart() -> None:
+    from jenga_viz.app.overlays import GREY, Q_BEST, Q_TOPPLES, Q_WORST, inspect_text, q_paint, q_ranks
+    from jenga_viz.physics_preview import MovePreview
+
+    tower = Tower.from_layout("111 111 101 111")   # top first: level 1 is 101, its side blocks topple
+    q = {m: float(i) for i, m in enumerate(tower.legal_moves())}  # Q rises with the move's index
+    q[(0, 0)] = q[(0, 1)]                           # a tie shares its rank
+    assert q_ranks(q) == {(2, 2): 1, (2, 1): 2, (2, 0): 3, (1, 2): 4, (1, 0): 5, (0, 2): 6, (0, 0): 7, (0, 1): 7}
+    slots = [(k, s) for k in range(4) for s in range(3) if tower.levels[k] >> s & 1]
+    toppling = {m for m in tower.legal_moves() if tower.play(m).collapsed}
+    assert toppling == {(1, 0), (1, 2)}
+    paint = q_paint(q, "", slots, toppling)
+    colour = dict(zip(slots, paint.colours))
+    assert colour[(1, 0)] == colour[(1, 2)] == Q_TOPPLES and colour[(3, 0)] == colour[(3, 2)] == GREY
+    # Five ranks among the six that stand: best green, the tied worst orange, the rest between, each its own.
+    assert colour[(2, 2)] == Q_BEST and colour[(0, 0)] == colour[(0, 1)] == Q_WORST
+    assert len({colour[m] for m in [(2, 2), (2, 1), (2, 0), (0, 2), (0, 0)]}) == 5
+    assert paint.labels == [(slots.index(m), str(i + 1)) for i, m in enumerate([(2, 2), (2, 1), (2, 0)])]
+    assert "rank among the 6 moves that stand" in paint.legend and "topples the tower (by the rules): 2" in paint.legend
+    assert q_paint(None, "no agent", slots).text == "Q-values: no agent." and q_paint(None, "", slots).labels == []
+    # Inspect: Q and rank, the preview's verdict with Risk on, and why a block cannot be taken.
+    stands = MovePreview(False, 0.4, 0.0, None)
+    assert inspect_text((0, 2), tower, q, "", stands, True) == (
+        "**Inspect: level 0, slot 2**\n\nQ-value 2.000 · rank 6 of 8 legal moves (by Q; 1 is the agent's choice)"
+        "\n\nPreview: stands; the tower moves 0.4 mm.")
+    assert "Preview: topples the tower." in inspect_text((1, 0), tower, q, "", MovePreview(True, 9.0, 0, "x"), True)
+    assert "Preview" not in inspect_text((1, 0), tower, q, "", None, False)
+    assert inspect_text((3, 1), tower, q, "", None, True).endswith("Not a legal move: level 3 is the top level.")
+    assert "Q-value: none (no agent)." in inspect_text((0, 0), tower, None, "no agent", None, False)
+
+
+def test_a_turn_stopped_at_its_choice_plays_nothing_and_gives_the_tab_back() -> None:
+    """The tab's lock is held for each step of a turn and given back between steps; a stop asked
+    meanwhile (New game does it from another thread: set the flag, wait for the turn, take the
+    lock) ends the turn there, with nothing played. AgentTurns, with real threads."""
+    import threading
+    import time
+
+    from jenga_viz.app.turns import AgentTurns, TabLock
+
+    view = Shown()
+    game = new_game(Tower.initial(5))
+    lock = TabLock()
+    turns = AgentTurns(lock)
+    chosen = threading.Event()
+
+    def steps():
+        inner = game.agent_turn(Role.HELPER, view)
+        move = next(inner)  # the agent's choice, not played yet
+        chosen.set()
+        while not turns.stopping:  # hold the step until the other thread has asked (no race)
+            time.sleep(0.005)
+        yield move
+        yield from inner
+
+    got: list = []
+
+    def new_game_press() -> None:
+        chosen.wait(30)
+        got.append(turns.stop(30))           # asks, and waits for the turn to end
+        got.append(lock.acquire(timeout=5))  # then the tab is free
+
+    lock.acquire()
+    presser = threading.Thread(target=new_game_press)
+    presser.start()
+    with turns.turn() as stop:
+        assert turns.running and not turns.stopping
+        result = turns.play(steps(), stop)
+    presser.join(30)
+    assert result is None and got == [True, True]
+    assert game.moves == [] and game.tower == Tower.initial(5) and view.ended == []
+    assert not turns.running and turns.stop(0.1)  # nothing runs: stop answers at once
+    lock.release()

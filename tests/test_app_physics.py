@@ -287,3 +287,52 @@ def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_fa
         assert session.game_over == f"{session_module.ALL_STOPPED} It cannot finish its turn: you win"
         assert len(session.game.tried) == 8 and not session.tower.collapsed
         assert "8 careful pushes stopped at tight blocks in this position." in p.status()
+
+
+def _status_sent(p, text: str, since: int) -> float | None:
+    """When the tab was first sent a status holding ``text`` (perf_counter), or None."""
+    for r in p.received[since:]:
+        if r.message["type"] == "GuiUpdateMessage" and text in json.dumps(r.message):
+            return r.at
+    return None
+
+
+def test_new_game_and_undo_stop_a_stuck_versus_turn_at_once(app_factory):
+    """The agent's turn that tries every tight block (each try checked in the physics) no longer
+    holds the tab: New game is answered within a second, the turn stops between two tries, and a
+    fresh game starts; a click meanwhile is refused and changes nothing. Undo does the same and
+    takes your move back."""
+    import time
+
+    from jenga_viz.tower import Tower
+
+    p, session = versus_on(app_factory, "DQN", TIGHT_LAYOUT)
+    with p:
+        p.click_node(block_name(session, (4, 1)))  # after it, every push of the agent's stops
+        p.wait_until(lambda: "It tries another (1 stopped" in p.status(), 120)
+        assert session.turns.running
+        mark, pressed = p.mark(), time.perf_counter()
+        p.press("New game")
+        p.click_node(block_name(session, (0, 1)))  # while the turn stops: refused, nothing pulled
+        p.wait_until(lambda: _status_sent(p, "Stopping the agent's turn for New game", mark) is not None, 5)
+        assert _status_sent(p, "Stopping the agent's turn for New game", mark) - pressed <= 1.0
+        refused = wait_notification(p, "turn is stopping", mark, 10)
+        assert refused["title"] == "Please wait"
+        idle(p, session, lambda: "The agent's turn was stopped." in p.status(), 60)
+        assert session.tower == Tower.initial(4) and session.moves == [] and not session.turns.running
+        assert "Moves: 0" in p.status() and session.game.tried == set() and session.game_over is None
+        # Undo, the same way: the turn stops, and your move is taken back.
+        p.set_value("GuiTextMessage", "Layout", TIGHT_LAYOUT)
+        p.wait_until(lambda: session.panels.layout.value == TIGHT_LAYOUT, 5)
+        mark = p.mark()
+        p.press("Import")
+        wait_notification(p, "Position imported", mark, 30)
+        idle(p, session)
+        p.click_node(block_name(session, (4, 1)))
+        p.wait_until(lambda: "It tries another (1 stopped" in p.status(), 120)
+        mark, pressed = p.mark(), time.perf_counter()
+        p.press("Undo")
+        p.wait_until(lambda: _status_sent(p, "Stopping the agent's turn for Undo", mark) is not None, 5)
+        assert _status_sent(p, "Stopping the agent's turn for Undo", mark) - pressed <= 1.0
+        idle(p, session, lambda: "The agent's turn was stopped." in p.status() and "Moves: 0" in p.status(), 60)
+        assert session.tower.layout() == TIGHT_LAYOUT and session.moves == []

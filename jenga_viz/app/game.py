@@ -313,9 +313,10 @@ class TabGame:
             move, who = players.agent_move(self.agents.agent_info(), self.tower, self.rng, self.tried)
         return move, who, ""
 
-    def agent_turn(self, role: Role, view: MoveView) -> Generator[MoveResult, None, TurnResult]:
-        """The agent's turn, one try per step: each step plays a move, and yields it when it was a
-        careful push that stopped (another try follows); the generator returns how the turn ended.
+    def agent_turn(self, role: Role, view: MoveView) -> Generator[Move | MoveResult, None, TurnResult]:
+        """The agent's turn, step by step: it yields the move it chose before playing it, and the
+        move's result when it was a careful push that stopped (another try follows); each yield is a
+        point where the turn may be stopped. The generator returns how the turn ended.
 
         In pybullet games the network's best move that the preview says stands is played (its
         top few are previewed in copies of the world); elsewhere the greedy move, or the random
@@ -336,6 +337,7 @@ class TabGame:
             move, who, checked = chosen
             if move is None:  # nothing left, or every legal push here has stopped at a tight block
                 return TurnResult(Turn.STUCK if self.tried else Turn.NO_MOVE, last)
+            yield move  # chosen (and checked in the physics), not played yet
             last = self.play(move, f"the agent ({who})", view)
             if last.error is not None:
                 return TurnResult(Turn.FAILED, last, error=last.error, rebuild_from=last.before)

@@ -30,7 +30,8 @@ class Panels:
             self.agent_move = gui.add_button("Agent move", hint="Play the agent's greedy move")
             self.hint = gui.add_button("Hint", hint="Show the solver's best moves beside the agent's choice")
             self.undo = gui.add_button("Undo", hint="Take back the last move (in Versus: yours and the agent's)")
-            self.q_toggle = gui.add_checkbox("Q-values", False, hint="Paint every legal block by the agent's Q-value")
+            self.q_toggle = gui.add_checkbox("Q-values", False, hint="Paint every legal block by the agent's preference "
+                                                                       "(its rank by Q) and mark its top three")
             self.q_legend = gui.add_html("", visible=False)
             self.q_top = gui.add_markdown("", visible=False)
             self.risk_toggle = gui.add_checkbox(
@@ -38,6 +39,10 @@ class Panels:
                                     "first in a copy of the simulated tower")
             self.risk_legend = gui.add_html("", visible=False)
             self.risk_line = gui.add_markdown("", visible=False)
+            self.inspect_toggle = gui.add_checkbox(
+                "Inspect", False, hint="A click on a block shows its Q-value, its rank among the legal moves and "
+                                       "(with Risk on) its preview, instead of pulling it")
+            self.inspect_text = gui.add_markdown("", visible=False)
             self.force = gui.add_markdown("", visible=False)
             self.hint_text = gui.add_markdown("", visible=False)
         with gui.add_folder("Mode"):
@@ -104,6 +109,10 @@ class Panels:
     def hide_risk(self) -> None:
         self.risk_legend.visible = False
         self.risk_line.visible = False
+
+    def show_inspect(self, text: str) -> None:
+        self.inspect_text.content = text
+        self.inspect_text.visible = bool(text)
 
     def show_force(self, text: str) -> None:
         self.force.content = text

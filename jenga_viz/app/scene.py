@@ -121,6 +121,9 @@ class TowerScene:
         self._sent_colour: list[tuple[int, int, int]] = []
         self.messages_sent = 0          # pose/colour updates sent (for the benchmark and tests)
         self._pusher = None
+        self._labels: list = []         # label handles, reused (the Q overlay's 1, 2, 3)
+        #: What each label shows now: (body it sits on, its text), for the shown ones.
+        self.labels_shown: list[tuple[int, str]] = []
         self._framed_levels = 0
         #: The user turned or zoomed the camera since New game: the tower no longer reframes it.
         self.user_moved_camera = False
@@ -279,6 +282,31 @@ class TowerScene:
                         n += 1
             return n
 
+    def show_labels(self, labels: list[tuple[int, str]]) -> None:
+        """A text label on each of these bodies ((body index, text), e.g. the Q overlay's 1, 2, 3),
+        at its centre and drawn over the tower; the labels not given are hidden."""
+        with self._lock:
+            with self._client.atomic():
+                for k, (body, text) in enumerate(labels):
+                    at = tuple(float(v) for v in self._sent_pos[body])
+                    if k < len(self._labels):
+                        h = self._labels[k]
+                        h.text, h.position, h.visible = text, at, True
+                    else:
+                        self._labels.append(self._scene.add_label(f"/labels/{k}", text, position=at,
+                                                                  anchor="center-center", font_screen_scale=1.4))
+                for h in self._labels[len(labels):]:
+                    h.visible = False
+            self.labels_shown = list(labels)
+            self._client.flush()
+
+    def hide_labels(self) -> None:
+        self.show_labels([])
+
+    def label_position(self, k: int) -> np.ndarray:
+        """Where label ``k`` sits (world metres)."""
+        return np.asarray(self._labels[k].position, dtype=float)
+
     def colour_of(self, index: int) -> tuple[int, int, int]:
         """The colour block ``index`` currently shows."""
         return self._sent_colour[index]
@@ -291,3 +319,6 @@ class TowerScene:
             if self._pusher is not None:
                 self._pusher.remove()
                 self._pusher = None
+            for h in self._labels:
+                h.remove()
+            self._labels, self.labels_shown = [], []

@@ -99,6 +99,7 @@ class GameSession:
         pn.undo.on_click(lambda _e: self.undo())
         pn.q_toggle.on_update(lambda _e: self.overlays.set_q(pn.q_toggle.value is True))
         pn.risk_toggle.on_update(lambda _e: self.overlays.set_risk(pn.risk_toggle.value is True))
+        pn.inspect_toggle.on_update(lambda _e: self.overlays.set_inspect(pn.inspect_toggle.value is True))
         person = [(pn.careful, self.set_careful), (pn.mode, self.set_mode), (pn.strength, self.set_strength),
                   (pn.speed, self.set_speed), (pn.levels, self.set_levels), (pn.physics, self.set_engine),
                   (pn.extract, self.set_extract)]
@@ -220,7 +221,9 @@ class GameSession:
 
     # moves (moves.py) -------------------------------------------------------------
     def _on_block_click(self, body: int) -> None:
-        self.play.click(body)
+        """A click on a block: it is pulled, or with Inspect on, what is known of it is shown."""
+        if not self.overlays.inspected(body):
+            self.play.click(body)
 
     def agent_move(self) -> None:
         """The "Agent move" button: the agent's greedy move (random legal for the fallback)."""
