@@ -48,9 +48,9 @@ test-repeat: $(VENV)/.installed-test /usr/bin/chromium
 	echo "$$passed/$(N) runs passed"; \
 	test $$passed -eq $(N)
 
-# Rewrite docs/screenshot.png (the README's) from the browser test.
+# Rewrite docs/screenshot.png (the README's) and docs/q-overlay.png from the browser tests.
 screenshot: $(VENV)/.installed-test /usr/bin/chromium
-	JENGA_VIZ_UPDATE_SCREENSHOT=1 $(BIN)/python -m pytest tests/test_browser.py -k play_a_game $(PYTEST_ARGS)
+	JENGA_VIZ_UPDATE_SCREENSHOT=1 $(BIN)/python -m pytest tests/test_browser.py -k "play_a_game or the_q_overlay" $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis

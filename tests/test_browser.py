@@ -1,9 +1,11 @@
 """Real-browser tests: Debian's chromium, driven by Playwright, against ``jenga-viz serve``.
 
 They open the page, wait for the tower, click a block on the WebGL canvas, press
-"Agent move", toggle Q-values, check that two tabs keep separate games and that a
-reloaded tab gets a working one, and take a screenshot (saved as ``docs/screenshot.png``,
-the README's, with ``JENGA_VIZ_UPDATE_SCREENSHOT=1``: ``make screenshot``).
+"Agent move", toggle Q-values (its colours and the 1, 2, 3 drawn on the agent's top three),
+Inspect a block, stop the agent's turn with New game and Watch with Mode, check that two
+tabs keep separate games and that a reloaded tab gets a working one, and take screenshots
+(saved as ``docs/screenshot.png``, the README's, and ``docs/q-overlay.png`` with
+``JENGA_VIZ_UPDATE_SCREENSHOT=1``: ``make screenshot``).
 Skipped, with the reason, where chromium or Playwright is missing.
 """
 
@@ -148,6 +150,21 @@ def click_block(page, session, move: tuple[int, int]) -> None:
     page.mouse.up()
 
 
+def dismiss_notifications(page) -> None:
+    """A clean picture: dismiss the notifications, one at a time, and wait for a drawn frame."""
+    notes = page.locator(".mantine-Notification-root")
+    for _ in range(20):
+        n = notes.count()
+        if n == 0:
+            break
+        try:
+            notes.first.locator("button").first.click(timeout=2000)
+            sync_api.expect(notes).to_have_count(n - 1, timeout=5000)
+        except (sync_api.Error, AssertionError):
+            pass  # it closed by itself meanwhile, or is still leaving: look again
+    drawn(page)
+
+
 def wait_text(page, text: str, timeout: float = 30.0, exact: bool = False) -> None:
     sync_api.expect(page.get_by_text(text, exact=exact).first).to_be_visible(timeout=timeout * 1000)
 
@@ -180,17 +197,7 @@ def test_play_a_game_in_the_browser(app, browser, tmp_path):
     from jenga_viz.app.scene import wood_tone
 
     assert painted and all(c != wood_tone(i) for i, c in painted), "legal blocks were not painted by Q"
-    notes = page.locator(".mantine-Notification-root")
-    for _ in range(20):  # a clean picture: dismiss the notifications, one at a time
-        n = notes.count()
-        if n == 0:
-            break
-        try:
-            notes.first.locator("button").first.click(timeout=2000)
-            sync_api.expect(notes).to_have_count(n - 1, timeout=5000)
-        except (sync_api.Error, AssertionError):
-            pass  # it closed by itself meanwhile, or is still leaving: look again
-    drawn(page)
+    dismiss_notifications(page)
     # docs/screenshot.png is a tracked file: rewritten only when asked (make screenshot).
     shot = ROOT / "docs" / "screenshot.png" if os.environ.get("JENGA_VIZ_UPDATE_SCREENSHOT") == "1" \
         else tmp_path / "screenshot.png"
@@ -365,4 +372,156 @@ def test_the_page_trains_on_pybullet_in_a_child_process_and_agent_move_stays_qui
         assert took <= 1.0, f"Agent move took {took:.2f} s to start playing while the trainer ran"
         wait_text(page, f"Moves: {k}", timeout=10)
         idle(session)
+    page.close()
+
+
+# --- what the agent thinks, and a page that always answers ---------------------------------------
+
+def press_at_once(page, locator) -> float:
+    """Press ``locator`` with raw mouse events (no waiting for it to be still, which takes seconds
+    of software rendering on a busy machine); returns the perf_counter just before the press."""
+    locator.scroll_into_view_if_needed()
+    box = locator.bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    t0 = time.perf_counter()
+    page.mouse.down()
+    page.mouse.up()
+    return t0
+
+
+def choose(page, label: str, option: str, ready=lambda: True) -> float:
+    """Pick ``option`` in the dropdown ``label`` the way a person does (open it, click the option)
+    once ``ready()`` holds; returns the perf_counter just before the option was clicked."""
+    page.get_by_label(label, exact=True).first.click(timeout=60_000)
+    item = page.get_by_role("option", name=option, exact=True)
+    item.wait_for(timeout=60_000)
+    wait_for(ready, 60, f"the moment to choose {option}")
+    return press_at_once(page, item)
+
+
+def shown_at(page, *texts: str, timeout: float = 30.0) -> float:
+    """The perf_counter when the page first shows one of ``texts`` (checked in the page every 10 ms)."""
+    page.wait_for_function("ts => ts.some(t => document.body.innerText.includes(t))", arg=list(texts), polling=10,
+                           timeout=timeout * 1000)
+    return time.perf_counter()
+
+
+def test_the_q_overlay_shows_the_agents_preference_and_its_top_three_on_the_tower(app, browser, tmp_path):
+    import re
+
+    from PIL import Image
+
+    page, session = open_tab(browser, app)  # a fresh 18-level tower
+    page.get_by_text("Q-values", exact=True).first.click()
+    wait_text(page, "Top moves (Q)", timeout=15)
+    slots = session.backend.block_slots()
+    legal = session.tower.legal_moves()
+    colours = {session.scene.colour_of(i) for i, s in enumerate(slots) if s in legal}
+    assert len(colours) >= 4, f"the legal blocks show only {len(colours)} colours"
+    panel = page.locator("body").inner_text().split("Top moves (Q)", 1)[1]  # the list, as the page shows it
+    listed = [(int(a), int(b)) for a, b in re.findall(r"level (\d+), slot (\d+): -?\d+\.\d{3}", panel)[:3]]
+    q = session.agent_info().agent.q_values(session.tower)
+    assert listed == sorted(q, key=lambda m: -q[m])[:3]
+    assert session.scene.labels_shown == [(slots.index(m), str(k + 1)) for k, m in enumerate(listed)]
+    # The labels are drawn on those blocks: the picture there changes when they are hidden.
+    wait_camera(page, session)
+    pos, _ = session.backend.poses()
+    box = page.locator("canvas").first.bounding_box()
+
+    def patches() -> list[np.ndarray]:
+        drawn(page)
+        shot = tmp_path / "labels.png"
+        page.screenshot(path=str(shot))
+        image = np.asarray(Image.open(shot).convert("L"), dtype=float)
+        out = []
+        for body, _ in session.scene.labels_shown or labelled:
+            fx, fy = screen_point(session, pos[body])
+            x, y = int(box["x"] + fx * box["width"]), int(box["y"] + fy * box["height"])
+            out.append(image[y - 8:y + 9, x - 6:x + 7])
+        return out
+
+    labelled = list(session.scene.labels_shown)
+    with_labels = patches()
+    session.scene.hide_labels()
+    without = patches()
+    session.overlays.paint_q()  # and back
+    for k, (a, b) in enumerate(zip(with_labels, without)):
+        assert np.abs(a - b).mean() > 10, f"label {k + 1} is not drawn on block {listed[k]}"
+    assert page.get_by_text("the agent's top three", exact=False).first.is_visible()  # the legend says so
+    shot = ROOT / "docs" / "q-overlay.png" if os.environ.get("JENGA_VIZ_UPDATE_SCREENSHOT") == "1" \
+        else tmp_path / "q-overlay.png"
+    dismiss_notifications(page)
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 20_000
+    page.close()
+
+
+def test_inspect_shows_a_blocks_q_value_and_rank_and_leaves_the_tower(app, browser):
+    page, session = open_tab(browser, app)
+    before = session.tower
+    q = session.agent_info().agent.q_values(before)
+    ranked = sorted(q, key=lambda m: -q[m])
+    # A block whose face the camera sees: every block of an even level, slot 0 of an odd one.
+    k, move = next((k, m) for k, m in enumerate(ranked) if k > 0 and (m[0] % 2 == 0 or m[1] == 0))
+    page.get_by_text("Inspect", exact=True).first.click()
+    wait_for(lambda: session.overlays.inspect_on, 10, "Inspect to be on")
+    click_block(page, session, move)
+    wait_text(page, f"Inspect: level {move[0]}, slot {move[1]}", timeout=15)
+    wait_text(page, f"Q-value {q[move]:.3f} · rank {k + 1} of {len(q)} legal moves", timeout=15)
+    idle(session)
+    assert session.tower == before and session.moves == [] and "Moves: 0" in status_text(page)
+    page.get_by_text("Inspect", exact=True).first.click()
+    wait_for(lambda: not session.overlays.inspect_on, 10, "Inspect to be off")
+    page.close()
+
+
+def test_mode_stops_watch_within_a_second(app, browser):
+    page, session = open_tab(browser, app)
+    session.set_speed(1.0)
+    choose(page, "Mode", "Watch")
+    wait_for(lambda: len(session.moves) >= 1, 120, "Watch's first move")
+    # Solo, while the agent's next move is being chosen or played out.
+    t0 = choose(page, "Mode", "Solo", ready=lambda: session.turns.running)
+    shown = shown_at(page, "Watch stopped.")
+    wait_for(lambda: not session.turns.running and not session.watch.thread.is_alive(), 5, "Watch to end")
+    assert shown - t0 <= 1.0, f"Mode -> Solo stopped Watch after {shown - t0:.2f} s"
+    moves = len(session.moves)
+    page.get_by_role("button", name="Hint").click()  # a barrier: anything sent before it has arrived
+    wait_text(page, "Agent's choice", timeout=30)
+    assert len(session.moves) == moves and "**Solo**" in session.game.status_text()
+    page.close()
+
+
+#: Careful pushes, seed 0: after (4, 1) every push of the agent's stops at a tight block (tests/test_app_physics.py).
+TIGHT_LAYOUT = "111 111 011 101 010 010"
+
+
+@pytest.fixture(scope="module")
+def tight_app():
+    from jenga_viz.app.server import start_on_free_port
+
+    a = start_on_free_port(levels=4, physics="pybullet", extract="push")
+    yield a
+    a.stop()
+
+
+def test_new_game_answers_within_a_second_during_a_stuck_versus_turn(tight_app, browser):
+    from jenga_viz.tower import Tower
+
+    page, session = open_tab(browser, tight_app)
+    choose(page, "Mode", "Versus")
+    wait_for(lambda: session.mode == "Versus", 10, "Versus")
+    session.import_layout(TIGHT_LAYOUT)
+    wait_camera(page, session)
+    click_block(page, session, (4, 1))  # the agent's reply: every push it tries stops, each checked first
+    wait_text(page, "It tries another (1 stopped", timeout=120)
+    assert session.turns.running
+    t0 = press_at_once(page, page.get_by_role("button", name="New game"))
+    # The answer: the status says the turn is stopping (or, when it stopped at once, that it has).
+    answered = shown_at(page, "Stopping the agent's turn for New game", "The agent's turn was stopped.")
+    assert answered - t0 <= 1.0, f"New game was answered after {answered - t0:.2f} s"
+    wait_text(page, "The agent's turn was stopped.", timeout=60)
+    wait_text(page, "Moves: 0")
+    idle(session)
+    assert session.tower == Tower.initial(4) and not session.turns.running and session.moves == []
     page.close()
