@@ -721,8 +721,10 @@ def test_pybullet_games_play_the_shipped_pybullet_agent_and_say_so(tmp_path, mon
     for name in ("dqn-levels-04.safetensors", "dqn-levels-05.safetensors"):
         shutil.copy(checkpoint_dir() / name, tmp_path / name)
     ck = read_checkpoint(tmp_path / "dqn-levels-04.safetensors")
+    # As the shipped pybullet agents are: fine-tuned from the rules agent (the label reads it from the metadata).
     save_checkpoint(tmp_path / "dqn-pybullet-levels-04.safetensors", ck.net,
-                    dict(ck.metadata, trained_on="pybullet", validated_on="pybullet", validation_score=14.0))
+                    dict(ck.metadata, trained_on="pybullet", validated_on="pybullet", validation_score=14.0,
+                         fine_tuned_from="dqn-levels-04.safetensors"))
     monkeypatch.setenv("JENGA_VIZ_CHECKPOINTS", str(tmp_path))
     slot = AgentSlot()
     rules = slot.load(tmp_path / "dqn-levels-04.safetensors", "shipped dqn-levels-04.safetensors", levels=4,
@@ -769,3 +771,17 @@ def test_mode_stops_watch_within_a_second_and_says_so(make_app):
         assert "**Solo**" in p.status()
         barrier(p)
         assert len(session.moves) == n  # and it makes no more moves
+
+
+def test_watch_plays_a_game_to_the_rules_end_and_starts_another(make_app):
+    """Watch plays by the game driver: the shipped 3-level agent plays the optimum (8 moves), the
+    rules end the game there (no safe move is left), and a new game starts."""
+    app = make_app(levels=3)
+    p, session = connect(app)
+    with p:
+        p.set_value("GuiDropdownMessage", "Mode", "Watch")
+        p.wait_until(lambda: "No safe move is left after 8 moves (optimum 8)" in p.status(), 60)
+        assert not session.tower.collapsed and session.tower.is_terminal() and len(session.moves) == 8
+        p.wait_until(lambda: "Moves: 0" in p.status(), 30)  # a new game
+        p.set_value("GuiDropdownMessage", "Mode", "Solo")
+        idle(p, session, lambda: "Watch stopped." in p.status())

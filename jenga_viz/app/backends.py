@@ -56,6 +56,7 @@ class MoveOutcome:
     note: str = ""        #: e.g. where the simulation and the rules model disagreed
     peak_force_n: float = 0.0  #: a push's peak force (0 for a teleport or the rules view)
     abandoned: str = ""   #: a careful push that stopped: why (the block stays, the rules state is unchanged)
+    tapped: bool = False  #: a feel move whose careful push stopped, so the block was tapped out
 
 
 class Backend(Protocol):
@@ -266,7 +267,7 @@ class PhysicsBackend:
         if result.collapsed:
             frames += self._fall(on_frame, fps)
         # The physics decides whether the tower stood.
-        return MoveOutcome(after, bool(result.collapsed), frames, note, result.peak_force_n)
+        return MoveOutcome(after, bool(result.collapsed), frames, note, result.peak_force_n, tapped=bool(result.tapped))
 
     def _show_hand(self, move: Move, sink: FrameSink, fps: float, seconds: float = HAND_SECONDS) -> None:
         """Teleport takes the block out of the simulation at once (the seed's method: nothing

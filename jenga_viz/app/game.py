@@ -108,6 +108,17 @@ class Ending:
     winner: str | None = None  #: "you" or "the agent" in Versus
 
 
+class Chosen(NamedTuple):
+    """The agent's next try: the move (None: nothing is left to try), who chose it, and what the
+    physics check did (a line for the status, "" when nothing; ``overruled``: it played another
+    than the network's first choice)."""
+
+    move: Move | None
+    who: str
+    checked: str = ""
+    overruled: bool = False
+
+
 class MoveSinks(NamedTuple):
     """Where a move's frames and push readings go, and the simulated frames per second to ask for."""
 
@@ -165,6 +176,8 @@ class TabGame:
         self.tried: set[Move] = set()
         self.start_optimum: int | None = None
         self.start_levels = levels
+        #: Bumped by every :meth:`restart` (New game, Undo, Import, another engine, a rebuild).
+        self.restarts = 0
 
     @property
     def tower(self) -> Tower:
@@ -202,6 +215,7 @@ class TabGame:
         self.over = None
         self.note = ""
         self.tried = set()
+        self.restarts += 1
         return failed
 
     def undo_plies(self) -> int:
@@ -290,9 +304,13 @@ class TabGame:
                 return info.agent
         return self.agents.agent_info().agent
 
-    def _choose(self, versus: bool, strength: str, network: object | None,
-                view: MoveView) -> tuple[Move | None, str, str] | TurnResult:
-        """The agent's next try: (move or None, who, what the physics check did), or how the turn ends."""
+    def choose(self, role: Role, view: MoveView) -> Chosen | TurnResult:
+        """The agent's next try as ``role`` (not a block it has tried here), or how the turn ends."""
+        versus = role is Role.OPPONENT or (role is Role.HELPER and self.mode == Mode.VERSUS)
+        strength = self.strength if role is not Role.HELPER or versus else "DQN"
+        return self._choose(versus, strength, self._network(versus, strength), view)
+
+    def _choose(self, versus: bool, strength: str, network: object | None, view: MoveView) -> Chosen | TurnResult:
         if network is not None and self.physics:
             view.checking()
             try:
@@ -304,14 +322,14 @@ class TabGame:
             if choice.exhausted:  # the rest would topple: it will not
                 return TurnResult(Turn.STUCK)
             # Stuck: its best push that would only stop (a nudge that can free a block), never a topple.
-            return choice.move, "DQN, physics-checked", choice.status()
+            return Chosen(choice.move, "DQN, physics-checked", choice.status(), choice.overruled)
         if versus or strength != "DQN":
             versus_agent = self.agents.versus_agent() if versus else None
             move, who = players.opponent_move(strength, self.agents.agent_info(), self.tower, self.rng,
                                               versus_agent, self.tried)
         else:
             move, who = players.agent_move(self.agents.agent_info(), self.tower, self.rng, self.tried)
-        return move, who, ""
+        return Chosen(move, who)
 
     def agent_turn(self, role: Role, view: MoveView) -> Generator[Move | MoveResult, None, TurnResult]:
         """The agent's turn, step by step: it yields the move it chose before playing it, and the
@@ -325,16 +343,13 @@ class TabGame:
         tries at most; the Versus opponent's turn is not capped (no pass in Jenga), so the
         legal moves bound it.
         """
-        versus = role is Role.OPPONENT or (role is Role.HELPER and self.mode == Mode.VERSUS)
-        strength = self.strength if role is not Role.HELPER or versus else "DQN"
-        network = self._network(versus, strength)
         tries = len(self.tower.legal_moves()) + 1 if role is Role.OPPONENT else MAX_AGENT_TRIES
         last: MoveResult | None = None
         for _ in range(tries):
-            chosen = self._choose(versus, strength, network, view)
+            chosen = self.choose(role, view)
             if isinstance(chosen, TurnResult):
                 return TurnResult(chosen.end, last, error=chosen.error, rebuild_from=chosen.rebuild_from)
-            move, who, checked = chosen
+            move, who, checked, _ = chosen
             if move is None:  # nothing left, or every legal push here has stopped at a tight block
                 return TurnResult(Turn.STUCK if self.tried else Turn.NO_MOVE, last)
             yield move  # chosen (and checked in the physics), not played yet
@@ -369,6 +384,15 @@ class TabGame:
             self.over = Ending("No legal move is left")
         elif end in (Turn.MOVED, Turn.TRIES_RAN_OUT):
             self.note = " ".join(filter(None, [self.note, turn.checked]))
+
+    def watched_game_ended(self, stuck: bool) -> None:
+        """A game Watch played (by the game driver) is over: the agent was stuck, or the rules
+        ended it (the tower fell: the move's verdict said so; or no safe move is left)."""
+        if stuck:
+            self.over = Ending(ALL_STOPPED)
+        elif self.over is None:
+            best = "" if self.start_optimum is None else f" (optimum {self.start_optimum})"
+            self.over = Ending(f"No safe move is left after {len(self.moves)} moves{best}")
 
     # what the page shows ---------------------------------------------------------
     def status_text(self, extra: str = "") -> str:

@@ -1,8 +1,11 @@
-"""A tab's moves: yours (a click on a block), Agent move, the agent's Versus reply and Watch's moves.
+"""A tab's moves: yours (a click on a block), Agent move, the agent's Versus reply and Watch's games.
 
 Each takes the tab's lock (``turns.py``), plays through the game (``game.py``) and lets the
-tab show the result. An agent's turn runs one try at a time under the lock and lets go
-between tries, so New game, Undo and Mode can stop it (:class:`~jenga_viz.app.turns.AgentTurns`).
+tab show the result. An agent's turn runs one step at a time under the lock and lets go
+between steps, so New game, Undo and Mode can stop it (:class:`~jenga_viz.app.turns.AgentTurns`).
+Watch plays whole games with the project's one game driver (``agent/driver.py``), each of
+its moves an agent turn of the same kind. (Agent move and the Versus reply are one move of a
+game the person plays too, so they are turns of their own, not driver games.)
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ import threading
 import time
 from collections.abc import Callable
 
+from jenga_viz.agent.driver import Choice, Played, play_game
 from jenga_viz.app.display import MoveDisplay
 from jenga_viz.app.game import Mode, Role, TabGame, Turn, TurnResult
 from jenga_viz.app.turns import Tab
@@ -105,18 +109,83 @@ class TabMoves:
         self._refresh()
         return turn
 
-    def watch_step(self, stop: threading.Event) -> bool:
-        """One Watch move (False: the tab was busy; the runner tries again)."""
-        lock = self.tab.lock
-        if not lock.acquire(timeout=0.5):
-            return False
-        if self.tab.turns.running:  # a turn still stopping: not ours to play in
-            lock.release()
-            return stop.wait(0.1) and False
+    def watch_game(self, stop: threading.Event, pause: Callable[[], float]) -> bool:
+        """Watch: the agent plays the game on from where it stands, by the game driver
+        (``agent/driver.py``), ``pause()`` seconds before each move. True when the game ended;
+        False when Watch stopped, or New game, Undo or a rebuild started another game meanwhile."""
+        game = self.game
+        start = game.restarts
+        world = _WatchedGame(self, lambda: stop.is_set() or game.restarts != start)
         try:
-            with self.tab.turns.turn() as turn_stop:
-                if not stop.is_set() and self.game.over is None:
-                    self.agent_turn(Role.WATCHER, turn_stop)
+            record = play_game(world, world.choose, "solo", stop=lambda: stop.wait(pause()) or world.left())
+        except _Left:
+            return False
         finally:
-            lock.release_if_mine()
+            world.let_go()
+        with self.tab.lock:
+            if record.stopped or world.left():
+                return False
+            game.watched_game_ended(record.stuck)
+            self._refresh()
         return True
+
+
+class _Left(Exception):
+    """The watched game is left: Watch stopped, another game started, or the world was rebuilt."""
+
+
+class _WatchedGame:
+    """The page's game as the driver's world and policy: each move is chosen and played under the
+    tab's lock, as one agent turn (New game, Undo and Mode stop it between the two)."""
+
+    def __init__(self, moves: TabMoves, left: Callable[[], bool]) -> None:
+        self.m, self.left = moves, left
+        self._turn: threading.Event | None = None
+        self._who, self._checked = "", ""
+
+    @property
+    def tower(self) -> Tower:
+        return self.m.game.tower
+
+    def _take(self) -> None:
+        tab = self.m.tab
+        while not tab.lock.acquire(timeout=0.5):
+            if self.left():
+                raise _Left
+        self._turn = tab.turns.begin()
+        if self.left():
+            raise _Left
+
+    def let_go(self) -> None:
+        if self._turn is not None:
+            self._turn = None
+            self.m.tab.turns.end()
+        self.m.tab.lock.release_if_mine()
+
+    def choose(self, tower: Tower, tried: frozenset[Move]) -> Choice:
+        """The agent's move (``tried``: the driver's; the game keeps the same record of them)."""
+        self._take()
+        chosen = self.m.game.choose(Role.WATCHER, self.m.display)
+        if isinstance(chosen, TurnResult):
+            if chosen.end is Turn.FAILED:
+                self.m._rebuild(chosen.error, chosen.rebuild_from)
+                raise _Left
+            return Choice(None)  # stuck: nothing is left to try
+        self._who, self._checked = chosen.who, chosen.checked
+        return Choice(chosen.move, chosen.overruled)
+
+    def play(self, move: Move) -> Played:
+        assert self._turn is not None
+        if self._turn.is_set():  # stopped between its choice and its move: nothing is played
+            raise _Left
+        game = self.m.game
+        result = game.play(move, f"the agent ({self._who})", self.m.display)
+        if result.error is not None:
+            self.m._rebuild(result.error, result.before)
+            raise _Left
+        if result.made and self._checked:
+            game.note = " ".join(filter(None, [game.note, self._checked]))
+            self.m._refresh()
+        self.let_go()
+        out = result.outcome
+        return Played(out.tower, out.collapsed, result.stopped, out.tapped)

@@ -78,7 +78,7 @@ class GameSession:
                                    self._after_move)
         self.timing = self.display.timing
         self.play = TabMoves(self.game, self.tab, self.display, self.notify, self._refresh, self._simulation_failed)
-        self.watch = WatchRunner(self.play.watch_step, lambda: self.game.over is not None, self._watch_restart,
+        self.watch = WatchRunner(lambda stop: self.play.watch_game(stop, self.watch.pause), self._watch_restart,
                                  lambda: self.speed, alive, name)
         self._wire(self.panels)
         self._start(Tower.initial(cfg.levels), self._claim_engine(cfg.physics))

@@ -79,17 +79,25 @@ class AgentTurns:
         stop = self._stop
         return self.running and stop is not None and stop.is_set()
 
-    @contextlib.contextmanager
-    def turn(self) -> Iterator[threading.Event]:
-        """Mark an agent turn as running; yields its stop flag."""
+    def begin(self) -> threading.Event:
+        """Mark an agent turn as running; returns its stop flag. :meth:`end` it."""
         with self._guard:
             stop = self._stop = threading.Event()
             self._done.clear()
+        return stop
+
+    def end(self) -> None:
+        with self._guard:
+            self._done.set()
+
+    @contextlib.contextmanager
+    def turn(self) -> Iterator[threading.Event]:
+        """An agent turn as a block: :meth:`begin` and :meth:`end`; yields its stop flag."""
+        stop = self.begin()
         try:
             yield stop
         finally:
-            with self._guard:
-                self._done.set()
+            self.end()
 
     def stop(self, wait: float = STOP_WAIT_S) -> bool:
         """Ask the running turn to stop and wait for it; True once none runs (at once if none did)."""

@@ -1,26 +1,24 @@
-"""Watch mode's runner: a thread on which the agent plays on its own, starting anew when a game ends."""
+"""Watch mode's runner: a thread on which the agent plays game after game on its own."""
 
 from __future__ import annotations
 
 import threading
 from collections.abc import Callable
 
-#: Seconds (at speed 1) between the agent's moves, and before a finished game starts anew.
+#: Seconds (at speed 1) before each of the agent's moves, and before a finished game starts anew.
 MOVE_PAUSE_S, RESTART_PAUSE_S = 0.6, 2.5
 
 
 class WatchRunner:
-    """Runs ``step(stop)`` over and over until stopped, with a pause between steps scaled by ``speed()``.
-
-    ``step`` plays one agent move (False: the tab was busy, try again at once); when
-    ``is_over()`` after a pause, ``restart(stop)`` starts a new game. Stopping is quick: the
-    pauses wait on the stop flag, and a move in flight is the step's to end (``turns.py``).
+    """Runs ``play(stop)`` (one game, played by the game driver: True when it ended, False when it
+    was left) until stopped; after a game that ended it waits and calls ``restart(stop)``. The
+    pauses scale with ``speed()``. Stopping is quick: the pauses wait on the stop flag, and a move
+    in flight is an agent turn that New game, Undo and Mode stop (``turns.py``).
     """
 
-    def __init__(self, step: Callable[[threading.Event], bool], is_over: Callable[[], bool],
-                 restart: Callable[[threading.Event], None], speed: Callable[[], float],
-                 alive: Callable[[], bool], name: str) -> None:
-        self._step, self._is_over, self._restart = step, is_over, restart
+    def __init__(self, play: Callable[[threading.Event], bool], restart: Callable[[threading.Event], None],
+                 speed: Callable[[], float], alive: Callable[[], bool], name: str) -> None:
+        self._play, self._restart = play, restart
         self._speed, self._alive, self._name = speed, alive, name
         self._stop = threading.Event()
         self.thread: threading.Thread | None = None
@@ -28,6 +26,10 @@ class WatchRunner:
     @property
     def running(self) -> bool:
         return self.thread is not None and self.thread.is_alive() and not self._stop.is_set()
+
+    def pause(self) -> float:
+        """Seconds to wait before the agent's next move."""
+        return MOVE_PAUSE_S / self._speed()
 
     def start(self) -> None:
         self.stop()
@@ -41,9 +43,5 @@ class WatchRunner:
 
     def _loop(self, stop: threading.Event) -> None:
         while not stop.is_set() and self._alive():
-            if not self._step(stop):
-                continue
-            if stop.wait(MOVE_PAUSE_S / self._speed()):
-                break
-            if self._is_over() and not stop.wait(RESTART_PAUSE_S / self._speed()):
+            if self._play(stop) and not stop.wait(RESTART_PAUSE_S / self._speed()):
                 self._restart(stop)
