@@ -11,7 +11,7 @@ action does (pgx style: the game logic apart from the wrappers).
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, SupportsFloat
+from typing import Any, SupportsFloat
 
 import gymnasium
 import numpy as np
@@ -70,28 +70,14 @@ def _check_options(options: object) -> dict[str, Any]:
                          f"got {type(options).__name__}")
     return options
 
-class Outcome(NamedTuple):
-    """What one action did to a :class:`_Game`."""
-
-    #: the action was not a legal move (nothing changed on the board)
-    illegal: bool
-    #: the tower fell (toppling move, or illegal action scored as a fall)
-    fell: bool
-    #: the tower stands and no move is left that keeps it standing
-    goal: bool
-    #: why the episode ended: the fall reason, the illegal-action reason, or None
-    reason: str | None
+#: What one action did to a :class:`_Game`: why it was not a legal move (None when it was: then the
+#: board changed), and the rules' solo verdict (an illegal action scores as a fall, for its reason).
+Step = tuple[str | None, SoloOutcome]
+_STOOD: Step = (None, SOLO_GOES_ON)
 
 
-_STOOD = Outcome(False, False, False, None)
-
-
-def _legal(verdict: SoloOutcome, fell_reason: str | None = None) -> Outcome:
-    """The :class:`Outcome` of a legal move, from the rules' solo verdict (``fell_reason``: the
-    physics' words for a fall)."""
-    if verdict is SOLO_GOES_ON:
-        return _STOOD
-    return Outcome(False, verdict.fell, verdict.goal, fell_reason or verdict.reason if verdict.fell else None)
+def _illegal(reason: str) -> Step:
+    return reason, SoloOutcome(True, True, False, reason)
 
 
 class _Game:
@@ -193,16 +179,17 @@ class _Game:
             return None
         return self.tower.forbidden_reason(move_from_action(a, self.h_max)) or f"action {action} is not legal here"
 
-    def step_rules(self, action: Any) -> Outcome:
+    def step_rules(self, action: Any) -> Step:
         """Play ``action`` under the rules model."""
         a = self.action_of(action)
         if a is None or not self.mask[a]:
-            return Outcome(True, True, False, self.illegal_reason(action))
+            return _illegal(self.illegal_reason(action) or f"action {action!r} is not legal here")
         move = move_from_action(a, self.h_max)
         before = self.tower
         after = before.play(move)  # the mask said legal, so this validates once and cannot raise
         self.apply(before, after, move[0])
-        return _legal(solo_outcome(after))
+        verdict = solo_outcome(after)
+        return _STOOD if verdict is SOLO_GOES_ON else (None, verdict)
 
     def apply(self, before: Tower, after: Tower, level: int) -> None:
         """Record the move ``before -> after`` that pulled from ``level``."""
@@ -374,17 +361,14 @@ class JengaEnv(gymnasium.Env):
             # Gymnasium leaves this undefined; answer like an illegal action, changing nothing.
             return game.observe(), self._fell_reward, True, False, self._info(
                 True, True, False, "the episode is over: call reset()")
-        if self._rules:
-            out = game.step_rules(action)
-        else:
-            out = self._step_physics(action)
+        illegal, out = game.step_rules(action) if self._rules else self._step_physics(action)
         if out.fell:
             r = self._fell_reward
             self._over = True
         else:
             r = seed_reward(game.tower, game.moves, out.goal, self.reward_config)
             self._over = out.goal
-        return game.observe(), r, self._over, False, self._info(out.illegal, out.fell, out.goal, out.reason)
+        return game.observe(), r, self._over, False, self._info(illegal is not None, out.fell, out.goal, out.reason)
 
     def render(self) -> str | None:
         if self.render_mode == "ansi":
@@ -406,11 +390,11 @@ class JengaEnv(gymnasium.Env):
         seed = int(self.np_random.integers(0, 2**31 - 1))
         self._sim = PhysicsTower.from_tower(tower, seed=seed, variation=self._variation)
 
-    def _step_physics(self, action: Any) -> Outcome:
+    def _step_physics(self, action: Any) -> Step:
         game = self._game
         reason = game.illegal_reason(action)
         if reason is not None:
-            return Outcome(True, True, False, reason)
+            return _illegal(reason)
         move = game.move_of(action)
         before = game.tower
         result = self._sim.extract(move, mode=self.extraction.mode, careful=self.extraction.careful)
@@ -418,8 +402,10 @@ class JengaEnv(gymnasium.Env):
         # block is placed when the tower stood, and collapsed is the physics' call.
         after = self._sim.tower
         game.apply(before, after, move[0])
-        return _legal(solo_outcome(after, fell=result.collapsed),
-                      f"the simulated tower fell: {result.reason or after.failure}")
+        verdict = solo_outcome(after, fell=result.collapsed)
+        if verdict.fell:
+            return None, verdict._replace(reason=f"the simulated tower fell: {result.reason or after.failure}")
+        return _STOOD if verdict is SOLO_GOES_ON else (None, verdict)
 
 
 # --- two players ---------------------------------------------------------------------
@@ -535,11 +521,11 @@ class VersusEnv(AECEnv):  # type: ignore[misc,valid-type]
         if self.terminations[agent] or self.truncations[agent]:
             self._was_dead_step(action)
             return
-        out = self._game.step_rules(action)
+        illegal, _ = self._game.step_rules(action)
         self._clear_rewards()
         other = self.possible_agents[1 - self.possible_agents.index(agent)]
         # An illegal action leaves the board unchanged and its sender loses; else the rules' verdict.
-        verdict = versus_illegal(out.reason or "illegal action") if out.illegal else versus_outcome(self._game.tower)
+        verdict = versus_illegal(illegal) if illegal is not None else versus_outcome(self._game.tower)
         if verdict.over:
             loser = agent if verdict.mover_lost else other
             self.winner = other if loser == agent else agent
@@ -548,7 +534,7 @@ class VersusEnv(AECEnv):  # type: ignore[misc,valid-type]
             self.terminations = {a: True for a in self.agents}
             for a in self.agents:
                 self.infos[a] = {"winner": self.winner, "loser": loser, "reason": verdict.reason,
-                                 "illegal": out.illegal, "moves": self._game.moves}
+                                 "illegal": illegal is not None, "moves": self._game.moves}
         self.agent_selection = self._selector.next()
         self._accumulate_rewards()
 

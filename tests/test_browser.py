@@ -32,13 +32,20 @@ if not (os.path.exists(CHROMIUM) or shutil.which("chromium")):
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e '.[test]')")
 
 
-@pytest.fixture(scope="module")
-def app():
+def served(**config):
+    """A started app on a free port for a module's tests, stopped after them."""
     from jenga_viz.app.server import start_on_free_port
 
-    a = start_on_free_port(levels=18, physics="pybullet")
-    yield a
-    a.stop()
+    a = start_on_free_port(**config)
+    try:
+        yield a
+    finally:
+        a.stop()
+
+
+@pytest.fixture(scope="module")
+def app():
+    yield from served(levels=18, physics="pybullet")
 
 
 @pytest.fixture(scope="module")
@@ -276,11 +283,7 @@ def test_clicks_during_a_preview_still_play(app, browser):
 
 @pytest.fixture(scope="module")
 def push_app():
-    from jenga_viz.app.server import start_on_free_port
-
-    a = start_on_free_port(levels=12, physics="pybullet", extract="push")
-    yield a
-    a.stop()
+    yield from served(levels=12, physics="pybullet", extract="push")
 
 
 def test_a_push_draws_the_pusher_and_shows_the_peak_force(push_app, browser):
@@ -341,12 +344,8 @@ def test_the_camera_keeps_a_growing_tower_in_view_until_the_user_moves_it(app, b
 @pytest.fixture(scope="module")
 def pybullet_train_app(tmp_path_factory):
     """``serve --train --train-physics pybullet --levels 5``, with the command's own training options."""
-    from jenga_viz.app.server import start_on_free_port
-
-    a = start_on_free_port(levels=5, physics="pybullet", train=True, train_physics="pybullet",
-                           train_dir=tmp_path_factory.mktemp("pybullet-train"))
-    yield a
-    a.stop()
+    yield from served(levels=5, physics="pybullet", train=True, train_physics="pybullet",
+                      train_dir=tmp_path_factory.mktemp("pybullet-train"))
 
 
 @pytest.mark.slow
@@ -498,11 +497,7 @@ TIGHT_LAYOUT = "111 111 011 101 010 010"
 
 @pytest.fixture(scope="module")
 def tight_app():
-    from jenga_viz.app.server import start_on_free_port
-
-    a = start_on_free_port(levels=4, physics="pybullet", extract="push")
-    yield a
-    a.stop()
+    yield from served(levels=4, physics="pybullet", extract="push")
 
 
 def test_new_game_answers_within_a_second_during_a_stuck_versus_turn(tight_app, browser):
