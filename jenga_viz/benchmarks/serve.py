@@ -31,8 +31,7 @@ from typing import Any
 
 from jenga_viz.benchmarks.load import ServerProcess
 from jenga_viz.benchmarks.procfs import tree_cpu_seconds
-from jenga_viz.commands.args import seed_type
-from jenga_viz.extraction import EXTRACT_MODES
+from jenga_viz.commands.args import EXTRACT_METAVAR, seed_type, extract_type
 
 POSE = ("SetPositionMessage", "SetOrientationMessage")
 
@@ -42,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--levels", type=int, default=18, help="tower levels (default 18)")
     parser.add_argument("--physics", choices=("pybullet", "rules"), default="pybullet",
                         help="engine the served game uses (default pybullet)")
-    parser.add_argument("--extract", choices=EXTRACT_MODES, default="teleport")
+    parser.add_argument("--extract", type=extract_type, metavar=EXTRACT_METAVAR, default="teleport")
     parser.add_argument("--moves", type=int, default=8, help="safe moves to time (default 8)")
     parser.add_argument("--seed", type=seed_type(), default=0, help="seed for choosing moves (default 0)")
 

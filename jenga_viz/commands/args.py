@@ -34,3 +34,17 @@ MAX_SEED = 2**32 - 1
 def seed_type() -> Callable[[str], int]:
     """``--seed`` as a whole number in ``0..MAX_SEED``."""
     return bounded_int("seed", 0, MAX_SEED)
+
+
+def extract_type(text: str) -> str:
+    """``--extract``: a way a block comes out, refused with :meth:`Extraction.of`'s one message."""
+    from jenga_viz.extraction import Extraction
+
+    try:
+        return Extraction.of(text).mode
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+#: ``--extract``'s choices as its help shows them.
+EXTRACT_METAVAR = "{teleport,push,tap,feel}"

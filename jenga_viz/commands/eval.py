@@ -17,8 +17,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from jenga_viz.commands.args import seed_type
-from jenga_viz.physics_preview import EXTRACT_MODES
+from jenga_viz.commands.args import EXTRACT_METAVAR, seed_type, extract_type
 
 
 #: More games than this is a typo (greedy rules games repeat; a pybullet game takes seconds).
@@ -44,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--levels", required=True, help="tower height, or a range such as 3-18")
     parser.add_argument("--checkpoint", type=Path, default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules")
-    parser.add_argument("--extract", choices=EXTRACT_MODES, default=None,
+    parser.add_argument("--extract", type=extract_type, metavar=EXTRACT_METAVAR, default=None,
                         help="solo, pybullet: how blocks come out (default teleport; push: a slow push, careful "
                              "unless --no-careful; tap: a quick push at 2 m/s; feel: a careful push, and a tap when it "
                              "stops)")

@@ -8,8 +8,7 @@ import sys
 import threading
 from pathlib import Path
 
-from jenga_viz.commands.args import bounded_int
-from jenga_viz.extraction import EXTRACT_MODES
+from jenga_viz.commands.args import EXTRACT_METAVAR, bounded_int, extract_type
 
 #: glibc's mallopt(M_ARENA_MAX, 2): viser's and pybullet's many threads otherwise each keep a
 #: malloc arena, and a server under load grew 36-72 % in memory over a minute (bench load);
@@ -42,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder for --train's checkpoint and metrics (default: a new temporary folder)")
     parser.add_argument("--physics", choices=("pybullet", "rules"), default="pybullet",
                         help="pybullet simulates the tower; rules shows the rules engine's view (default pybullet)")
-    parser.add_argument("--extract", choices=EXTRACT_MODES, default="teleport",
+    parser.add_argument("--extract", type=extract_type, metavar=EXTRACT_METAVAR, default="teleport",
                         help="how a pulled block leaves the tower in the simulation (default teleport)")
     parser.add_argument("--physics-cap", type=bounded_int("physics-cap", 0, 64), default=4,
                         help="most tabs with a pybullet game at once; later tabs get the rules engine (default 4)")
