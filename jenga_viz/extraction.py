@@ -48,7 +48,7 @@ class Extraction(Enum):
         """The extraction called ``mode`` (``careful``: a push that stops); ``ValueError`` naming the
         problem for a name that is not one of :data:`EXTRACT_MODES`, or ``careful`` where it cannot be."""
         if not isinstance(mode, str) or mode not in EXTRACT_MODES:
-            raise ValueError(f"unknown extract mode {mode!r}: choose teleport, push, tap or feel")
+            raise ValueError(f"unknown extract mode {mode!r}: choose {', '.join(map(repr, EXTRACT_MODES))}")
         if careful and mode != "push":
             raise ValueError(f"careful=True is for push moves: {_NOT_CAREFUL[mode]}")
         return cls((mode, bool(careful) and mode == "push"))

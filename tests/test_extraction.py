@@ -32,7 +32,7 @@ def test_of_is_strict_and_chosen_reads_the_careful_box_as_the_page_does() -> Non
 def test_one_message_for_every_bad_name(bad) -> None:
     with pytest.raises(ValueError) as refused:
         Extraction.of(bad)
-    assert str(refused.value) == f"unknown extract mode {bad!r}: choose teleport, push, tap or feel"
+    assert str(refused.value) == f"unknown extract mode {bad!r}: choose 'teleport', 'push', 'tap', 'feel'"
     with pytest.raises(ValueError) as again:
         check_extract_mode(bad, False)  # the old name, kept for its importers, says the same
     assert str(again.value) == str(refused.value)

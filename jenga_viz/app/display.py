@@ -24,7 +24,9 @@ DISPLAY_FPS = 30.0
 class MoveTiming:
     """Timings of the last move played, for ``jenga-viz bench serve``."""
 
-    started: float = 0.0            #: perf_counter when the action began (click callback entry)
+    #: perf_counter when the tab's last action began (its callback's entry): a click, Agent move,
+    #: New game, Undo or Mode
+    started: float = 0.0
     first_frame: float | None = None  #: perf_counter when the first frame was sent
     frame_times: list[float] = field(default_factory=list)
     finished: float = 0.0

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import random
 import threading
+import time
 from collections.abc import Callable
 from typing import Protocol
 
@@ -265,6 +266,7 @@ class GameSession:
                       lambda v: (setattr(self, "agent_choice", v), self.agent_changed("")))
 
     def set_mode(self, mode: object) -> None:
+        self.timing.started = time.perf_counter()
         self._setting(settings.mode, mode, self.panels.mode, self.mode.value, self._switch_mode)
 
     def _switch_mode(self, mode: Mode) -> None:
@@ -323,7 +325,7 @@ class GameSession:
 
     # game controls ----------------------------------------------------------------
     def new_game(self, levels: object, physics: object, extract: object) -> None:
-        stopping = self.turns.running
+        self.timing.started, stopping = time.perf_counter(), self.turns.running
         if not self.tab.take_after_turn("New game"):
             return
         try:
@@ -348,7 +350,7 @@ class GameSession:
             self._refresh()
 
     def undo(self) -> None:
-        stopping = self.turns.running
+        self.timing.started, stopping = time.perf_counter(), self.turns.running
         if not self.tab.take_after_turn("Undo"):
             return
         try:
