@@ -376,11 +376,23 @@ def test_the_page_trains_on_pybullet_in_a_child_process_and_agent_move_stays_qui
 
 # --- what the agent thinks, and a page that always answers ---------------------------------------
 
-def press_at_once(page, locator) -> float:
-    """Press ``locator`` with raw mouse events (no waiting for it to be still, which takes seconds
-    of software rendering on a busy machine); returns the perf_counter just before the press."""
-    locator.scroll_into_view_if_needed()
-    box = locator.bounding_box()
+def press(page, locator, at_once: bool = False) -> float:
+    """Click ``locator`` as a person does; returns the perf_counter just before the click. What the
+    page answers is timed from when the server gets it: the browser's own wait before it sends a
+    click takes seconds of software rendering on a busy machine. ``at_once``: first wait until the
+    element stands still on screen, then press it with raw mouse events (no wait after the check)."""
+    if not at_once:
+        t0 = time.perf_counter()
+        locator.click(timeout=60_000)
+        return t0
+    locator.scroll_into_view_if_needed(timeout=60_000)
+    box = None
+    for _ in range(100):  # an opening dropdown grows into place: the same box two frames running
+        drawn(page)
+        now = locator.bounding_box()
+        if box is not None and now == box:
+            break
+        box = now
     page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
     t0 = time.perf_counter()
     page.mouse.down()
@@ -395,7 +407,7 @@ def choose(page, label: str, option: str, ready=lambda: True) -> float:
     item = page.get_by_role("option", name=option, exact=True)
     item.wait_for(timeout=60_000)
     wait_for(ready, 60, f"the moment to choose {option}")
-    return press_at_once(page, item)
+    return press(page, item, at_once=True)
 
 
 def shown_at(page, *texts: str, timeout: float = 30.0) -> float:
@@ -483,8 +495,7 @@ def test_mode_stops_watch_within_a_second(app, browser):
     t0 = choose(page, "Mode", "Solo", ready=lambda: session.turns.running)
     shown = shown_at(page, "Watch stopped.")
     wait_for(lambda: not session.turns.running and not session.watch.thread.is_alive(), 5, "Watch to end")
-    # Timed from the moment the server got the choice (the browser's own wait before it sends a
-    # click is its own: seconds, on a busy machine with software rendering) to the page showing it.
+    # Timed from the moment the server got the choice to the page showing it (see press).
     arrived = session.timing.started
     assert t0 <= arrived <= shown and shown - arrived <= 1.0, f"Watch stopped {shown - arrived:.2f} s after Mode"
     moves = len(session.moves)
@@ -514,9 +525,9 @@ def test_new_game_answers_within_a_second_during_a_stuck_versus_turn(tight_app, 
     click_block(page, session, (4, 1))  # the agent's reply: every push it tries stops, each checked first
     wait_text(page, "It tries another (1 stopped", timeout=120)
     assert session.turns.running
-    t0 = press_at_once(page, page.get_by_role("button", name="New game"))
+    t0 = press(page, page.get_by_role("button", name="New game"))
     # The answer: the status says the turn is stopping (or, when it stopped at once, that it has),
-    # timed from the moment the server got the press (as for Mode above) to the page showing it.
+    # timed from the moment the server got the press to the page showing it (see press).
     answered = shown_at(page, "Stopping the agent's turn for New game", "The agent's turn was stopped.")
     arrived = session.timing.started
     assert t0 <= arrived <= answered and answered - arrived <= 1.0, \

@@ -411,7 +411,7 @@ class TabGame:
             lines.append(f"Last move: {fmt_move(m)} by {who}")
         if self.over:
             lines.append(f"**{self.over.text}**")
-        elif not t.has_safe_move():
+        elif t.is_terminal():
             lines.append("No safe move is left: any pull topples the tower.")
         note = " ".join(filter(None, [self.note, extra]))
         if note:
