@@ -400,14 +400,24 @@ def press(page, locator, at_once: bool = False) -> float:
     return t0
 
 
-def choose(page, label: str, option: str, ready=lambda: True) -> float:
+def choose(page, session, label: str, option: str, ready=lambda: True) -> float:
     """Pick ``option`` in the dropdown ``label`` the way a person does (open it, click the option)
-    once ``ready()`` holds; returns the perf_counter just before the option was clicked."""
-    page.get_by_label(label, exact=True).first.click(timeout=60_000)
-    item = page.get_by_role("option", name=option, exact=True)
-    item.wait_for(timeout=60_000)
-    wait_for(ready, 60, f"the moment to choose {option}")
-    return press(page, item, at_once=True)
+    once ``ready()`` holds; returns the perf_counter just before the click that reached the server.
+    While Watch plays, the panel redraws under the pointer and a click can fall between two
+    drawings of the option: then, as a person would, the choice is made again."""
+    for _ in range(5):
+        item = page.get_by_role("option", name=option, exact=True)
+        if not item.is_visible():
+            page.get_by_label(label, exact=True).first.click(timeout=60_000)
+            item.wait_for(timeout=60_000)
+        wait_for(ready, 60, f"the moment to choose {option}")
+        t0 = press(page, item, at_once=True)
+        try:
+            wait_for(lambda: session.timing.started >= t0, 3, f"the server to get {option}")
+            return t0
+        except AssertionError:
+            continue
+    raise AssertionError(f"choosing {option} in {label} never reached the server")
 
 
 def shown_at(page, *texts: str, timeout: float = 30.0) -> float:
@@ -489,10 +499,10 @@ def test_inspect_shows_a_blocks_q_value_and_rank_and_leaves_the_tower(app, brows
 def test_mode_stops_watch_within_a_second(app, browser):
     page, session = open_tab(browser, app)
     session.set_speed(1.0)
-    choose(page, "Mode", "Watch")
+    choose(page, session, "Mode", "Watch")
     wait_for(lambda: len(session.moves) >= 1, 120, "Watch's first move")
     # Solo, while the agent's next move is being chosen or played out.
-    t0 = choose(page, "Mode", "Solo", ready=lambda: session.turns.running)
+    t0 = choose(page, session, "Mode", "Solo", ready=lambda: session.turns.running)
     shown = shown_at(page, "Watch stopped.")
     wait_for(lambda: not session.turns.running and not session.watch.thread.is_alive(), 5, "Watch to end")
     # Timed from the moment the server got the choice to the page showing it (see press).
@@ -518,7 +528,7 @@ def test_new_game_answers_within_a_second_during_a_stuck_versus_turn(tight_app, 
     from jenga_viz.tower import Tower
 
     page, session = open_tab(browser, tight_app)
-    choose(page, "Mode", "Versus")
+    choose(page, session, "Mode", "Versus")
     wait_for(lambda: session.mode == "Versus", 10, "Versus")
     session.import_layout(TIGHT_LAYOUT)
     wait_camera(page, session)
