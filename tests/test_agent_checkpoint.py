@@ -394,8 +394,7 @@ def test_shipped_pybullet_agents_were_trained_and_validated_on_pybullet(levels):
     seeds neither training nor validation used; optimal on the rules from the fresh tower and from >= 99 % of
     500 random positions."""
     path = default_checkpoint(levels, physics="pybullet")
-    if not path.exists():
-        pytest.skip(f"no pybullet agent shipped for {levels} levels")
+    assert path.is_file(), f"the shipped pybullet agent for {levels} levels is missing: {path}"
     assert path.stat().st_size < 5 * 1024 * 1024
     agent = Agent.load(path, levels=levels)
     md = agent.metadata

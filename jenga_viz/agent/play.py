@@ -30,7 +30,7 @@ from jenga_viz.positions import RandomStart, random_start
 from jenga_viz.rollouts import TowerState
 from jenga_viz.agent.targets import greedy_actions
 from jenga_viz.batched import BatchedTowers
-from jenga_viz.tower import PATTERN_CENTRE_ONLY, PATTERN_SIDES_ONLY, Tower, reward_config
+from jenga_viz.tower import PATTERN_CENTRE_ONLY, PATTERN_SIDES_ONLY, VERSUS_LOSS, VERSUS_ONGOING, VERSUS_WIN, Tower, reward_config
 
 __all__ = ["GAMES", "EnvStep", "Games", "RulesGames", "PhysicsGames", "Seats", "seed_rewards", "versus_rewards",
            "q_values"]
@@ -51,7 +51,7 @@ def seed_rewards(patterns: np.ndarray, moves: np.ndarray, fell: np.ndarray, goal
 
 def versus_rewards(fell: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """The two-player outcome from the mover's view: -1 toppled, +1 the opponent has no safe move, else 0."""
-    return np.where(fell, -1.0, np.where(goal, 1.0, 0.0)).astype(np.float32)
+    return np.where(fell, VERSUS_LOSS, np.where(goal, VERSUS_WIN, VERSUS_ONGOING)).astype(np.float32)
 
 
 @torch.no_grad()

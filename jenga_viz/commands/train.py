@@ -14,7 +14,7 @@ import contextlib
 import json
 import re
 from pathlib import Path
-from jenga_viz.commands.args import seed_type
+from jenga_viz.commands.args import EXTRACT_METAVAR, check_careful, extract_type, seed_type
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ray", default=None, metavar="ADDRESS",
                         help="pybullet: run the workers as Ray actors on the cluster at ADDRESS (HOST:PORT, "
                              "ray://HOST:PORT, or local); needs pip install -e \".[cluster]\"")
-    parser.add_argument("--extract", choices=("teleport", "push", "tap", "feel"), default=None,
+    parser.add_argument("--extract", type=extract_type, metavar=EXTRACT_METAVAR, default=None,
                         help="pybullet: how blocks come out (default teleport; push: a slow push, careful unless "
                              "--no-careful; tap: a push at 2 m/s; feel: a careful push, and a tap when it stops); "
                              "validation games play the same way")
@@ -111,9 +111,7 @@ def run(args: argparse.Namespace) -> int:
     preset = args.preset or ("physics" if args.physics == "pybullet" and mode == "solo" else "tuned")
     if (args.extract is not None or args.careful is not None) and args.physics != "pybullet":
         raise ValueError("--extract and --careful move blocks in the physics: add --physics pybullet")
-    if args.careful is not None and args.extract != "push":
-        raise ValueError("--careful is for --extract push (a teleport cannot feel the tower, a tap is over before it "
-                         "answers, and feel is careful already)")
+    check_careful(args.extract, args.careful)
     if args.extract is not None:
         overrides.update(extract=args.extract, careful=args.extract == "push" and args.careful is not False)
     if args.physics == "pybullet":  # each move is a simulation: few towers, frequent checkpoints
