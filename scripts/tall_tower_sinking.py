@@ -25,7 +25,7 @@ class _Unsettled(PhysicsTower):
     def _settle(self, max_seconds, hand, on_frame=None, fps=30.0, early_stop=True) -> SettleResult:
         if not self._built:
             self._built = True
-            self._rest = self._positions_orns()
+            self._world.rest = self._world.positions_orns()
             return SettleResult(collapsed=False, max_drift_mm=0.0)
         return super()._settle(max_seconds, hand, on_frame, fps, early_stop)
 
