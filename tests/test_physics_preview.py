@@ -276,16 +276,18 @@ def test_taps_leave_a_fresh_tower_where_slow_pushes_drag_it() -> None:
 
 
 def test_the_checked_move_does_not_depend_on_how_many_are_previewed_at_once():
-    # 12 levels, seed 0, careful pushes: the shipped agent's first choice (6, 0) is a tight block.
+    # 12 levels, seed 4, careful pushes: the shipped agent's first four choices are tight blocks
+    # (their pushes stop), so one preview at a time takes five rounds and four at a time two.
     from jenga_viz.agent.api import Agent, default_checkpoint
     from jenga_viz.agent.checked import TowerPreviews, checked_move
 
     agent = Agent.load(default_checkpoint(12), levels=12)
-    with PhysicsTower.from_tower(Tower.initial(12), seed=0) as pt:
+    first = agent.best_move(Tower.initial(12))
+    with PhysicsTower.from_tower(Tower.initial(12), seed=4) as pt:
         game = TowerPreviews(pt, mode="push", careful=True)
         one_at_a_time = checked_move(agent, game, top=1)
         four_at_a_time = checked_move(agent, game, top=4)
-    assert one_at_a_time.overruled and one_at_a_time.first_choice == (6, 0)
-    assert one_at_a_time.previews[(6, 0)].abandoned
+    assert one_at_a_time.overruled and one_at_a_time.first_choice == first
+    assert one_at_a_time.previews[first].abandoned and one_at_a_time.rank >= 2, one_at_a_time.rank
     assert (one_at_a_time.move, one_at_a_time.rank) == (four_at_a_time.move, four_at_a_time.rank)
     assert "overruled the network" in one_at_a_time.status()

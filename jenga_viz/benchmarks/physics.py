@@ -230,6 +230,17 @@ def agreement_study(games: int, levels: int, seed: int, policy: str = "legal", e
 
 
 def run(args: argparse.Namespace) -> int:
+    _check(args)
+    out = _measure(args)
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        _print(out, args)
+    return 0
+
+
+def _check(args: argparse.Namespace) -> None:
+    """Bad counts and heights: one message, before anything is simulated."""
     for name in ("games", "safe_games", "longest_games", "levels", "tall_levels", "moves", "push_moves"):
         value = getattr(args, name)
         least = 0 if name.endswith("games") else 1
@@ -241,6 +252,10 @@ def run(args: argparse.Namespace) -> int:
 
     if max(args.levels, args.tall_levels) > MAX_LEVELS:
         raise ValueError(f"--levels and --tall-levels must be at most {MAX_LEVELS} (a physics tower's limit)")
+
+
+def _measure(args: argparse.Namespace) -> dict:
+    """Every timing and the agreement studies, as the JSON reports them."""
     import pybullet
 
     from ..physics import RECIPE
@@ -259,7 +274,7 @@ def run(args: argparse.Namespace) -> int:
                if n]
     deep = [s for s in studies if s["policy"] != "legal"]
     deep_moves = sum(s["moves"] for s in deep)
-    out = {
+    return {
         "machine": {**machine(), "platform": platform.platform(), "pybullet_api": pybullet.getAPIVersion(),
                     "load_avg_before": load_before, "load_avg_after": os.getloadavg()},
         "recipe": RECIPE.name,
@@ -284,19 +299,20 @@ def run(args: argparse.Namespace) -> int:
         "deep_agreement": (sum(s["zwick_agreement"] * s["moves"] for s in deep) / deep_moves) if deep_moves else None,
         "agreement": studies,
     }
-    if args.json:
-        print(json.dumps(out, indent=2))
-        return 0
-    m = out["machine"]
+
+
+def _print(out: dict, args: argparse.Namespace) -> None:
+    """The human-readable report of :func:`_measure`'s figures."""
+    m, preview, studies = out["machine"], out["preview"], out["agreement"]
     print(f"machine: {m['nproc']} CPUs ({m['cpu_model']}), load {m['load_avg_before'][0]:.1f} -> "
           f"{m['load_avg_after'][0]:.1f}; recipe {out['recipe']!r}")
     print(f"teleport move incl. settle ({args.levels} levels): median {out['teleport_move_s']:.3f} s "
-          f"over {len(teleport)} moves (goal <= 0.25 s); CPU {out['teleport_move_cpu_s']:.3f} s")
+          f"over {len(out['teleport_move_s_all'])} moves (goal <= 0.25 s); CPU {out['teleport_move_cpu_s']:.3f} s")
     print(f"teleport move incl. settle ({args.tall_levels} levels): median {out['tall_teleport_move_s']:.3f} s "
           f"(goal <= 0.5 s); CPU {out['tall_teleport_move_cpu_s']:.3f} s")
-    print(f"push move incl. settle: median {out['push_move_s']:.3f} s over {len(push)} moves; "
+    print(f"push move incl. settle: median {out['push_move_s']:.3f} s over {len(out['push_move_s_all'])} moves; "
           f"CPU {out['push_move_cpu_s']:.3f} s")
-    print(f"tap move incl. settle: median {out['tap_move_s']:.3f} s over {len(tap)} moves; "
+    print(f"tap move incl. settle: median {out['tap_move_s']:.3f} s over {len(out['tap_move_s_all'])} moves; "
           f"CPU {out['tap_move_cpu_s']:.3f} s")
     print(f"simulated s per wall s at 30 frames/s, {args.tall_levels} levels: {out['sim_per_wall_30fps']:.2f} playing "
           f"moves (goal >= 1), {out['sim_per_wall_30fps_awake']:.2f} with every block awake")
@@ -315,6 +331,5 @@ def run(args: argparse.Namespace) -> int:
             print(f"  disagree: {d['layout']} move {tuple(d['move'])}: pybullet {'fell' if d['pybullet_fell'] else 'stood'}"
                   f", zwick {'fell' if d['zwick_fell'] else 'stood'}, com {'fell' if d['com_fell'] else 'stood'}"
                   + (f" ({d['reason']})" if d["reason"] else ""))
-    if deep_moves:
+    if out["deep_agreement"] is not None:
         print(f"deep-game agreement (safe and longest games): {out['deep_agreement']:.2%} per move (goal >= 99 %)")
-    return 0
