@@ -488,11 +488,13 @@ def test_inspect_shows_a_blocks_q_value_and_rank_and_pulls_nothing(make_app):
     with p:
         start = session.tower
         q = app.agents.get().agent.q_values(start)
-        second = sorted(q, key=lambda m: -q[m])[1]
+        # The best move below the top value (equal values share a rank: the agent may tie its best).
+        second = max((m for m in q if q[m] < max(q.values())), key=lambda m: q[m])
+        rank = 1 + sum(v > q[second] for v in q.values())
         p.set_value("GuiCheckboxMessage", "Inspect", True)
         p.wait_until(lambda: session.overlays.inspect_on, 5)
         p.click_node(block_name(session, second))
-        want = f"Q-value {q[second]:.3f} · rank 2 of {len(q)} legal moves"
+        want = f"Q-value {q[second]:.3f} · rank {rank} of {len(q)} legal moves"
         p.wait_until(lambda: any(want in t for t in p.markdown()), 10)
         p.click_node(block_name(session, (5, 1)))  # the top level: no Q-value, and still nothing pulled
         p.wait_until(lambda: any("Not a legal move: level 5 is the top level." in t for t in p.markdown()), 10)
@@ -598,6 +600,44 @@ def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
         app.trainer.out.write_bytes(b"damaged")
         app.new_checkpoint(app.trainer.out, {})
         assert app.agents.get() is before and app.agents.latest() is before_latest
+
+
+def test_training_starts_from_the_page_of_a_server_started_without_train(make_app, tmp_path):
+    """Start training in the Training panel: the server's one trainer learns the tab's height on the
+    world chosen; the curve and the checkpoint line follow as with --train; a second start, or a
+    world the page does not offer, is refused with a notification and nothing changes."""
+    app = make_app(levels=4, train_dir=tmp_path,
+                   train_options=(("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
+    p, session = connect(app)
+    with p:
+        assert app.trainer is None
+        p.wait_until(lambda: any("not running" in t and "Start training" in t for t in p.markdown()), 10)
+        since = p.mark()
+        p.set_value("GuiDropdownMessage", "Train on", "nonsense")  # not one the page offers
+        p.press("Start training")
+        wait_notification(p, "Train on not changed", since)
+        assert app.trainer is None
+        p.set_value("GuiDropdownMessage", "Train on", "rules")
+        p.press("Start training")
+        p.wait_until(lambda: app.trainer is not None, 10)
+        trainer = app.trainer
+        assert (trainer.levels, trainer.physics) == (4, "rules") and trainer.out.parent == tmp_path
+        assert trainer.wait_for_checkpoints(2, 60), trainer.text()
+        p.wait_until(lambda: any("Latest trainer checkpoint: step" in t for t in p.markdown()), 10)
+        p.wait_until(lambda: len(session.panels.plot.data[0]) >= 1, 10)
+        assert session.panels.start_training.disabled and not session.panels.pause.disabled
+        # A second start (another tab, or this one's request on the wire) is refused; the trainer stays.
+        since = p.mark()
+        session.start_training("pybullet")
+        wait_notification(p, "Training not started", since)
+        assert app.trainer is trainer and trainer.physics == "rules"
+        p.press("Pause training")
+        p.wait_until(lambda: trainer.paused and not trainer.running, 20)
+        # A tab that connects now sees the trainer's line and its paused buttons.
+        q, later = connect(app)
+        with q:
+            q.wait_until(lambda: any("Training" in t and "checkpoints" in t for t in q.markdown()), 10)
+            assert later.panels.start_training.disabled and not later.panels.resume.disabled
 
 
 def test_the_page_keeps_the_best_validated_agent(tmp_path):

@@ -339,6 +339,39 @@ def test_the_camera_keeps_a_growing_tower_in_view_until_the_user_moves_it(app, b
     page.close()
 
 
+# --- Start training from a page served without --train -------------------------------------
+
+@pytest.fixture(scope="module")
+def untrained_app(tmp_path_factory):
+    """``serve --levels 4 --physics rules`` (no --train), with quick validations for the test."""
+    yield from served(levels=4, physics="rules", train_dir=tmp_path_factory.mktemp("page-train"),
+                      train_options=(("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
+
+
+def test_start_training_in_the_page_brings_checkpoints_and_draws_their_curve(untrained_app, browser):
+    app = untrained_app
+    page, session = open_tab(browser, app)
+    wait_text(page, "Training: not running", timeout=30)
+    plot = page.locator(".uplot").first
+    plot.scroll_into_view_if_needed()
+    empty = plot.screenshot()
+    press(page, page.get_by_role("button", name="Start training"))
+    wait_for(lambda: app.trainer is not None, 10, "the trainer to start")
+    wait_for(lambda: app.trainer.checkpoints >= 2, 120, "two checkpoints")
+    wait_text(page, "checkpoints; last validation", timeout=30)  # the training line
+    wait_text(page, "Latest trainer checkpoint: step", timeout=30)  # the hot reload
+    assert session.panels.plot.title == "Validation moves on rules vs games"
+    # The curve: the plot the browser draws changes once it has validations to draw.
+    deadline = time.monotonic() + 20
+    while plot.screenshot() == empty:
+        assert time.monotonic() < deadline, "the page's plot never drew the validations"
+        time.sleep(0.5)
+    assert page.get_by_role("button", name="Start training").is_disabled()
+    press(page, page.get_by_role("button", name="Pause training"))
+    wait_for(lambda: app.trainer.paused and not app.trainer.running, 30, "the trainer to pause")
+    page.close()
+
+
 # --- the page's trainer on the physical game (issue 14) --------------------------------------
 
 @pytest.fixture(scope="module")
@@ -482,8 +515,10 @@ def test_inspect_shows_a_blocks_q_value_and_rank_and_leaves_the_tower(app, brows
     before = session.tower
     q = session.agent_info().agent.q_values(before)
     ranked = sorted(q, key=lambda m: -q[m])
-    # A block whose face the camera sees: every block of an even level, slot 0 of an odd one.
-    k, move = next((k, m) for k, m in enumerate(ranked) if k > 0 and (m[0] % 2 == 0 or m[1] == 0))
+    # A block below the agent's best value (equal values share a rank) whose face the camera sees:
+    # every block of an even level, slot 0 of an odd one.
+    move = next(m for m in ranked if q[m] < q[ranked[0]] and (m[0] % 2 == 0 or m[1] == 0))
+    k = sum(v > q[move] for v in q.values())  # its rank, less one
     page.get_by_text("Inspect", exact=True).first.click()
     wait_for(lambda: session.overlays.inspect_on, 10, "Inspect to be on")
     click_block(page, session, move)

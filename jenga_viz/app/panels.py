@@ -13,9 +13,14 @@ import numpy as np
 from jenga_viz.app.backends import PHYSICS, RULES
 from jenga_viz.app.config import AGENT_CHOICES, MAX_LEVELS, MIN_LEVELS, MODES
 from jenga_viz.app.players import STRENGTHS
+from jenga_viz.app.training import TRAIN_PHYSICS
 from jenga_viz.extraction import EXTRACT_MODES
 
-__all__ = ["Panels", "MODES", "MIN_LEVELS", "MAX_LEVELS"]
+__all__ = ["Panels", "MODES", "MIN_LEVELS", "MAX_LEVELS", "NOT_TRAINING"]
+
+#: The training line of a server that does not train (yet).
+NOT_TRAINING = ("**Training**: not running. Choose what to train on and press Start training: a DQN learns "
+                "this tab's height from scratch, and every tab plays each better checkpoint.")
 
 
 class Panels:
@@ -71,21 +76,30 @@ class Panels:
             self.import_ = gui.add_button("Import", hint="Start a game from the position in the Layout box")
         with gui.add_folder("Agent"):
             self.agent_info = gui.add_markdown("")
-            self.plot = None
-            self.pause = self.resume = self.agent_choice = None
-            if training:
-                self.agent_choice = gui.add_dropdown(
-                    "Play with", AGENT_CHOICES, initial_value="best",
-                    hint="best: the best validated agent so far (shipped or trained); latest: the trainer's "
-                         "newest checkpoint")
-                self.train_info = gui.add_markdown("Training: starting…")
-                self.plot = gui.add_uplot(
-                    (np.zeros(0), np.zeros(0)),
-                    ({"label": "games"}, {"label": f"validation moves ({train_physics})", "stroke": "#b5651d",
-                                          "width": 2}),
-                    title=f"Validation moves on {train_physics} vs games", aspect=1.6)
-                self.pause = gui.add_button("Pause training")
-                self.resume = gui.add_button("Resume training", disabled=True)
+            # The training controls are always there: a page started without --train can start
+            # the trainer (Start training), and every tab then shows its curve.
+            self.agent_choice = gui.add_dropdown(
+                "Play with", AGENT_CHOICES, initial_value="best",
+                hint="best: the best validated agent so far (shipped or trained); latest: the trainer's "
+                     "newest checkpoint")
+            self.train_info = gui.add_markdown("Training: starting…" if training else NOT_TRAINING)
+            series, title = self._plot_labels(train_physics)
+            self.plot = gui.add_uplot((np.zeros(0), np.zeros(0)), series, title=title, aspect=1.6)
+            self.train_on = gui.add_dropdown("Train on", TRAIN_PHYSICS, initial_value=train_physics,
+                                             disabled=training,
+                                             hint="rules: the exact rules engine (fast); pybullet: the physics, "
+                                                  "in a child process")
+            self.start_training = gui.add_button("Start training", disabled=training,
+                                                 hint="Train a DQN from scratch in the background at this "
+                                                      "tab's height; the page plays each better checkpoint")
+            self.pause = gui.add_button("Pause training", disabled=not training)
+            self.resume = gui.add_button("Resume training", disabled=True)
+
+    @staticmethod
+    def _plot_labels(physics: str) -> tuple[tuple[dict, dict], str]:
+        """The training plot's series and title for a trainer on ``physics``."""
+        series = ({"label": "games"}, {"label": f"validation moves ({physics})", "stroke": "#b5651d", "width": 2})
+        return series, f"Validation moves on {physics} vs games"
 
     def show_q(self, legend: str | None, top: str) -> None:
         if legend is None:
@@ -122,11 +136,15 @@ class Panels:
         self.hint_text.content = text
         self.hint_text.visible = bool(text)
 
-    def set_training(self, text: str, games: list[float], scores: list[float], paused: bool) -> None:
-        if self.plot is None:
-            return
+    def set_training(self, text: str, games: list[float], scores: list[float], paused: bool,
+                     physics: str) -> None:
+        """A trainer runs (or ran): its line, its curve, Pause/Resume; Start is off for good."""
         self.train_info.content = text
+        if self.plot.title != self._plot_labels(physics)[1]:
+            self.plot.series, self.plot.title = self._plot_labels(physics)
         if len(games) >= 1:
             self.plot.data = (np.asarray(games, dtype=float), np.asarray(scores, dtype=float))
+        self.train_on.value = physics
+        self.train_on.disabled = self.start_training.disabled = True
         self.pause.disabled = paused
         self.resume.disabled = not paused

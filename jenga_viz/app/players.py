@@ -182,10 +182,18 @@ class AgentSlot:
         than the best so far (or there is none). Returns ``(latest, became_best)``; on failure
         nothing changes and ``ValueError`` says why."""
         agent = load_agent(path, levels)
+        height = (getattr(agent, "metadata", {}) or {}).get("levels")
+        # Another height's scores do not compare with the best's: there the rival is that height's
+        # shipped agent, and only a shipped best gives way (a --checkpoint or trained best stays).
+        shipped_there = self._shipped_agent(height, "rules") if isinstance(height, int) else None
         with self._lock:
             version = max(self._info.version, self._latest.version if self._latest else 0) + 1
             self._latest = _info(agent, source, version)
             best, new = self._info, self._latest
+            if best.agent is not None and best.metadata.get("levels") != height:
+                if not self._best_is_shipped:
+                    return self._latest, False
+                best = shipped_there or AgentInfo(None, self.FALLBACK_LABEL)
             # Equal scores: one validated on pybullet beats one that was not (it was judged in the world shown).
             physical = (new.metadata.get("validated_on") == "pybullet"
                         and best.metadata.get("validated_on") != "pybullet")

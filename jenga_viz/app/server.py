@@ -101,7 +101,8 @@ class JengaApp:
         """A checkpoint appeared (from the trainer): it becomes the latest, and the agent the page
         plays if it validates better than the best so far; a damaged one is refused with a reason."""
         try:
-            self.agents.offer(path, source=f"trainer ({Path(path).name})", levels=self.config.levels)
+            levels = self.trainer.levels if self.trainer is not None else self.config.levels
+            self.agents.offer(path, source=f"trainer ({Path(path).name})", levels=levels)
             why = ""
         except Exception as exc:  # a damaged file must never take the app down
             why = f"{Path(path).name} could not be loaded ({exc}); keeping {self.agents.get().label}."
@@ -132,6 +133,31 @@ class JengaApp:
     def set_training_paused(self, paused: bool) -> None:
         if self.trainer is not None:
             self.trainer.set_paused(paused)
+
+    def start_training(self, physics: str, levels: int) -> str | None:
+        """The page's Start training: the server's one trainer, from scratch, at ``levels`` on
+        ``physics``, as ``--train`` starts it. ``None`` when it started; else why not, and nothing
+        changed (one trainer per server; pybullet needs pybullet)."""
+        if physics == PHYSICS and self._physics_missing is not None:
+            return f"pybullet is not available here ({self._physics_missing}): train on the rules"
+        with self._lock:
+            if self.trainer is not None:
+                running = self.trainer.state()
+                return (f"a trainer already runs on this server ({running.physics}, {self.trainer.levels} levels): "
+                        "pause or resume it below")
+            try:
+                self.trainer = self._make_trainer(levels, physics, resume=None)
+            except ValueError as exc:  # e.g. a --train-dir that cannot be written
+                return str(exc)
+        self.trainer.start()
+        self.training_changed(self.trainer.state())
+        return None
+
+    def _make_trainer(self, levels: int, physics: str, resume: Path | None) -> TrainerService:
+        trainer = TrainerService(levels, self.config.train_dir, resume, physics=physics,
+                                 **dict(self.config.train_options))
+        trainer.add_listener(self)
+        return trainer
 
     # sessions -----------------------------------------------------------------------
     def live_sessions(self) -> list[GameSession]:
@@ -218,9 +244,7 @@ class JengaApp:
 
         check_port_free(self.config.host, self.config.port)
         if self.config.train:
-            self.trainer = TrainerService(self.config.levels, self.config.train_dir, self.config.checkpoint,
-                                          physics=self.config.train_physics, **dict(self.config.train_options))
-            self.trainer.add_listener(self)
+            self.trainer = self._make_trainer(self.config.levels, self.config.train_physics, self.config.checkpoint)
         from jenga_viz.app import client_errors
 
         client_errors.install()  # a hostile page must not fill the log with viser's tracebacks

@@ -50,6 +50,8 @@ class SessionHost(Protocol):
     def training_state(self) -> TrainingState | None:
         """The background trainer's state, or None when the server does not train."""
     def set_training_paused(self, paused: bool) -> None: ...
+    def start_training(self, physics: str, levels: int) -> str | None:
+        """Start the background trainer; ``None`` when it started, else why not (nothing changed)."""
 
 
 class GameSession:
@@ -71,7 +73,7 @@ class GameSession:
         training = app.training_state()
         self.panels = Panels(client.gui, levels=cfg.levels, physics=cfg.physics, extract=cfg.extract,
                              training=training is not None,
-                             train_physics=training.physics if training is not None else "rules")
+                             train_physics=training.physics if training is not None else cfg.train_physics)
         name, alive = str(client.client_id), lambda: not self.closed
         self.overlays = Overlays(self.game, self.scene, self.panels, self._q_values, alive, self._untick, name)
         self.display = MoveDisplay(self.game, self.scene, self.panels, lambda: self.speed,
@@ -104,16 +106,15 @@ class GameSession:
         person = [(pn.careful, self.set_careful), (pn.mode, self.set_mode), (pn.strength, self.set_strength),
                   (pn.speed, self.set_speed), (pn.levels, self.set_levels), (pn.physics, self.set_engine),
                   (pn.extract, self.set_extract)]
-        if pn.agent_choice is not None:
-            person.append((pn.agent_choice, self.set_agent_choice))
+        person.append((pn.agent_choice, self.set_agent_choice))
         for control, handler in person:
             control.on_update(lambda e, c=control, h=handler: e.client is not None and h(c.value))
         pn.new_game.on_click(lambda _e: self.new_game(pn.levels.value, pn.physics.value, pn.extract.value))
         pn.export.on_click(lambda _e: self.export_layout())
         pn.import_.on_click(lambda _e: self.import_layout(pn.layout.value))
-        if pn.pause is not None and pn.resume is not None:
-            pn.pause.on_click(lambda _e: self.app.set_training_paused(True))
-            pn.resume.on_click(lambda _e: self.app.set_training_paused(False))
+        pn.start_training.on_click(lambda _e: self.start_training(pn.train_on.value))
+        pn.pause.on_click(lambda _e: self.app.set_training_paused(True))
+        pn.resume.on_click(lambda _e: self.app.set_training_paused(False))
 
     # the game, as tests and the benchmark read it
     tower = property(lambda self: self.game.tower)
@@ -381,10 +382,21 @@ class GameSession:
         finally:
             self.busy.release()
 
+    def start_training(self, physics: object) -> None:
+        """Start training: the server's one trainer learns this tab's height on ``physics``
+        (rules or pybullet); a second start, or a world this server cannot simulate, is refused
+        with a notification and nothing changes."""
+        self._setting(settings.train_physics, physics, self.panels.train_on, RULES, self._start_training)
+
+    def _start_training(self, physics: str) -> None:
+        why = self.app.start_training(physics, self.game.start_levels)
+        if why is not None:
+            self.notify("Training not started", why, "yellow", 8)
+
     def show_training(self, state: TrainingState) -> None:
         """The trainer's state changed: the training line, the plot and the buttons."""
         if not self.closed:
-            self.panels.set_training(state.text, state.games, state.scores, state.paused)
+            self.panels.set_training(state.text, state.games, state.scores, state.paused, state.physics)
 
     def close(self) -> None:
         """The tab went away: stop watching and any agent's turn, free the physics slot."""

@@ -92,6 +92,13 @@ def agent_choice(value: object) -> str:
     return _choice("Play with", value, AGENT_CHOICES)
 
 
+def train_physics(value: object) -> str:
+    """The Train on control: what Start training learns on."""
+    from jenga_viz.app.training import TRAIN_PHYSICS
+
+    return _choice("Train on", value, TRAIN_PHYSICS)
+
+
 def engine(value: object) -> str:
     if not is_choice(value, (PHYSICS, RULES)):
         raise _not_changed("Physics", value, f"{PHYSICS} or {RULES}")

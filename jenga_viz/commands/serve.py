@@ -35,10 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train", action=argparse.BooleanOptionalAction, default=False,
                         help="train a DQN in the background and load each new checkpoint (default: off)")
     parser.add_argument("--train-physics", choices=("rules", "pybullet"), default=None,
-                        help="what --train learns on: the rules engine, in a thread (default), or pybullet, in a "
-                             "child process, validated on pybullet games")
+                        help="what --train learns on (and the page's first choice for Start training): the rules "
+                             "engine, in a thread (default), or pybullet, in a child process, validated on pybullet games")
     parser.add_argument("--train-dir", type=Path, default=None,
-                        help="folder for --train's checkpoint and metrics (default: a new temporary folder)")
+                        help="folder for the trainer's checkpoint and metrics, with --train or the page's Start "
+                             "training (default: a new temporary folder)")
     parser.add_argument("--physics", choices=("pybullet", "rules"), default="pybullet",
                         help="pybullet simulates the tower; rules shows the rules engine's view (default pybullet)")
     parser.add_argument("--extract", type=extract_type, metavar=EXTRACT_METAVAR, default="teleport",
@@ -50,8 +51,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from jenga_viz.app.server import AppConfig, JengaApp
 
-    if not args.train and (args.train_dir is not None or args.train_physics is not None):
-        raise ValueError("--train-dir and --train-physics set up the background trainer: add --train")
     _limit_malloc_arenas()
     # Hand the interpreter lock round every 0.5 ms, not 5: pybullet stepping and scene updates
     # in physics tabs otherwise keep the websocket loop waiting. bench load, 20 tabs, same quiet
