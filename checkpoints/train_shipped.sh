@@ -15,17 +15,17 @@
 #  height 6..18, tuned preset, seed 0, 896,000 moves (the preset's default; 14,000 batched
 #  steps of 64 games), validated and checkpointed every 32,000 moves.
 #
-# Pybullet (checkpoints/dqn-pybullet-levels-NN.safetensors, 10 and 18 levels): the shipped rules agent
-#  fine-tuned on pybullet (teleport moves, seeded block variation), tuned preset, seed 0, 2 worker
-#  processes (one per core), validated every E moves with greedy games on pybullet towers of physics
-#  seeds 500000 and 500001, keeping the best (NAME-best.safetensors). 10 levels: lr 1e-4, the preset's
-#  exploration (0.5 -> 0.02), 2,000 moves, E = 250. 18 levels: lr 1e-5, exploration 0.05 -> 0.02,
-#  1,200 moves, E = 400 (with lr 1e-4 the 18-level agent got worse on pybullet: validations 77, 68 at
-#  the preset's exploration, 95, 83 at 0.05). Then both the fine-tuned and the rules agent play
-#  `jenga-viz eval --physics pybullet --episodes 5 --seed 100` (seeds 100-104: neither training,
-#  whose towers use seeds >= 1,000,000, nor validation used them); the fine-tuned agent is shipped
-#  only where its mean is >= the rules agent's, its weights and metadata only (scripts/ship_checkpoint.py,
-#  which records both evaluations in it).
+# Pybullet (checkpoints/dqn-pybullet-levels-NN.safetensors):
+#  10 levels: trained on pybullet from scratch (`init: none`), physics preset, seed 1, 10,000 moves,
+#   validated every 500 moves on pybullet towers of physics seeds 500000 and 500001, keeping the best
+#   (NAME-best.safetensors). Shipped where it plays `jenga-viz eval --physics pybullet --episodes 5
+#   --seed 400` (seeds neither training, >= 1,000,000, nor validation used) to the optimum and, on the
+#   rules, >= 99 % of 500 random positions to the optimum (both recorded in it).
+#  18 levels: the shipped rules agent fine-tuned on pybullet (teleport moves, seeded block variation),
+#   tuned preset, seed 0, lr 1e-5, exploration 0.05 -> 0.02, 1,200 moves, validated every 400 moves
+#   (with lr 1e-4 the 18-level agent got worse on pybullet). Then both the fine-tuned and the rules agent
+#   play `jenga-viz eval --physics pybullet --episodes 5 --seed 100`; the fine-tuned agent is shipped
+#   only where its mean is >= the rules agent's and it keeps the random-position bar on the rules.
 #
 # Several copies may run at once (e.g. heights in opposite orders): a height is claimed by
 # creating runs/claim-NN, and skipped once runs/shipped-NN.done says it was shipped.
@@ -50,23 +50,32 @@ if [ "${1:-}" = pybullet ]; then
   for n in "${heights[@]}"; do
     nn=$(printf %02d "$n")
     [ -e "checkpoints/dqn-pybullet-levels-$nn.safetensors" ] && continue
-    if [ "$n" -ge 14 ]; then
-      opts=(--lr 1e-5 --eps-start 0.05 --eps-end 0.02 --steps 1200 --eval-every 400)
-    else
-      opts=(--lr 1e-4 --steps 2000 --eval-every 250)
+    ckpt="runs/pybullet-levels-$nn-best.safetensors"
+    if [ "$n" -le 13 ]; then  # from scratch
+      .venv/bin/jenga-viz train --physics pybullet --levels "$n" --seed 1 --steps 10000 \
+        --out "runs/pybullet-levels-$nn.safetensors" --no-progress --json | tee -a runs/shipped.jsonl
+      .venv/bin/jenga-viz eval --physics pybullet --levels "$n" --episodes 5 --seed 400 --checkpoint "$ckpt" \
+        --json > "runs/eval-pybullet-$nn.json"
+      evals=("runs/eval-pybullet-$nn.json") from=()
+      bar="p['mean_moves'] == p['optimum']"
+    else  # fine-tuned
+      .venv/bin/jenga-viz train --physics pybullet --levels "$n" --init "checkpoints/dqn-levels-$nn.safetensors" \
+        --preset tuned --lr 1e-5 --eps-start 0.05 --eps-end 0.02 --steps 1200 --eval-every 400 --seed 0 \
+        --out "runs/pybullet-levels-$nn.safetensors" --no-progress --json | tee -a runs/shipped.jsonl
+      for who in pybullet rules; do
+        c=$ckpt; [ "$who" = rules ] && c="checkpoints/dqn-levels-$nn.safetensors"
+        .venv/bin/jenga-viz eval --physics pybullet --levels "$n" --episodes 5 --seed 100 --checkpoint "$c" \
+          --json > "runs/eval-$who-$nn.json"
+      done
+      evals=("runs/eval-pybullet-$nn.json" "runs/eval-rules-$nn.json")
+      from=(--from "checkpoints/dqn-levels-$nn.safetensors")
+      bar="p['mean_moves'] >= json.load(open('runs/eval-rules-$nn.json'))['mean_moves']"
     fi
-    .venv/bin/jenga-viz train --physics pybullet --levels "$n" --init "checkpoints/dqn-levels-$nn.safetensors" \
-      "${opts[@]}" --seed 0 --out "runs/pybullet-levels-$nn.safetensors" --no-progress --json | tee -a runs/shipped.jsonl
-    for who in pybullet rules; do
-      ckpt="runs/pybullet-levels-$nn-best.safetensors"
-      [ "$who" = rules ] && ckpt="checkpoints/dqn-levels-$nn.safetensors"
-      .venv/bin/jenga-viz eval --physics pybullet --levels "$n" --episodes 5 --seed 100 --checkpoint "$ckpt" --json \
-        > "runs/eval-$who-$nn.json"
-    done
-    if .venv/bin/python -c "import json,sys; a,b=(json.load(open(f'runs/eval-{w}-$nn.json'))['mean_moves'] for w in ('pybullet','rules')); print(f'$n levels: pybullet {a} vs rules {b}'); sys.exit(a < b)"; then
-      .venv/bin/python scripts/ship_checkpoint.py "runs/pybullet-levels-$nn-best.safetensors" \
-        "checkpoints/dqn-pybullet-levels-$nn.safetensors" --from "checkpoints/dqn-levels-$nn.safetensors" \
-        --eval "runs/eval-pybullet-$nn.json" "runs/eval-rules-$nn.json"
+    .venv/bin/jenga-viz eval --levels "$n" --checkpoint "$ckpt" --start random --positions 500 --json \
+      > "runs/eval-pybullet-random-$nn.json"
+    if .venv/bin/python -c "import json,sys; p=json.load(open('runs/eval-pybullet-$nn.json')); r=json.load(open('runs/eval-pybullet-random-$nn.json')); ok=$bar and r['optimal_share'] >= 0.99 and r['mean_shortfall'] <= 0.02; print(f'$n levels on pybullet: {p[\"mean_moves\"]}, random {r[\"optimal_share\"]:.1%}:', 'ship' if ok else 'not shipped'); sys.exit(not ok)"; then
+      .venv/bin/python scripts/ship_checkpoint.py "$ckpt" "checkpoints/dqn-pybullet-levels-$nn.safetensors" \
+        "${from[@]}" --eval "${evals[@]}" --random-starts "runs/eval-pybullet-random-$nn.json"
     fi
   done
   exit 0
