@@ -735,11 +735,12 @@ def test_checkpoint_for_another_height_is_refused_at_start(capsys):
 def test_a_train_dir_that_is_not_a_folder_is_refused_in_one_line(capsys, tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
-    assert main(["serve", "--physics", "rules", "--port", str(free_port()), "--train",
-                 "--train-dir", str(blocker / "sub")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "cannot use" in err and "training output" in err
-    assert blocker.read_text() == "not a folder"
+    for train in (["--train"], []):  # without --train it is where the page's Start training writes
+        assert main(["serve", "--physics", "rules", "--port", str(free_port()), *train,
+                     "--train-dir", str(blocker / "sub")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "cannot use" in err and "training output" in err
+        assert blocker.read_text() == "not a folder"
 
 
 def test_two_training_servers_never_share_a_checkpoint_file(make_app):

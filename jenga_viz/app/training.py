@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-__all__ = ["TrainerService", "TrainingState", "TrainingListener", "TOTAL_STEPS", "TRAIN_PHYSICS"]
+__all__ = ["TrainerService", "TrainingState", "TrainingListener", "TOTAL_STEPS", "TRAIN_PHYSICS", "prepare_out_dir"]
 
 #: What the page's trainer can learn on.
 TRAIN_PHYSICS = ("rules", "pybullet")
@@ -48,6 +48,17 @@ def preset_for(physics: str) -> str:
 
 #: Environment moves a background run may take (it is meant to run as long as the server).
 TOTAL_STEPS = 50_000_000
+
+
+def prepare_out_dir(path: Path | str) -> Path:
+    """``--train-dir``: made if missing; one that cannot be (a file in the way, no permission)
+    is a ValueError that names it."""
+    out_dir = Path(path)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot use {out_dir} for training output: {exc.strerror or exc}") from exc
+    return out_dir
 
 
 @dataclass(frozen=True)
@@ -85,11 +96,7 @@ class TrainerService:
         self.levels = levels
         self.physics = physics
         # A fresh folder per server by default: two servers on one machine must not share a file.
-        out_dir = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="jenga-viz-serve-train-"))
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ValueError(f"cannot use {out_dir} for training output: {exc.strerror or exc}") from exc
+        out_dir = prepare_out_dir(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="jenga-viz-serve-train-"))
         self.out = out_dir / f"serve-levels-{self.levels:02d}.safetensors"
         self.resume_from = resume
         self.overrides = overrides

@@ -51,6 +51,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from jenga_viz.app.server import AppConfig, JengaApp
 
+    if args.train_dir is not None:  # checked now, not when the page's Start training is pressed
+        from jenga_viz.app.training import prepare_out_dir
+
+        prepare_out_dir(args.train_dir)
     _limit_malloc_arenas()
     # Hand the interpreter lock round every 0.5 ms, not 5: pybullet stepping and scene updates
     # in physics tabs otherwise keep the websocket loop waiting. bench load, 20 tabs, same quiet
