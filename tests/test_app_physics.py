@@ -96,8 +96,8 @@ def test_a_push_shows_the_force_and_a_tight_block_is_stopped(app_factory):
 
 
 def test_a_tight_block_a_careful_push_stopped_at_comes_out_with_a_tap(app_factory):
-    # 12 levels, seed 0: (6, 0) is tight (above) and the shipped agent's first choice.
-    app = app_factory(physics="pybullet", levels=12, extract="push")
+    # 8 levels, seed 0: (6, 0) is tight and the shipped agent's first choice.
+    app = app_factory(physics="pybullet", levels=8, extract="push")
     p, session = connect(app)
     with p:
         p.click_node(block_name(session, (6, 0)))
@@ -114,7 +114,7 @@ def test_a_tight_block_a_careful_push_stopped_at_comes_out_with_a_tap(app_factor
         idle(p, session)
         assert session.moves[-1][0] == (6, 0) and "physics-checked" in session.moves[-1][1]
         assert "overruled" not in p.status() and session.tower.levels[6] == 0b110
-        # (6, 2) stops a careful push too in this tower (above); tapped by hand, it comes out.
+        # (6, 2), tapped by hand, comes out too.
         p.click_node(block_name(session, (6, 2)))
         p.wait_until(lambda: "Moves: 2" in p.status(), 30)
         idle(p, session)
@@ -145,8 +145,8 @@ def test_feel_extraction_taps_out_a_block_its_careful_push_stopped_at(app_factor
 
 
 def test_the_agent_skips_a_move_the_physics_check_rejects(app_factory):
-    # The shipped 12-level agent's first choice is (6, 0): tight in this tower (seed 0).
-    app = app_factory(physics="pybullet", levels=12, extract="push")
+    # The shipped 8-level agent's first choice is (6, 0): tight in this tower (seed 0).
+    app = app_factory(physics="pybullet", levels=8, extract="push")
     p, session = connect(app)
     with p:
         first = max(session.agent_info().agent.q_values(session.tower).items(), key=lambda kv: kv[1])[0]
@@ -169,7 +169,7 @@ def test_watch_and_versus_play_the_physics_checked_agent(app_factory):
     """Watch and the Versus DQN take the same checked move as Agent move (not the raw network's)."""
     from test_app import versus
 
-    app = app_factory(physics="pybullet", levels=12, extract="push")
+    app = app_factory(physics="pybullet", levels=8, extract="push")
     p, session = connect(app)
     with p:
         p.set_value("GuiDropdownMessage", "Mode", "Watch")
