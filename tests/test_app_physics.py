@@ -313,9 +313,12 @@ def test_new_game_and_undo_stop_a_stuck_versus_turn_at_once(app_factory):
         assert session.turns.running
         mark, pressed = p.mark(), time.perf_counter()
         p.press("New game")
-        p.click_node(block_name(session, (0, 1)))  # while the turn stops: refused, nothing pulled
         p.wait_until(lambda: _status_sent(p, "Stopping the agent's turn for New game", mark) is not None, 5)
         assert _status_sent(p, "Stopping the agent's turn for New game", mark) - pressed <= 1.0
+        # While the turn stops (it ends between two tries, each a physics check): a click is refused,
+        # nothing pulled. (Sent once the page says it is stopping: a click sent with the press can
+        # reach the server first on a busy machine.)
+        p.click_node(block_name(session, (0, 1)))
         refused = wait_notification(p, "turn is stopping", mark, 10)
         assert refused["title"] == "Please wait"
         idle(p, session, lambda: "The agent's turn was stopped." in p.status(), 60)
