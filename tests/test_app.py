@@ -602,6 +602,17 @@ def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
         assert app.agents.get() is before and app.agents.latest() is before_latest
 
 
+def test_the_agent_panel_says_how_the_shipped_agent_plays_from_random_positions(make_app):
+    """The shipped agent's line names its check on 500 random positions (from its checkpoint's metadata)."""
+    app = make_app(levels=6)
+    p, session = connect(app)
+    with p:
+        md = session.agent_info().metadata["random_starts"]
+        want = f"optimal from {100 * md['optimal_share']:.1f} % of {md['positions']} random positions (checked by the solver)"
+        assert md["positions"] == 500 and md["optimal_share"] >= 0.99
+        p.wait_until(lambda: any(want in t for t in p.markdown()), 10)
+
+
 def test_training_starts_from_the_page_of_a_server_started_without_train(make_app, tmp_path):
     """Start training in the Training panel: the server's one trainer learns the tab's height on the
     world chosen; the curve and the checkpoint line follow as with --train; a second start, or a
