@@ -639,7 +639,7 @@ def test_training_starts_from_the_page_of_a_server_started_without_train(make_ap
         assert session.panels.start_training.disabled and not session.panels.pause.disabled
         # A second start (another tab, or this one's request on the wire) is refused; the trainer stays.
         since = p.mark()
-        session.start_training("pybullet")
+        session.training.start("pybullet")
         wait_notification(p, "Training not started", since)
         assert app.trainer is trainer and trainer.physics == "rules"
         p.press("Pause training")

@@ -29,6 +29,7 @@ from jenga_viz.app.panels import Panels
 from jenga_viz.app.scene import TowerScene
 from jenga_viz.app.settings import SPEED_MAX, SPEED_MIN, Refused  # noqa: F401 - the speed range, for importers
 from jenga_viz.app.training import TrainingState
+from jenga_viz.app.training_panel import TrainingControls, TrainingHost
 from jenga_viz.app.turns import Tab
 from jenga_viz.app.watch import WatchRunner
 from jenga_viz.extraction import Extraction
@@ -38,7 +39,7 @@ from jenga_viz.tower import Move, Tower
 TURN_STOPPED = "The agent's turn was stopped."
 
 
-class SessionHost(Protocol):
+class SessionHost(TrainingHost, Protocol):
     """What a session needs of the server that hosts it (and nothing more)."""
 
     config: AppConfig
@@ -49,9 +50,6 @@ class SessionHost(Protocol):
     def release_physics(self, session: "GameSession") -> None: ...
     def training_state(self) -> TrainingState | None:
         """The background trainer's state, or None when the server does not train."""
-    def set_training_paused(self, paused: bool) -> None: ...
-    def start_training(self, physics: str, levels: int) -> str | None:
-        """Start the background trainer; ``None`` when it started, else why not (nothing changed)."""
 
 
 class GameSession:
@@ -112,9 +110,8 @@ class GameSession:
         pn.new_game.on_click(lambda _e: self.new_game(pn.levels.value, pn.physics.value, pn.extract.value))
         pn.export.on_click(lambda _e: self.export_layout())
         pn.import_.on_click(lambda _e: self.import_layout(pn.layout.value))
-        pn.start_training.on_click(lambda _e: self.start_training(pn.train_on.value))
-        pn.pause.on_click(lambda _e: self.app.set_training_paused(True))
-        pn.resume.on_click(lambda _e: self.app.set_training_paused(False))
+        self.training = TrainingControls(pn, self.app, self.notify, lambda: self.game.start_levels,
+                                         lambda: self.closed)
 
     # the game, as tests and the benchmark read it
     tower = property(lambda self: self.game.tower)
@@ -382,21 +379,9 @@ class GameSession:
         finally:
             self.busy.release()
 
-    def start_training(self, physics: object) -> None:
-        """Start training: the server's one trainer learns this tab's height on ``physics``
-        (rules or pybullet); a second start, or a world this server cannot simulate, is refused
-        with a notification and nothing changes."""
-        self._setting(settings.train_physics, physics, self.panels.train_on, RULES, self._start_training)
-
-    def _start_training(self, physics: str) -> None:
-        why = self.app.start_training(physics, self.game.start_levels)
-        if why is not None:
-            self.notify("Training not started", why, "yellow", 8)
-
     def show_training(self, state: TrainingState) -> None:
-        """The trainer's state changed: the training line, the plot and the buttons."""
-        if not self.closed:
-            self.panels.set_training(state.text, state.games, state.scores, state.paused, state.physics)
+        """The trainer's state changed (the server tells every tab)."""
+        self.training.show(state)
 
     def close(self) -> None:
         """The tab went away: stop watching and any agent's turn, free the physics slot."""
