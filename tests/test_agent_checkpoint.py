@@ -272,6 +272,19 @@ def test_shipped_checkpoint_plays_the_optimum(levels):
     assert moves == optimum
 
 
+@pytest.mark.parametrize("levels", list(SHIPPED_LEVELS))
+def test_shipped_checkpoint_plays_the_optimum_from_random_positions(levels):
+    """Its shipping check (500 random positions, recorded in it) passed the bar, and on 25 other
+    positions (seed 11, none of them its training or check positions) it plays the solver's optimum."""
+    from jenga_viz.agent.evaluate import evaluate_random_starts
+
+    agent = Agent.load(default_checkpoint(levels), levels=levels)
+    shipped = agent.metadata["random_starts"]
+    assert shipped["positions"] == 500 and shipped["optimal_share"] >= 0.99 and shipped["mean_shortfall"] <= 0.02
+    again = evaluate_random_starts(agent, levels, positions=25, seed=11)
+    assert again["optimal_share"] == 1.0, (again["optimal_share"], again["worst_shortfall"])
+
+
 def test_eval_command_json(capsys):
     assert main(["eval", "--levels", "5", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
