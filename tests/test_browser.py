@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -158,17 +159,13 @@ def click_block(page, session, move: tuple[int, int]) -> None:
 
 
 def dismiss_notifications(page) -> None:
-    """A clean picture: dismiss the notifications, one at a time, and wait for a drawn frame."""
-    notes = page.locator(".mantine-Notification-root")
-    for _ in range(20):
-        n = notes.count()
-        if n == 0:
-            break
-        try:
-            notes.first.locator("button").first.click(timeout=2000)
-            sync_api.expect(notes).to_have_count(n - 1, timeout=5000)
-        except (sync_api.Error, AssertionError):
-            pass  # it closed by itself meanwhile, or is still leaving: look again
+    """A clean picture: the notifications dismissed as ``make demo`` does it, then a drawn frame."""
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        from demo import dismiss_notifications as dismiss
+    finally:
+        sys.path.remove(str(ROOT / "scripts"))
+    dismiss(page)
     drawn(page)
 
 
