@@ -452,7 +452,8 @@ def test_q_overlay_paints_by_rank_marks_the_top_three_and_greys_forbidden(make_a
         colours, top, labels = _expected_q_paint(session)
         shown = next(t for t in p.markdown() if "Top moves (Q)" in t)
         assert all(line in shown for line in top), (top, shown)
-        assert [session.scene.colour_of(i) for i in range(len(colours))] == colours
+        # The list is sent before the blocks are painted: wait for the paint, not for a fast machine.
+        p.wait_until(lambda: [session.scene.colour_of(i) for i in range(len(colours))] == colours, 10)
         assert len(set(colours)) >= 6  # a rank scale: the 15 legal blocks do not share a colour
         slots = session.backend.block_slots()
         assert session.scene.colour_of(slots.index((5, 0))) == GREY       # the top level: forbidden
@@ -468,13 +469,14 @@ def test_q_overlay_paints_by_rank_marks_the_top_three_and_greys_forbidden(make_a
         p.click_node(block_name(session, (0, 1)))
         idle(p, session, lambda: "Moves: 1" in p.status())  # the overlay is repainted after the status
         colours, top, labels = _expected_q_paint(session)
-        assert [session.scene.colour_of(i) for i in range(len(colours))] == colours
+        p.wait_until(lambda: [session.scene.colour_of(i) for i in range(len(colours))] == colours, 10)
         slots = session.backend.block_slots()
         assert session.scene.colour_of(slots.index((5, 0))) == GREY       # under the unfinished top
         assert session.scene.colour_of(slots.index((6, 0))) == GREY       # the new top
         assert session.scene.colour_of(slots.index((0, 0))) == Q_TOPPLES  # by the rules
-        assert all(line in next(t for t in p.markdown() if "Top moves (Q)" in t) for line in top)
-        assert session.scene.labels_shown == labels
+        p.wait_until(lambda: all(line in next((t for t in p.markdown() if "Top moves (Q)" in t), "")
+                                 for line in top), 10)
+        p.wait_until(lambda: session.scene.labels_shown == labels, 10)
         p.set_value("GuiCheckboxMessage", "Q-values", False)
         p.wait_until(lambda: [session.scene.colour_of(i) for i in range(len(colours))] != colours, 5)
         p.wait_until(lambda: not any("Top moves (Q)" in t for t in p.markdown()), 5)  # the list goes too

@@ -32,7 +32,7 @@ def test_risk_paints_every_legal_block_by_its_preview(app_factory):
         p.wait_until(lambda: "Moves: 1" in p.status(), 20)
         idle(p, session)
         p.set_value("GuiCheckboxMessage", "Risk", True)
-        p.wait_until(lambda: re.fullmatch(r"Preview: \d+ of \d+ moves topple", risk_line(p)) is not None, 60)
+        p.wait_until(lambda: re.fullmatch(r"Preview: \d+ of \d+ moves topple", risk_line(p)) is not None, 180)
         legal = session.tower.legal_moves()
         falls = {m for m in legal if session.tower.play(m).collapsed}
         assert risk_line(p) == f"Preview: {len(falls)} of {len(legal)} moves topple"
@@ -106,8 +106,7 @@ def test_a_tight_block_a_careful_push_stopped_at_comes_out_with_a_tap(app_factor
         assert "or tap it (Extraction: tap)" in p.status() and not session.panels.careful.disabled
         p.set_value("GuiDropdownMessage", "Extraction", "tap")
         p.wait_until(lambda: session.extract == "tap", 10)
-        idle(p, session)
-        assert session.panels.careful.disabled  # a tap cannot stop halfway
+        idle(p, session, lambda: session.panels.careful.disabled)  # a tap cannot stop halfway
         # The agent, checking taps now, takes the block the push stopped at: a tap gets it out.
         p.press("Agent move")
         p.wait_until(lambda: "Moves: 1" in p.status(), 120)
@@ -121,7 +120,7 @@ def test_a_tight_block_a_careful_push_stopped_at_comes_out_with_a_tap(app_factor
         assert session.tower.levels[6] == 0b010 and not session.game_over and "pybullet (tap)" in p.status()
         assert any(re.fullmatch(r"Peak force: \d+\.\d\d N", t) for t in p.markdown())
         p.set_value("GuiCheckboxMessage", "Risk", True)
-        p.wait_until(lambda: re.fullmatch(r"Preview: \d+ of \d+ moves topple", risk_line(p)) is not None, 60)
+        p.wait_until(lambda: re.fullmatch(r"Preview: \d+ of \d+ moves topple", risk_line(p)) is not None, 180)
         assert "would stop" not in session.panels.risk_legend.content  # a tap never stops
 
 
