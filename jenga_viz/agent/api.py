@@ -52,7 +52,7 @@ def checkpoint_dir() -> Path:
 
 def default_checkpoint(levels: int | None = None, kind: str = "solo", physics: str = "rules") -> Path:
     """The shipped checkpoint: ``dqn-levels-NN.safetensors`` for a solo height (``physics="pybullet"``:
-    ``dqn-pybullet-levels-NN.safetensors``, fine-tuned on pybullet; it may not exist), ``versus.safetensors``."""
+    ``dqn-pybullet-levels-NN.safetensors``, trained or fine-tuned on pybullet; it may not exist), ``versus.safetensors``."""
     if physics not in ("rules", "pybullet"):
         raise ValueError(f"physics must be 'rules' or 'pybullet', got {physics!r}")
     if kind not in KINDS:

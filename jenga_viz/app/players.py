@@ -10,7 +10,7 @@ or trained: a trainer checkpoint replaces it only when its validation score is h
 or equal and validated on pybullet where the best was not) and shows the trainer's
 *latest* checkpoint beside it; a tab can choose to play the latest.
 
-In a pybullet game the shipped agent is the one fine-tuned on pybullet
+In a pybullet game the shipped agent is the one trained on pybullet
 (``dqn-pybullet-levels-NN``) where one is shipped, else the rules agent; every label
 says which it is.
 """
@@ -217,7 +217,7 @@ class AgentSlot:
 
 
 def default_checkpoint(levels: int, world: str = "rules") -> Path | None:
-    """The shipped solo checkpoint for ``levels`` (``world``: trained on the rules, or fine-tuned
+    """The shipped solo checkpoint for ``levels`` (``world``: trained on the rules, or trained
     on pybullet), if the agent module has one on disk."""
     from jenga_viz.agent.api import default_checkpoint as dc
 
