@@ -142,8 +142,7 @@ class JengaApp:
             return f"pybullet is not available here ({self._physics_missing}): train on the rules"
         with self._lock:
             if self.trainer is not None:
-                running = self.trainer.state()
-                return (f"a trainer already runs on this server ({running.physics}, {self.trainer.levels} levels): "
+                return (f"a trainer already runs on this server ({self.trainer.physics}, {self.trainer.levels} levels): "
                         "pause or resume it below")
             try:
                 self.trainer = self._make_trainer(levels, physics, resume=None)
