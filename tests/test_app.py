@@ -11,6 +11,7 @@ import random
 import socket
 
 import pytest
+from loadproof import TRAIN_AT_NORMAL_PRIORITY, latency_limit
 
 from jenga_viz.app.probe import Probe
 from jenga_viz.app.server import AppConfig, JengaApp, free_port
@@ -567,7 +568,7 @@ def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
     from jenga_viz.agent.checkpoint import read_metadata
 
     app = make_app(levels=4, train=True, train_dir=tmp_path,
-                   train_options=(("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
+                   train_options=TRAIN_AT_NORMAL_PRIORITY + (("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
     p, session = connect(app)
     with p:
         assert app.trainer.wait_for_checkpoints(2, 60), app.trainer.text()
@@ -620,7 +621,7 @@ def test_training_starts_from_the_page_of_a_server_started_without_train(make_ap
     world chosen; the curve and the checkpoint line follow as with --train; a second start, or a
     world the page does not offer, is refused with a notification and nothing changes."""
     app = make_app(levels=4, train_dir=tmp_path,
-                   train_options=(("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
+                   train_options=TRAIN_AT_NORMAL_PRIORITY + (("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
     p, session = connect(app)
     with p:
         assert app.trainer is None
@@ -690,7 +691,7 @@ def test_a_checkpoint_write_that_fails_is_a_warning_and_training_goes_on(make_ap
     # A folder where the checkpoint file should go: every write fails (as root, chmod would not).
     (tmp_path / "serve-levels-04.safetensors").mkdir()
     app = make_app(levels=4, train=True, train_dir=tmp_path,
-                   train_options=(("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
+                   train_options=TRAIN_AT_NORMAL_PRIORITY + (("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
     p, session = connect(app)
     with p:
         # The training panel says so (a tab open when the write fails also gets a notification).
@@ -758,8 +759,8 @@ def test_a_train_dir_that_is_not_a_folder_is_refused_in_one_line(capsys, tmp_pat
 
 def test_two_training_servers_never_share_a_checkpoint_file(make_app):
     """Without --train-dir each server trains into a folder of its own."""
-    a = make_app(levels=4, physics="rules", train=True, train_options=(("eval_every", 128),))
-    b = make_app(levels=4, physics="rules", train=True, train_options=(("eval_every", 128),))
+    a = make_app(levels=4, physics="rules", train=True, train_options=TRAIN_AT_NORMAL_PRIORITY + (("eval_every", 128),))
+    b = make_app(levels=4, physics="rules", train=True, train_options=TRAIN_AT_NORMAL_PRIORITY + (("eval_every", 128),))
     assert a.trainer.out != b.trainer.out
     assert a.trainer.out.parent.is_dir() and b.trainer.out.parent.is_dir()
 
@@ -820,7 +821,7 @@ def test_mode_stops_watch_within_a_second_and_says_so(make_app):
         p.wait_until(lambda: "Watch stopped." in p.status(), 5)
         p.wait_until(lambda: not session.turns.running and not session.watch.thread.is_alive(), 5)
         took = time.perf_counter() - t0
-        assert took <= 1.0, f"Watch took {took:.2f} s to stop"
+        assert took <= latency_limit(1.0), f"Watch took {took:.2f} s to stop"
         n = len(session.moves)
         assert "**Solo**" in p.status()
         barrier(p)

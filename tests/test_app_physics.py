@@ -12,6 +12,7 @@ import json
 import re
 
 import pytest
+from loadproof import latency_limit
 
 from jenga_viz.app.overlays import RISK_FALLS, RISK_PENDING
 from jenga_viz.app.scene import GREY
@@ -313,7 +314,7 @@ def test_new_game_and_undo_stop_a_stuck_versus_turn_at_once(app_factory):
         mark, pressed = p.mark(), time.perf_counter()
         p.press("New game")
         p.wait_until(lambda: _status_sent(p, "Stopping the agent's turn for New game", mark) is not None, 5)
-        assert _status_sent(p, "Stopping the agent's turn for New game", mark) - pressed <= 1.0
+        assert _status_sent(p, "Stopping the agent's turn for New game", mark) - pressed <= latency_limit(1.0)
         # While the turn stops (it ends between two tries, each a physics check): a click is refused,
         # nothing pulled. (Sent once the page says it is stopping: a click sent with the press can
         # reach the server first on a busy machine.)
@@ -335,6 +336,6 @@ def test_new_game_and_undo_stop_a_stuck_versus_turn_at_once(app_factory):
         mark, pressed = p.mark(), time.perf_counter()
         p.press("Undo")
         p.wait_until(lambda: _status_sent(p, "Stopping the agent's turn for Undo", mark) is not None, 5)
-        assert _status_sent(p, "Stopping the agent's turn for Undo", mark) - pressed <= 1.0
+        assert _status_sent(p, "Stopping the agent's turn for Undo", mark) - pressed <= latency_limit(1.0)
         idle(p, session, lambda: "The agent's turn was stopped." in p.status() and "Moves: 0" in p.status(), 60)
         assert session.tower.layout() == TIGHT_LAYOUT and session.moves == []

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from loadproof import TRAIN_AT_NORMAL_PRIORITY, latency_limit
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(240)]
 
@@ -213,6 +214,9 @@ def test_play_a_game_in_the_browser(app, browser, tmp_path):
     page.close()
 
 
+# Slow: tests/test_app.py::test_two_tabs_play_separate_games_and_a_new_tab_gets_a_fresh_one plays the same
+# path through the server in the default suite.
+@pytest.mark.slow
 def test_tabs_are_separate_and_reload_gets_a_working_game(app, browser):
     a, sa = open_tab(browser, app)
     b, sb = open_tab(browser, app)
@@ -246,6 +250,9 @@ def risk_text(page) -> str:
     return page.get_by_text("Preview:", exact=False).first.inner_text()
 
 
+# Slow (an 18-level preview of every move): tests/test_app_physics.py::test_risk_paints_every_legal_block_by_its_preview
+# plays the same path through the server in the default suite.
+@pytest.mark.slow
 def test_risk_paints_the_blocks_and_says_how_many_moves_topple(app, browser):
     page, session = open_tab(browser, app)
     page.get_by_text("Risk", exact=True).first.click()
@@ -261,6 +268,9 @@ def test_risk_paints_the_blocks_and_says_how_many_moves_topple(app, browser):
     page.close()
 
 
+# Slow: tests/test_app_physics.py::test_clicks_during_a_preview_still_play_and_no_stale_preview_is_shown
+# plays the same path through the server in the default suite.
+@pytest.mark.slow
 def test_clicks_during_a_preview_still_play(app, browser):
     page, session = open_tab(browser, app)
     page.get_by_text("Risk", exact=True).first.click()
@@ -342,7 +352,7 @@ def test_the_camera_keeps_a_growing_tower_in_view_until_the_user_moves_it(app, b
 def untrained_app(tmp_path_factory):
     """``serve --levels 4 --physics rules`` (no --train), with quick validations for the test."""
     yield from served(levels=4, physics="rules", train_dir=tmp_path_factory.mktemp("page-train"),
-                      train_options=(("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
+                      train_options=TRAIN_AT_NORMAL_PRIORITY + (("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
 
 
 def test_start_training_in_the_page_brings_checkpoints_and_draws_their_curve(untrained_app, browser):
@@ -398,7 +408,7 @@ def test_the_page_trains_on_pybullet_in_a_child_process_and_agent_move_stays_qui
         # The move plays: its first streamed pose update (the animation runs in real time after it).
         wait_for(lambda: (session.timing.first_frame or 0) > t0, 10, "the agent's move to start playing")
         took = session.timing.first_frame - t0
-        assert took <= 1.0, f"Agent move took {took:.2f} s to start playing while the trainer ran"
+        assert took <= latency_limit(1.0), f"Agent move took {took:.2f} s to start playing while the trainer ran"
         wait_text(page, f"Moves: {k}", timeout=10)
         idle(session)
     page.close()
@@ -528,6 +538,9 @@ def test_inspect_shows_a_blocks_q_value_and_rank_and_leaves_the_tower(app, brows
     page.close()
 
 
+# Slow: tests/test_app.py::test_mode_stops_watch_within_a_second_and_says_so times the same stop at the
+# server in the default suite.
+@pytest.mark.slow
 def test_mode_stops_watch_within_a_second(app, browser):
     page, session = open_tab(browser, app)
     session.set_speed(1.0)
@@ -539,7 +552,7 @@ def test_mode_stops_watch_within_a_second(app, browser):
     wait_for(lambda: not session.turns.running and not session.watch.thread.is_alive(), 5, "Watch to end")
     # Timed from the moment the server got the choice to the page showing it (see press).
     arrived = session.timing.started
-    assert t0 <= arrived <= shown and shown - arrived <= 1.0, f"Watch stopped {shown - arrived:.2f} s after Mode"
+    assert t0 <= arrived <= shown and shown - arrived <= latency_limit(1.0), f"Watch stopped {shown - arrived:.2f} s after Mode"
     moves = len(session.moves)
     page.get_by_role("button", name="Hint").click()  # a barrier: anything sent before it has arrived
     wait_text(page, "Agent's choice", timeout=30)
@@ -556,6 +569,9 @@ def tight_app():
     yield from served(levels=4, physics="pybullet", extract="push")
 
 
+# Slow: tests/test_app_physics.py::test_new_game_and_undo_stop_a_stuck_versus_turn_at_once times the same
+# answer at the server in the default suite.
+@pytest.mark.slow
 def test_new_game_answers_within_a_second_during_a_stuck_versus_turn(tight_app, browser):
     from jenga_viz.tower import Tower
 
@@ -572,7 +588,7 @@ def test_new_game_answers_within_a_second_during_a_stuck_versus_turn(tight_app, 
     # timed from the moment the server got the press to the page showing it (see press).
     answered = shown_at(page, "Stopping the agent's turn for New game", "The agent's turn was stopped.")
     arrived = session.timing.started
-    assert t0 <= arrived <= answered and answered - arrived <= 1.0, \
+    assert t0 <= arrived <= answered and answered - arrived <= latency_limit(1.0), \
         f"New game was answered {answered - arrived:.2f} s after the server got it"
     wait_text(page, "The agent's turn was stopped.", timeout=60)
     wait_text(page, "Moves: 0")

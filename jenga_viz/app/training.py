@@ -86,7 +86,8 @@ class TrainerService:
     ``levels``: the height trained on; ``resume``: a checkpoint to continue (e.g.
     ``--checkpoint``; one that does not fit is dropped and training starts from scratch);
     ``out_dir``: where the checkpoint goes (default: a fresh temporary folder);
-    ``overrides``: training options (tests and benchmarks).
+    ``overrides``: training options (tests and benchmarks; ``nice=0`` runs the trainer at normal
+    priority, so a test on a busy machine does not wait for idle cores).
     """
 
     def __init__(self, levels: int, out_dir: Path | None = None, resume: Path | None = None,
@@ -348,8 +349,9 @@ def _child_main(options: dict[str, Any], resume: str | None, messages: Any, stop
     from jenga_viz.rollouts import die_with_parent
 
     die_with_parent()  # a server that dies takes its trainer with it
-    _lowest_priority()
-    options = dict(options, nice=0)  # the whole process runs at the lowest priority already
+    if options.get("nice", 0) > 0:  # the default; ``nice=0`` (tests on a busy machine) keeps normal priority
+        _lowest_priority()
+    options = dict(options, nice=0)  # the whole process runs at its priority already
     try:
         from jenga_viz.agent.train import Trainer, make_config
 
