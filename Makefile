@@ -4,9 +4,13 @@ VENV := .venv
 BIN := $(VENV)/bin
 ARGS ?=
 PYTEST_ARGS ?=
+# make test spreads the test files over one worker process per core (pytest-xdist); a file's tests
+# stay together, so its module fixtures (a server, a browser) are made once. WORKERS=0: one process.
+WORKERS ?= auto
+PYTEST := $(BIN)/python -m pytest -n $(WORKERS) --dist loadfile
 N ?= 5
 
-.PHONY: serve test test-slow test-repeat screenshot demo clean
+.PHONY: serve test test-slow test-repeat test-busy screenshot demo clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -33,20 +37,25 @@ serve: $(VENV)/.installed
 	$(BIN)/jenga-viz serve $(ARGS)
 
 test: $(VENV)/.installed-test /usr/bin/chromium
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(PYTEST) $(PYTEST_ARGS)
 
 test-slow: $(VENV)/.installed-test /usr/bin/chromium
-	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
+	$(PYTEST) -m slow $(PYTEST_ARGS)
 
 # The default suite N times in a row (make test-repeat N=5): a pass count, and exit 1 if any run failed.
 test-repeat: $(VENV)/.installed-test /usr/bin/chromium
 	@passed=0; \
 	for i in $$(seq 1 $(N)); do \
 		echo "== test-repeat: run $$i of $(N)"; \
-		if $(BIN)/python -m pytest $(PYTEST_ARGS); then passed=$$((passed + 1)); fi; \
+		if $(PYTEST) $(PYTEST_ARGS); then passed=$$((passed + 1)); fi; \
 	done; \
 	echo "$$passed/$(N) runs passed"; \
 	test $$passed -eq $(N)
+
+# test-repeat with both cores kept busy by two CPU-bound processes (make test-busy N=3): the
+# suite must not need idle cores. The burners are stopped however the runs end.
+test-busy: $(VENV)/.installed-test /usr/bin/chromium
+	@$(BIN)/python scripts/cpu_burners.py --count 2 -- $(MAKE) --no-print-directory test-repeat N=$(N) PYTEST_ARGS="$(PYTEST_ARGS)"
 
 # Rewrite docs/screenshot.png (the README's) and docs/q-overlay.png from the browser tests.
 screenshot: $(VENV)/.installed-test /usr/bin/chromium

@@ -108,7 +108,8 @@ def test_deep_positions_are_what_the_issue_asks_for() -> None:
     assert deep_positions(6) == layouts  # seeded: the same positions every run
 
 
-@pytest.mark.parametrize("level", [0, 15, 30])
+# Level 0 (the most load above it) in the default suite; 15 and 30 with the slow checks.
+@pytest.mark.parametrize("level", [0, pytest.param(15, marks=pytest.mark.slow), pytest.param(30, marks=pytest.mark.slow)])
 def test_lone_side_block_of_a_40_level_tower_topples_within_a_second(level: int) -> None:
     from jenga_viz.benchmarks.verdicts import lone_side_block_falls
 

@@ -44,24 +44,6 @@ def test_worker_processes_give_the_transitions_of_one_process():
     assert any(row[6] for row in runs[0]), "some games ended, so fresh towers were built too"
 
 
-def test_ray_actors_give_the_transitions_of_the_process_pool(monkeypatch):
-    """The pool starts a Ray of its own, even where RAY_ADDRESS names a cluster that is not there."""
-    ray = pytest.importorskip("ray", reason='Ray is the optional extra: pip install -e ".[cluster]"')
-    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:1")
-    runs = {}
-    for backend in ("process", "ray"):
-        games = PhysicsGames(4, [4], 10, seed=11, workers=2, backend=backend)
-        try:
-            runs[backend] = _play(games, 8)
-            if backend == "ray":
-                assert len(set(games.pool.pids)) == 2 and os.getpid() not in games.pool.pids
-        finally:
-            games.close()
-            if backend == "ray":
-                ray.shutdown()
-    assert runs["ray"] == runs["process"]
-
-
 def test_a_worker_that_dies_is_restarted_with_its_towers_where_they_stood():
     games = PhysicsGames(2, [6], 16, seed=3, workers=2)
     try:
@@ -173,16 +155,29 @@ def test_banked_training_learns_the_same_network_with_one_worker_or_two():
     _same_network(_banked_run(1), _banked_run(2))
 
 
-def test_banked_training_on_ray_actors_learns_the_network_of_the_process_pool():
-    """Ray runs an actor's calls in the order they were sent, as a worker's queue does."""
+def test_ray_actors_give_the_transitions_and_the_trained_network_of_the_process_pool(monkeypatch):
+    """The pool starts a Ray of its own, even where RAY_ADDRESS names a cluster that is not there;
+    its actors play the process pool's games, and a banked run on them (in the same Ray: one
+    start, the costly part) learns the process pool's network, since Ray runs an actor's calls
+    in the order they were sent, as a worker's queue does."""
     ray = pytest.importorskip("ray", reason='Ray is the optional extra: pip install -e ".[cluster]"')
-    pooled = _banked_run(2)
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:1")
+    runs = {}
     try:
+        for backend in ("process", "ray"):
+            games = PhysicsGames(4, [4], 10, seed=11, workers=2, backend=backend)
+            try:
+                runs[backend] = _play(games, 8)
+                if backend == "ray":
+                    assert len(set(games.pool.pids)) == 2 and os.getpid() not in games.pool.pids
+            finally:
+                games.close()
+        assert runs["ray"] == runs["process"]
+        assert ray.is_initialized()
         on_ray = _banked_run(2, backend="ray")
     finally:
         ray.shutdown()
-    _same_network(pooled, on_ray)
+    _same_network(_banked_run(2), on_ray)
 
 
 def test_a_banked_run_that_reaches_its_episodes_validates_once_and_stops():
