@@ -84,3 +84,25 @@ def test_on_pybullet_a_stopped_careful_push_is_counted_and_the_player_tries_anot
     assert tries == [set(), {(6, 0)}, set()]  # the stopped block is excluded until a move comes out
     assert record.abandoned == 1 and record.history == [(0, 0)] and record.moves == 1
     assert record.stuck and not record.collapsed
+
+
+@pytest.mark.timeout(300)
+def test_a_checked_agent_whose_every_push_stops_ends_stuck_not_in_an_error():
+    """tests/test_app_physics.py's tight position (seed 0, careful pushes): after (4, 1) every
+    push stops. The checked agent tries each (its previews say they only stop) and is then stuck;
+    it once raised "no legal move is left to check" (``eval --checked --extract push``)."""
+    from jenga_viz.agent.api import Agent
+    from jenga_viz.agent.checked import TowerPreviews
+    from jenga_viz.agent.driver import checked
+    from jenga_viz.physics import PhysicsTower
+
+    phys = PhysicsTower.from_layout("111 111 011 101 010 010", seed=0)
+    try:
+        assert not phys.extract((4, 1), mode="push", careful=True).abandoned
+        legal = phys.tower.legal_moves()
+        record = play_game(PhysicsWorld(phys, "push", careful=True),
+                           checked(Agent.load(levels=4), TowerPreviews(phys, "push", careful=True)))
+    finally:
+        phys.close()
+    assert record.stuck and not record.collapsed and record.moves == 0
+    assert record.abandoned == len(legal) and record.history == []

@@ -118,10 +118,13 @@ def greedy(agent: "RatesMoves") -> Policy:
 
 def checked(agent: "RatesMoves", previews: "Previews") -> Policy:
     """The physics-checked agent (:func:`~jenga_viz.agent.checked.checked_move`): its best move whose
-    preview stands; when none does, a push that would only stop; stuck when only toppling moves are left."""
+    preview stands; when none does, a push that would only stop; stuck when only toppling moves, or
+    none it has not tried, are left."""
     from jenga_viz.agent.checked import checked_move
 
     def choose(tower: Tower, tried: frozenset[Move]) -> Choice:
+        if tried.issuperset(tower.legal_moves()):  # every push it could try has stopped: stuck
+            return Choice(None)
         choice = checked_move(agent, previews, exclude=tried)
         return Choice(None) if choice.exhausted else Choice(choice.move, choice.overruled)
 
