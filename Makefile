@@ -4,9 +4,11 @@ VENV := .venv
 BIN := $(VENV)/bin
 ARGS ?=
 PYTEST_ARGS ?=
-# make test spreads the test files over one worker process per core (pytest-xdist); a file's tests
-# stay together, so its module fixtures (a server, a browser) are made once. WORKERS=0: one process.
-WORKERS ?= auto
+# make test spreads the test files over worker processes (pytest-xdist); a file's tests stay
+# together, so its module fixtures (a server, a browser) are made once. One worker more than the
+# cores: the tests wait for servers, browsers and real-time animations part of the time, and on
+# 2 cores 3 workers took 4:51 where 2 took 5:44 and 4 took 6:13 (docs/testing.md). WORKERS=0: one process.
+WORKERS ?= $(shell $(PYTHON) -c 'import os; print(len(os.sched_getaffinity(0)) + 1)')
 PYTEST := $(BIN)/python -m pytest -n $(WORKERS) --dist loadfile
 N ?= 5
 
