@@ -9,10 +9,11 @@ PYTEST_ARGS ?=
 # cores: the tests wait for servers, browsers and real-time animations part of the time, and on
 # 2 cores 3 workers took 4:51 where 2 took 5:44 and 4 took 6:13 (docs/testing.md). WORKERS=0: one process.
 WORKERS ?= $(shell $(PYTHON) -c 'import os; print(len(os.sched_getaffinity(0)) + 1)')
-PYTEST := $(BIN)/python -m pytest -n $(WORKERS) --dist loadfile
+# Files go to the workers longest first (tests/file_seconds.json; `make test-durations` measures it).
+PYTEST := $(BIN)/python -m pytest -n $(WORKERS) --dist loadfile --no-loadscope-reorder
 N ?= 5
 
-.PHONY: serve test test-slow test-repeat test-busy screenshot demo clean
+.PHONY: serve test test-slow test-durations test-repeat test-busy screenshot demo clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +44,11 @@ test: $(VENV)/.installed-test /usr/bin/chromium
 
 test-slow: $(VENV)/.installed-test /usr/bin/chromium
 	$(PYTEST) -m slow $(PYTEST_ARGS)
+
+# The default suite, writing the seconds each test file took to tests/file_seconds.json (commit it:
+# make test hands out the longest files first).
+test-durations: $(VENV)/.installed-test /usr/bin/chromium
+	$(PYTEST) --record-file-seconds tests/file_seconds.json $(PYTEST_ARGS)
 
 # The default suite N times in a row (make test-repeat N=5): a pass count, and exit 1 if any run failed.
 test-repeat: $(VENV)/.installed-test /usr/bin/chromium

@@ -2,9 +2,19 @@
 
 from __future__ import annotations
 
+import json
 import os
+import statistics
+from collections import defaultdict
+from pathlib import Path
 
 import pytest
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # One torch (OpenMP) thread per worker process, and for the servers and trainers it starts:
+    # with a worker per core and more, two threads each wait for one another by spinning, and a
+    # 0.3 s check of a shipped agent took 5-9 s in the parallel suite.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 try:  # the property tests draw the same examples every run: the default suite passes every
     # time or fails every time (HYPOTHESIS_PROFILE=explore draws new ones, for a search)
@@ -17,7 +27,17 @@ except ImportError:  # pragma: no cover - hypothesis is in the test extra
     pass
 
 
+#: Seconds each test file took in the default suite (``make test-durations`` rewrites it).
+FILE_SECONDS = Path(__file__).with_name("file_seconds.json")
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--record-file-seconds", metavar="PATH", default=None,
+                     help="write the seconds each test file took (setup, call, teardown) to PATH as JSON")
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    longest_files_first(items)
     markexpr = config.getoption("-m") or ""
     if "slow" in markexpr or os.environ.get("RUN_SLOW") == "1":
         return
@@ -25,6 +45,46 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if "slow" in item.keywords:
             item.add_marker(skip)
+
+
+def longest_files_first(items: list[pytest.Item]) -> None:
+    """Order the test files by the seconds they took last time, longest first, each file's tests
+    in their own order. ``make test`` hands whole files to its workers in this order
+    (``--dist loadfile --no-loadscope-reorder``): a long file started last would leave the other
+    workers idle while it finishes. A file not measured yet counts as the median file."""
+    try:
+        seconds = json.loads(FILE_SECONDS.read_text())
+    except (OSError, ValueError):
+        return
+    median = statistics.median(seconds.values()) if seconds else 0.0
+    position = {id(item): i for i, item in enumerate(items)}
+    items.sort(key=lambda item: (-seconds.get(file_of(item.nodeid), median), position[id(item)]))
+
+
+def file_of(nodeid: str) -> str:
+    return nodeid.split("::", 1)[0]
+
+
+class FileSeconds:
+    """``--record-file-seconds``: adds up every report's duration by test file (on xdist's
+    controller, which receives every worker's reports)."""
+
+    def __init__(self, path: str) -> None:
+        self.path = Path(path)
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
+        self.seconds[file_of(report.nodeid)] += report.duration
+
+    def pytest_sessionfinish(self) -> None:
+        ranked = dict(sorted(((f, round(s, 1)) for f, s in self.seconds.items()), key=lambda fs: -fs[1]))
+        self.path.write_text(json.dumps(ranked, indent=1) + "\n")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    path = config.getoption("--record-file-seconds")
+    if path and not hasattr(config, "workerinput"):  # the controller (or a run without workers)
+        config.pluginmanager.register(FileSeconds(path), "file-seconds")
 
 
 @pytest.fixture

@@ -86,6 +86,26 @@ def test_on_pybullet_a_stopped_careful_push_is_counted_and_the_player_tries_anot
     assert record.stuck and not record.collapsed
 
 
+def test_a_checked_agent_that_has_tried_every_legal_move_is_stuck_not_in_an_error():
+    """The checked policy once asked checked_move to rank an empty set, which raised "no legal
+    move is left to check" (``eval --checked --extract push`` after every push had stopped). The
+    played game is the slow test below."""
+    from jenga_viz.agent.api import Agent
+    from jenga_viz.agent.checked import TowerPreviews
+    from jenga_viz.agent.driver import checked
+    from jenga_viz.physics import PhysicsTower
+
+    phys = PhysicsTower.from_tower(Tower.initial(4), seed=0)
+    try:
+        policy = checked(Agent.load(levels=4), TowerPreviews(phys, "push", careful=True))
+        legal = phys.tower.legal_moves()
+        assert policy(phys.tower, frozenset(legal)) == Choice(None)
+        assert policy(phys.tower, frozenset(legal[1:])).move == legal[0]  # one left: it is checked
+    finally:
+        phys.close()
+
+
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_a_checked_agent_whose_every_push_stops_ends_stuck_not_in_an_error():
     """tests/test_app_physics.py's tight position (seed 0, careful pushes): after (4, 1) every

@@ -188,17 +188,16 @@ def test_watch_and_versus_play_the_physics_checked_agent(app_factory):
 
 
 def test_a_stuck_checked_agent_tries_tight_blocks_and_then_says_so(app_factory):
-    """4 levels, seed 0, careful pushes: after 7 moves no push stands. Agent move then tries the
+    """Careful pushes, seed 0: after (4, 1) of :data:`TIGHT_LAYOUT` no push stands (the position
+    the checked agent reaches from the fresh 4-level tower in 7 moves). Agent move then tries the
     pushes its preview says would only stop (six a press), never one that topples; none comes
     out, and it says it is stuck. Watch ends the game with that line (then starts anew)."""
     from jenga_viz.app.session import ALL_STOPPED
 
-    app = app_factory(physics="pybullet", levels=4, extract="push")
-    p, session = connect(app)
+    p, session = on_layout(app_factory, TIGHT_LAYOUT)
     with p:
-        for k in range(1, 8):
-            p.press("Agent move")
-            idle(p, session, lambda: f"Moves: {k}" in p.status(), 60)
+        p.click_node(block_name(session, (4, 1)))
+        idle(p, session, lambda: "Moves: 1" in p.status(), 60)
         tower = session.tower
         p.press("Agent move")  # six tight blocks tried, none came out
         idle(p, session, lambda: "careful pushes all stopped" in p.status(), 120)
@@ -208,7 +207,7 @@ def test_a_stuck_checked_agent_tries_tight_blocks_and_then_says_so(app_factory):
         notice = wait_notification(p, "The agent is stuck", mark, 120)
         idle(p, session)
         assert "stopped at a tight block" in notice["body"] and len(session.game.tried) == 8
-        assert ALL_STOPPED in p.status() and "Moves: 7" in p.status() and len(session.moves) == 7
+        assert ALL_STOPPED in p.status() and "Moves: 1" in p.status() and len(session.moves) == 1
         assert session.tower == tower and not tower.collapsed
         p.set_value("GuiDropdownMessage", "Mode", "Watch")
         shown: list[str] = []  # the status as the tab saw it (Watch starts a new game soon after)
@@ -218,7 +217,7 @@ def test_a_stuck_checked_agent_tries_tight_blocks_and_then_says_so(app_factory):
             return f"**{ALL_STOPPED}" in shown[-1]
 
         p.wait_until(stuck_shown, 60)
-        assert "Moves: 7" in shown[-1] and "fell" not in shown[-1]
+        assert "Moves: 1" in shown[-1] and "fell" not in shown[-1]
 
 
 #: Careful pushes, seed 0: after (4, 1) every push of the mover's would stop at a tight block.
@@ -227,11 +226,17 @@ TIGHT_LAYOUT = "111 111 011 101 010 010"
 
 def versus_on(app_factory, opponent: str, layout: str):
     """A tab playing Versus against ``opponent`` from ``layout`` (pybullet, careful pushes)."""
+    return on_layout(app_factory, layout, opponent)
+
+
+def on_layout(app_factory, layout: str, opponent: str | None = None):
+    """A tab playing from ``layout`` (pybullet, careful pushes): Solo, or Versus against ``opponent``."""
     from test_app import versus
 
     app = app_factory(physics="pybullet", levels=4, extract="push")
     p, session = connect(app)
-    versus(p, session, opponent)
+    if opponent is not None:
+        versus(p, session, opponent)
     p.set_value("GuiTextMessage", "Layout", layout)
     p.wait_until(lambda: session.panels.layout.value == layout, 5)
     mark = p.mark()

@@ -64,8 +64,15 @@ def state(session) -> tuple:
             session.backend.name)
 
 
+#: The state ``fresh`` left each session in (by id): an example whose value was refused changed
+#: nothing, so the next one starts from it as it is (the move's animation costs 0.27 s).
+_FRESH: dict[int, tuple] = {}
+
+
 def fresh(session, levels: int = 5) -> None:
     """A known starting point for one example: Solo, speed 1, 5 levels, one move made."""
+    if _FRESH.get(id(session)) == (state(session), session.new_game_levels):
+        return
     session.set_mode("Solo")
     session.set_speed(1.0)
     session.new_game(levels, "rules", "teleport")
@@ -73,6 +80,7 @@ def fresh(session, levels: int = 5) -> None:
     session._on_block_click(0)  # body 0 is a level-0 block: always legal
     session.speed = 1.0
     assert len(session.moves) == 1
+    _FRESH[id(session)] = (state(session), session.new_game_levels)
 
 
 def is_valid_number(v: object, lo: float, hi: float, integral: bool = False) -> bool:
