@@ -84,7 +84,9 @@ def open_tab(browser, app, frames: list[bytes] | None = None):
     """A new tab on the app, waited on until its tower is built; returns (page, session).
     ``frames``: every websocket frame the page receives from the server is appended to it."""
     before = set(app.sessions)
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    # A small window: SwiftShader draws every frame on the CPU, and a page waits on its frames
+    # (1280 x 800 made the six default tests 68 s alone against 57 s).
+    page = browser.new_page(viewport={"width": 960, "height": 600})
     if frames is not None:
         page.on("websocket", lambda ws: ws.on("framereceived", lambda payload: frames.append(
             payload if isinstance(payload, bytes) else payload.encode())))
@@ -171,7 +173,12 @@ def dismiss_notifications(page) -> None:
 
 
 def wait_text(page, text: str, timeout: float = 30.0, exact: bool = False) -> None:
-    sync_api.expect(page.get_by_text(text, exact=exact).first).to_be_visible(timeout=timeout * 1000)
+    """Wait until the page shows ``text`` (``exact``: as the whole text of an element)."""
+    if exact:
+        sync_api.expect(page.get_by_text(text, exact=True).first).to_be_visible(timeout=timeout * 1000)
+    else:  # polled every 50 ms: expect() backs off to a second between its looks
+        page.wait_for_function("text => document.body.innerText.includes(text)", arg=text, polling=50,
+                               timeout=timeout * 1000)
 
 
 def test_play_a_game_in_the_browser(app, browser, tmp_path):
