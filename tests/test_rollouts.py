@@ -149,13 +149,20 @@ def _same_network(a: tuple, b: tuple) -> None:
         assert torch.equal(weight, b[2][name]), name
 
 
-def test_banked_training_learns_the_same_network_with_one_worker_or_two():
+@pytest.fixture(scope="module")
+def banked_on_two_workers() -> tuple:
+    """The banked run on two worker processes: the reference of both tests below."""
+    return _banked_run(2)
+
+
+def test_banked_training_learns_the_same_network_with_one_worker_or_two(banked_on_two_workers):
     """Two banks of two towers (one step in flight while the learner learns): the run is the same
     whatever the number of workers, weights included."""
-    _same_network(_banked_run(1), _banked_run(2))
+    _same_network(_banked_run(1), banked_on_two_workers)
 
 
-def test_ray_actors_give_the_transitions_and_the_trained_network_of_the_process_pool(monkeypatch):
+def test_ray_actors_give_the_transitions_and_the_trained_network_of_the_process_pool(monkeypatch,
+                                                                                    banked_on_two_workers):
     """The pool starts a Ray of its own, even where RAY_ADDRESS names a cluster that is not there;
     its actors play the process pool's games, and a banked run on them (in the same Ray: one
     start, the costly part) learns the process pool's network, since Ray runs an actor's calls
@@ -177,7 +184,7 @@ def test_ray_actors_give_the_transitions_and_the_trained_network_of_the_process_
         on_ray = _banked_run(2, backend="ray")
     finally:
         ray.shutdown()
-    _same_network(_banked_run(2), on_ray)
+    _same_network(banked_on_two_workers, on_ray)
 
 
 def test_a_banked_run_that_reaches_its_episodes_validates_once_and_stops():
