@@ -161,6 +161,7 @@ def test_banked_training_learns_the_same_network_with_one_worker_or_two(banked_o
     _same_network(_banked_run(1), banked_on_two_workers)
 
 
+@pytest.mark.slow  # one Ray start: 17 s alone, 18-159 s beside the other test files (make test-slow)
 def test_ray_actors_give_the_transitions_and_the_trained_network_of_the_process_pool(monkeypatch,
                                                                                     banked_on_two_workers):
     """The pool starts a Ray of its own, even where RAY_ADDRESS names a cluster that is not there;
