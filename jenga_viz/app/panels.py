@@ -51,7 +51,7 @@ class Panels:
             self.force = gui.add_markdown("", visible=False)
             self.hint_text = gui.add_markdown("", visible=False)
         with gui.add_folder("Mode"):
-            self.mode = gui.add_dropdown("Mode", MODES, initial_value="Solo",
+            self.mode = gui.add_dropdown("Mode", MODES, initial_value=MODES[0],
                                          hint="Solo: the tallest tower. Versus: take turns; who topples loses. Watch: the agent plays")
             self.strength = gui.add_dropdown("Opponent", STRENGTHS, initial_value="DQN",
                                              hint="The agent's strength in Versus and Watch")
