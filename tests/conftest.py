@@ -78,7 +78,9 @@ class FileSeconds:
 
     def pytest_sessionfinish(self) -> None:
         ranked = dict(sorted(((f, round(s, 1)) for f, s in self.seconds.items()), key=lambda fs: -fs[1]))
-        self.path.write_text(json.dumps(ranked, indent=1) + "\n")
+        tmp = self.path.with_suffix(".tmp")  # whole or not at all: the next run reads it
+        tmp.write_text(json.dumps(ranked, indent=1) + "\n")
+        tmp.replace(self.path)
 
 
 def pytest_configure(config: pytest.Config) -> None:
