@@ -224,11 +224,6 @@ def test_a_stuck_checked_agent_tries_tight_blocks_and_then_says_so(app_factory):
 TIGHT_LAYOUT = "111 111 011 101 010 010"
 
 
-def versus_on(app_factory, opponent: str, layout: str):
-    """A tab playing Versus against ``opponent`` from ``layout`` (pybullet, careful pushes)."""
-    return on_layout(app_factory, layout, opponent)
-
-
 def on_layout(app_factory, layout: str, opponent: str | None = None):
     """A tab playing from ``layout`` (pybullet, careful pushes): Solo, or Versus against ``opponent``."""
     from test_app import versus
@@ -255,7 +250,7 @@ def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_fac
     from jenga_viz.app import game as game_module, session as session_module
 
     assert game_module.MAX_AGENT_TRIES < 8  # the cap that Agent move has and the turn must not
-    p, session = versus_on(app_factory, "DQN", TIGHT_LAYOUT)
+    p, session = on_layout(app_factory, TIGHT_LAYOUT, "DQN")
     with p:
         p.click_node(block_name(session, (0, 1)))  # tight: stops, and it is still your turn
         idle(p, session, lambda: "Tight block level 0, slot 1" in p.status(), 60)
@@ -275,7 +270,7 @@ def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_fa
     from jenga_viz.app import game as game_module, session as session_module
 
     monkeypatch.setattr(game_module, "MAX_AGENT_TRIES", 1)
-    p, session = versus_on(app_factory, "random", TIGHT_LAYOUT)
+    p, session = on_layout(app_factory, TIGHT_LAYOUT, "random")
     with p:
         mark = p.mark()
         p.click_node(block_name(session, (4, 1)))
@@ -311,7 +306,7 @@ def test_new_game_and_undo_stop_a_stuck_versus_turn_at_once(app_factory):
 
     from jenga_viz.tower import Tower
 
-    p, session = versus_on(app_factory, "DQN", TIGHT_LAYOUT)
+    p, session = on_layout(app_factory, TIGHT_LAYOUT, "DQN")
     with p:
         p.click_node(block_name(session, (4, 1)))  # after it, every push of the agent's stops
         p.wait_until(lambda: "It tries another (1 stopped" in p.status(), 120)

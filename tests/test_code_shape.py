@@ -10,7 +10,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-PACKAGE = Path(__file__).resolve().parents[1] / "jenga_viz"
+from test_imports import PACKAGE
+
 MAX_FILE_LINES = 600
 MAX_FUNCTION_LINES = 80
 MAX_GAME_SESSION_LINES = 350
