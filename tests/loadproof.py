@@ -6,6 +6,9 @@
 * :func:`latency_limit`: a promise such as "the page answers within a second" holds on an idle
   machine (``jenga-viz bench load`` measures it, README); with every core busy the server gets
   its share of the CPU only, so the limit a test allows grows with the load average per core.
+* :data:`SETUP_WAIT`: how long a test waits for a step it only needs done (a typed value applied,
+  a mode switched) before it checks anything; no promise of speed, so it is generous: on a busy
+  machine such a message can queue behind a pybullet tower being built.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import os
 
 TRAIN_AT_NORMAL_PRIORITY: tuple[tuple[str, int], ...] = (("nice", 0),)
+SETUP_WAIT: float = 30.0
 
 
 def load_factor() -> float:

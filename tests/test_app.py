@@ -11,7 +11,7 @@ import random
 import socket
 
 import pytest
-from loadproof import TRAIN_AT_NORMAL_PRIORITY, latency_limit
+from loadproof import SETUP_WAIT, TRAIN_AT_NORMAL_PRIORITY, latency_limit
 
 from jenga_viz.app.probe import Probe
 from jenga_viz.app.server import AppConfig, JengaApp, free_port
@@ -42,7 +42,7 @@ def connect(app: JengaApp, fast: bool = True) -> tuple[Probe, object]:
     session = app.sessions[new.pop()]
     if fast:
         p.set_value("GuiSliderMessage", "Speed", 4.0)
-        p.wait_until(lambda: session.speed == 4.0, 5)
+        p.wait_until(lambda: session.speed == 4.0, SETUP_WAIT)
     return p, session
 
 
@@ -257,7 +257,7 @@ def test_new_game_and_layout_import_export(make_app):
     p, session = connect(app)
     with p:
         p.set_value("GuiSliderMessage", "Levels", 4)
-        p.wait_until(lambda: session.panels.levels.value == 4, 5)
+        p.wait_until(lambda: session.panels.levels.value == 4, SETUP_WAIT)
         p.press("New game")
         # New game shows the tower, then puts its layout in the Layout box and frames the
         # camera: a layout typed (or Import pressed) before it lets go would be overwritten
@@ -268,13 +268,13 @@ def test_new_game_and_layout_import_export(make_app):
         for bad in ("111 121 111", "../../etc/passwd", "__import__('os')"):
             mark = p.mark()
             p.set_value("GuiTextMessage", "Layout", bad)
-            p.wait_until(lambda: session.panels.layout.value == bad, 5)
+            p.wait_until(lambda: session.panels.layout.value == bad, SETUP_WAIT)
             p.press("Import")
             wait_notification(p, "not imported", mark)
             idle(p, session)
             assert session.tower == before
         p.set_value("GuiTextMessage", "Layout", "011 111 111")
-        p.wait_until(lambda: session.panels.layout.value == "011 111 111", 5)
+        p.wait_until(lambda: session.panels.layout.value == "011 111 111", SETUP_WAIT)
         p.press("Import")
         idle(p, session, lambda: "Blocks: 8" in p.status())
         assert session.tower == Tower.from_layout("011 111 111")
@@ -318,7 +318,7 @@ def versus(p: Probe, session, opponent: str) -> None:
     """Switch the tab to Versus against ``opponent`` and wait until the session has both."""
     p.set_value("GuiDropdownMessage", "Mode", "Versus")
     p.set_value("GuiDropdownMessage", "Opponent", opponent)
-    p.wait_until(lambda: session.mode == "Versus" and session.strength == opponent, 5)
+    p.wait_until(lambda: session.mode == "Versus" and session.strength == opponent, SETUP_WAIT)
 
 
 def test_page_players_never_retry_a_block_that_stopped():

@@ -12,7 +12,7 @@ import json
 import re
 
 import pytest
-from loadproof import latency_limit
+from loadproof import SETUP_WAIT, latency_limit
 
 from jenga_viz.app.overlays import RISK_FALLS, RISK_PENDING
 from jenga_viz.app.scene import GREY
@@ -106,7 +106,7 @@ def test_a_tight_block_a_careful_push_stopped_at_comes_out_with_a_tap(app_factor
         idle(p, session)
         assert "or tap it (Extraction: tap)" in p.status() and not session.panels.careful.disabled
         p.set_value("GuiDropdownMessage", "Extraction", "tap")
-        p.wait_until(lambda: session.extract == "tap", 10)
+        p.wait_until(lambda: session.extract == "tap", SETUP_WAIT)
         idle(p, session, lambda: session.panels.careful.disabled)  # a tap cannot stop halfway
         # The agent, checking taps now, takes the block the push stopped at: a tap gets it out.
         p.press("Agent move")
@@ -233,7 +233,7 @@ def on_layout(app_factory, layout: str, opponent: str | None = None):
     if opponent is not None:
         versus(p, session, opponent)
     p.set_value("GuiTextMessage", "Layout", layout)
-    p.wait_until(lambda: session.panels.layout.value == layout, 5)
+    p.wait_until(lambda: session.panels.layout.value == layout, SETUP_WAIT)
     mark = p.mark()
     p.press("Import")  # the same 12 blocks as the 4-level tower: wait for the import's own word
     wait_notification(p, "Position imported", mark, 30)
@@ -326,7 +326,7 @@ def test_new_game_and_undo_stop_a_stuck_versus_turn_at_once(app_factory):
         assert "Moves: 0" in p.status() and session.game.tried == set() and session.game_over is None
         # Undo, the same way: the turn stops, and your move is taken back.
         p.set_value("GuiTextMessage", "Layout", TIGHT_LAYOUT)
-        p.wait_until(lambda: session.panels.layout.value == TIGHT_LAYOUT, 5)
+        p.wait_until(lambda: session.panels.layout.value == TIGHT_LAYOUT, SETUP_WAIT)
         mark = p.mark()
         p.press("Import")
         wait_notification(p, "Position imported", mark, 30)
