@@ -11,26 +11,32 @@ action does (pgx style: the game logic apart from the wrappers).
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, SupportsFloat
+from typing import Any, SupportsFloat
 
 import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from jenga_viz.physics_preview import EXTRACT_MODES
+from jenga_viz.extraction import Extraction
+from jenga_viz.registration import ENV_ID, register
 from jenga_viz.tower import (
     SLOT_BITS,
+    SOLO_GOES_ON,
     STABILITY_MODELS,
+    Move,
+    SoloOutcome,
     Tower,
     direction_channel,
     h_max_for,
+    move_from_action,
     pattern_to_digits,
     reward as seed_reward,
     reward_config,
+    solo_outcome,
+    versus_illegal,
     versus_outcome,
 )
 
-ENV_ID = "jenga_viz/Jenga-v0"
 OBSERVATIONS: tuple[str, ...] = ("occupancy", "direction")
 PHYSICS: tuple[str, ...] = ("rules", "pybullet")
 
@@ -40,12 +46,12 @@ _EMPTY_ROW = bytes(3)
 
 
 def register_envs() -> None:
-    """Register ``jenga_viz/Jenga-v0`` with Gymnasium (idempotent)."""
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="jenga_viz.envs:JengaEnv")
+    """Register ``jenga_viz/Jenga-v0`` with Gymnasium (idempotent; ``import jenga_viz`` already
+    sees to it whatever the import order, :mod:`jenga_viz.registration`)."""
+    register(gymnasium)
 
 
-register_envs()  # importing this module is what makes gymnasium.make(ENV_ID) work
+register_envs()  # gymnasium is loaded now: the registration is certain, whatever came first
 
 
 def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> str:
@@ -64,21 +70,14 @@ def _check_options(options: object) -> dict[str, Any]:
                          f"got {type(options).__name__}")
     return options
 
-class Outcome(NamedTuple):
-    """What one action did to a :class:`_Game`."""
-
-    #: the action was not a legal move (nothing changed on the board)
-    illegal: bool
-    #: the tower fell (toppling move, or illegal action scored as a fall)
-    fell: bool
-    #: the tower stands and no move is left that keeps it standing
-    goal: bool
-    #: why the episode ended: the fall reason, the illegal-action reason, or None
-    reason: str | None
+#: What one action did to a :class:`_Game`: why it was not a legal move (None when it was: then the
+#: board changed), and the rules' solo verdict (an illegal action scores as a fall, for its reason).
+Step = tuple[str | None, SoloOutcome]
+_STOOD: Step = (None, SOLO_GOES_ON)
 
 
-_STOOD = Outcome(False, False, False, None)
-_GOAL = Outcome(False, False, True, None)
+def _illegal(reason: str) -> Step:
+    return reason, SoloOutcome(True, True, False, reason)
 
 
 class _Game:
@@ -125,7 +124,7 @@ class _Game:
         if tower.block_count > 3 * self.levels:
             raise ValueError(f"layout {layout!r} has {tower.block_count} blocks; a {self.levels}-level "
                              f"environment holds at most {3 * self.levels}: pass levels={tower.initial_levels} or more")
-        if not tower.has_safe_move():
+        if tower.is_terminal():
             raise ValueError(f"layout {layout!r} is already over: no move keeps it standing")
         return tower
 
@@ -156,37 +155,41 @@ class _Game:
             cells[i - 3:i] = _ROW_BYTES[levels[k]] if k < len(levels) else _EMPTY_ROW
 
     # moves ------------------------------------------------------------------------
-    def move_of(self, action: Any) -> tuple[int, int] | None:
-        """The ``(level, slot)`` a flat action names, or None when it is outside the board."""
+    def action_of(self, action: Any) -> int | None:
+        """``action`` as a flat index of this board, or None when it names none (a whole float counts)."""
         try:
             a = int(action)
         except (TypeError, ValueError):
             return None
         if not 0 <= a < 3 * self.h_max or a != action:
             return None
-        row, slot = divmod(a, 3)
-        return self.h_max - 1 - row, slot
+        return a
+
+    def move_of(self, action: Any) -> Move | None:
+        """The ``(level, slot)`` a flat action names, or None when it is outside the board."""
+        a = self.action_of(action)
+        return None if a is None else move_from_action(a, self.h_max)
 
     def illegal_reason(self, action: Any) -> str | None:
         """Why ``action`` is not a legal move now, or None if it is."""
-        move = self.move_of(action)
-        if move is None:
+        a = self.action_of(action)
+        if a is None:
             return f"action {action!r} is not a whole number in 0..{3 * self.h_max - 1}"
-        if self.mask[(self.h_max - 1 - move[0]) * 3 + move[1]]:
+        if self.mask[a]:
             return None
-        return self.tower.forbidden_reason(move) or f"action {action} is not legal here"
+        return self.tower.forbidden_reason(move_from_action(a, self.h_max)) or f"action {action} is not legal here"
 
-    def step_rules(self, action: Any) -> Outcome:
+    def step_rules(self, action: Any) -> Step:
         """Play ``action`` under the rules model."""
-        move = self.move_of(action)
-        if move is None or not self.mask[(self.h_max - 1 - move[0]) * 3 + move[1]]:
-            return Outcome(True, True, False, self.illegal_reason(action))
+        a = self.action_of(action)
+        if a is None or not self.mask[a]:
+            return _illegal(self.illegal_reason(action) or f"action {action!r} is not legal here")
+        move = move_from_action(a, self.h_max)
         before = self.tower
         after = before.play(move)  # the mask said legal, so this validates once and cannot raise
         self.apply(before, after, move[0])
-        if after.collapsed:
-            return Outcome(False, True, False, after.failure)
-        return _STOOD if after.has_safe_move() else _GOAL
+        verdict = solo_outcome(after)
+        return _STOOD if verdict is SOLO_GOES_ON else (None, verdict)
 
     def apply(self, before: Tower, after: Tower, level: int) -> None:
         """Record the move ``before -> after`` that pulled from ``level``."""
@@ -280,7 +283,7 @@ class JengaEnv(gymnasium.Env):
     * ``observation`` ("occupancy" | "direction"): see Observation Space.
     * ``render_mode`` (None | "ansi"): "ansi" makes :meth:`render` return the tower as text.
     * ``physics_seed_variation`` (bool, default True): pybullet only, per-block size and
-      friction variation (seeded from ``reset(seed=...)``).
+      mass variation (seeded from ``reset(seed=...)``; friction is the same for every block).
     * ``extract`` ("teleport" | "push" | "tap" | "feel", default "teleport"): pybullet only, how a
       block comes out (:meth:`jenga_viz.physics.PhysicsTower.extract`): lifted out, pushed
       at 50 mm/s (tight blocks drag the tower), tapped out at 2 m/s, or felt (a careful
@@ -301,8 +304,10 @@ class JengaEnv(gymnasium.Env):
                  extract: str = "teleport") -> None:
         self._game = _Game(levels, stability, observation)
         self.physics = _check_choice("physics", physics, PHYSICS)
-        self.extract = _check_choice("extract mode", extract, EXTRACT_MODES)
-        if physics == "rules" and extract != "teleport":
+        #: How pybullet takes a block out (``extract`` is its name).
+        self.extraction = Extraction.of(extract)
+        self.extract = self.extraction.mode
+        if physics == "rules" and self.extraction is not Extraction.TELEPORT:
             raise ValueError(f"extract={extract!r} is for physics='pybullet': the rules engine has no blocks to push")
         self._rules = physics == "rules"
         self.reward_config = reward_config(reward)
@@ -356,17 +361,14 @@ class JengaEnv(gymnasium.Env):
             # Gymnasium leaves this undefined; answer like an illegal action, changing nothing.
             return game.observe(), self._fell_reward, True, False, self._info(
                 True, True, False, "the episode is over: call reset()")
-        if self._rules:
-            out = game.step_rules(action)
-        else:
-            out = self._step_physics(action)
+        illegal, out = game.step_rules(action) if self._rules else self._step_physics(action)
         if out.fell:
             r = self._fell_reward
             self._over = True
         else:
             r = seed_reward(game.tower, game.moves, out.goal, self.reward_config)
             self._over = out.goal
-        return game.observe(), r, self._over, False, self._info(out.illegal, out.fell, out.goal, out.reason)
+        return game.observe(), r, self._over, False, self._info(illegal is not None, out.fell, out.goal, out.reason)
 
     def render(self) -> str | None:
         if self.render_mode == "ansi":
@@ -388,21 +390,22 @@ class JengaEnv(gymnasium.Env):
         seed = int(self.np_random.integers(0, 2**31 - 1))
         self._sim = PhysicsTower.from_tower(tower, seed=seed, variation=self._variation)
 
-    def _step_physics(self, action: Any) -> Outcome:
+    def _step_physics(self, action: Any) -> Step:
         game = self._game
         reason = game.illegal_reason(action)
         if reason is not None:
-            return Outcome(True, True, False, reason)
+            return _illegal(reason)
         move = game.move_of(action)
         before = game.tower
-        result = self._sim.extract(move, mode=self.extract)
+        result = self._sim.extract(move, mode=self.extraction.mode, careful=self.extraction.careful)
         # PhysicsTower keeps its rules state in step with the simulation's verdict: the
         # block is placed when the tower stood, and collapsed is the physics' call.
         after = self._sim.tower
         game.apply(before, after, move[0])
-        if result.collapsed:
-            return Outcome(False, True, False, f"the simulated tower fell: {result.reason or after.failure}")
-        return _STOOD if after.has_safe_move() else _GOAL
+        verdict = solo_outcome(after, fell=result.collapsed)
+        if verdict.fell:
+            return None, verdict._replace(reason=f"the simulated tower fell: {result.reason or after.failure}")
+        return _STOOD if verdict is SOLO_GOES_ON else (None, verdict)
 
 
 # --- two players ---------------------------------------------------------------------
@@ -518,24 +521,20 @@ class VersusEnv(AECEnv):  # type: ignore[misc,valid-type]
         if self.terminations[agent] or self.truncations[agent]:
             self._was_dead_step(action)
             return
-        out = self._game.step_rules(action)
+        illegal, _ = self._game.step_rules(action)
         self._clear_rewards()
         other = self.possible_agents[1 - self.possible_agents.index(agent)]
-        loser = None
-        if out.illegal:  # the board is unchanged and the player who sent it loses
-            loser, reason = agent, out.reason
-        else:  # the rules' two-player verdict on a legal move
-            verdict = versus_outcome(self._game.tower)
-            if verdict.over:
-                loser, reason = (agent if verdict.mover_lost else other), verdict.reason
-        if loser is not None:
+        # An illegal action leaves the board unchanged and its sender loses; else the rules' verdict.
+        verdict = versus_illegal(illegal) if illegal is not None else versus_outcome(self._game.tower)
+        if verdict.over:
+            loser = agent if verdict.mover_lost else other
             self.winner = other if loser == agent else agent
-            self.rewards[self.winner] = 1
-            self.rewards[loser] = -1
+            mover_return, other_return = verdict.returns
+            self.rewards[agent], self.rewards[other] = int(mover_return), int(other_return)
             self.terminations = {a: True for a in self.agents}
             for a in self.agents:
-                self.infos[a] = {"winner": self.winner, "loser": loser, "reason": reason,
-                                 "illegal": out.illegal, "moves": self._game.moves}
+                self.infos[a] = {"winner": self.winner, "loser": loser, "reason": verdict.reason,
+                                 "illegal": illegal is not None, "moves": self._game.moves}
         self.agent_selection = self._selector.next()
         self._accumulate_rewards()
 

@@ -272,6 +272,19 @@ def test_shipped_checkpoint_plays_the_optimum(levels):
     assert moves == optimum
 
 
+@pytest.mark.parametrize("levels", list(SHIPPED_LEVELS))
+def test_shipped_checkpoint_plays_the_optimum_from_random_positions(levels):
+    """Its shipping check (500 random positions, recorded in it) passed the bar, and on 25 other
+    positions (seed 11, none of them its training or check positions) it plays the solver's optimum."""
+    from jenga_viz.agent.evaluate import evaluate_random_starts
+
+    agent = Agent.load(default_checkpoint(levels), levels=levels)
+    shipped = agent.metadata["random_starts"]
+    assert shipped["positions"] == 500 and shipped["optimal_share"] >= 0.99 and shipped["mean_shortfall"] <= 0.02
+    again = evaluate_random_starts(agent, levels, positions=25, seed=11)
+    assert again["optimal_share"] == 1.0, (again["optimal_share"], again["worst_shortfall"])
+
+
 def test_eval_command_json(capsys):
     assert main(["eval", "--levels", "5", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
@@ -388,20 +401,28 @@ def test_eval_checked_needs_pybullet(capsys):
 
 
 @pytest.mark.parametrize("levels", [10, 18])
-def test_shipped_pybullet_agents_were_fine_tuned_and_validated_on_pybullet(levels):
-    """checkpoints/dqn-pybullet-levels-NN: fine-tuned from the rules agent, judged on pybullet; still optimal on the rules."""
+def test_shipped_pybullet_agents_were_trained_and_validated_on_pybullet(levels):
+    """checkpoints/dqn-pybullet-levels-NN: trained on pybullet from scratch (its held-out pybullet games at the
+    optimum) or fine-tuned from the rules agent (no worse there than the rules agent), judged on pybullet on
+    seeds neither training nor validation used; optimal on the rules from the fresh tower and from >= 99 % of
+    500 random positions."""
     path = default_checkpoint(levels, physics="pybullet")
-    if not path.exists():
-        pytest.skip(f"no pybullet agent shipped for {levels} levels")
+    assert path.is_file(), f"the shipped pybullet agent for {levels} levels is missing: {path}"
     assert path.stat().st_size < 5 * 1024 * 1024
     agent = Agent.load(path, levels=levels)
     md = agent.metadata
     assert md["trained_on"] == "pybullet" and md["validated_on"] == "pybullet"
-    assert md["fine_tuned_from"] == f"dqn-levels-{levels:02d}.safetensors"
     held_out = set().union(*(e["seeds"] for e in md["held_out_evaluation"]))
     assert not held_out & set(md["validation_seeds"]) and max(held_out) < 1_000_000  # training seeds are >= 1e6
-    pybullet, rules = md["held_out_evaluation"]
-    assert pybullet["mean_moves"] >= rules["mean_moves"]
+    if md.get("init") == "none":
+        assert "fine_tuned_from" not in md
+        (pybullet,) = md["held_out_evaluation"]
+        assert pybullet["physics"] == "pybullet" and pybullet["mean_moves"] == pybullet["optimum"]
+    else:
+        assert md["fine_tuned_from"] == f"dqn-levels-{levels:02d}.safetensors"
+        pybullet, rules = md["held_out_evaluation"]
+        assert pybullet["mean_moves"] >= rules["mean_moves"]
+    assert md["random_starts"]["optimal_share"] >= 0.99 and md["random_starts"]["positions"] == 500
     tower, moves = Tower.initial(levels), 0
     while tower.has_safe_move():
         tower = tower.play(agent.best_move(tower))

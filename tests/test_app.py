@@ -11,6 +11,7 @@ import random
 import socket
 
 import pytest
+from loadproof import SETUP_WAIT, TRAIN_AT_NORMAL_PRIORITY, latency_limit
 
 from jenga_viz.app.probe import Probe
 from jenga_viz.app.server import AppConfig, JengaApp, free_port
@@ -41,7 +42,7 @@ def connect(app: JengaApp, fast: bool = True) -> tuple[Probe, object]:
     session = app.sessions[new.pop()]
     if fast:
         p.set_value("GuiSliderMessage", "Speed", 4.0)
-        p.wait_until(lambda: session.speed == 4.0, 5)
+        p.wait_until(lambda: session.speed == 4.0, SETUP_WAIT)
     return p, session
 
 
@@ -256,7 +257,7 @@ def test_new_game_and_layout_import_export(make_app):
     p, session = connect(app)
     with p:
         p.set_value("GuiSliderMessage", "Levels", 4)
-        p.wait_until(lambda: session.panels.levels.value == 4, 5)
+        p.wait_until(lambda: session.panels.levels.value == 4, SETUP_WAIT)
         p.press("New game")
         # New game shows the tower, then puts its layout in the Layout box and frames the
         # camera: a layout typed (or Import pressed) before it lets go would be overwritten
@@ -267,13 +268,13 @@ def test_new_game_and_layout_import_export(make_app):
         for bad in ("111 121 111", "../../etc/passwd", "__import__('os')"):
             mark = p.mark()
             p.set_value("GuiTextMessage", "Layout", bad)
-            p.wait_until(lambda: session.panels.layout.value == bad, 5)
+            p.wait_until(lambda: session.panels.layout.value == bad, SETUP_WAIT)
             p.press("Import")
             wait_notification(p, "not imported", mark)
             idle(p, session)
             assert session.tower == before
         p.set_value("GuiTextMessage", "Layout", "011 111 111")
-        p.wait_until(lambda: session.panels.layout.value == "011 111 111", 5)
+        p.wait_until(lambda: session.panels.layout.value == "011 111 111", SETUP_WAIT)
         p.press("Import")
         idle(p, session, lambda: "Blocks: 8" in p.status())
         assert session.tower == Tower.from_layout("011 111 111")
@@ -317,7 +318,7 @@ def versus(p: Probe, session, opponent: str) -> None:
     """Switch the tab to Versus against ``opponent`` and wait until the session has both."""
     p.set_value("GuiDropdownMessage", "Mode", "Versus")
     p.set_value("GuiDropdownMessage", "Opponent", opponent)
-    p.wait_until(lambda: session.mode == "Versus" and session.strength == opponent, 5)
+    p.wait_until(lambda: session.mode == "Versus" and session.strength == opponent, SETUP_WAIT)
 
 
 def test_page_players_never_retry_a_block_that_stopped():
@@ -400,22 +401,47 @@ def test_watch_mode_plays_on_its_own(make_app):
         p.set_value("GuiDropdownMessage", "Mode", "Solo")
 
 
-def _expected_q_paint(session) -> tuple[list[tuple[int, int, int]], list[str]]:
-    """What the overlay must show for the session's position, worked out from the loaded agent:
-    each block's colour (legal: red..green by Q over this position's range; else grey) and the top three."""
-    from jenga_viz.app.panels import q_colour
-    from jenga_viz.app.session import fmt_move
+def _expected_q_paint(session) -> tuple[list[tuple[int, int, int]], list[str], list[tuple[int, str]]]:
+    """What the overlay must show for the session's position, worked out from the loaded agent: each
+    block's colour (a legal move that stands: by its rank among those, best green to worst orange; one
+    the rules say topples: red; else grey), the top three listed, and the labels 1, 2, 3 on their blocks."""
+    from jenga_viz.app.overlays import Q_TOPPLES, q_colour
     from jenga_viz.app.scene import GREY
+    from jenga_viz.app.session import fmt_move
 
-    q = session.app.agents.get().agent.q_values(session.tower)
-    lo, hi = min(q.values()), max(q.values())
-    colours = [q_colour((q[tuple(s)] - lo) / (hi - lo)) if tuple(s) in q else GREY
-               for s in session.backend.block_slots()]
+    tower = session.tower
+    q = session.app.agents.get().agent.q_values(tower)
+    stands = {m: v for m, v in q.items() if not tower.play(m).collapsed}
+    rank = {m: 1 + sum(w > v for w in stands.values()) for m, v in stands.items()}
+    worst = max(rank.values())
+    slots = [tuple(s) for s in session.backend.block_slots()]
+    colours = [q_colour(1 - (rank[s] - 1) / (worst - 1)) if s in rank else Q_TOPPLES if s in q else GREY
+               for s in slots]
     top = sorted(q.items(), key=lambda kv: -kv[1])[:3]
-    return colours, [f"{i + 1}. {fmt_move(m)}: {v:.3f}" for i, (m, v) in enumerate(top)]
+    return (colours, [f"{i + 1}. {fmt_move(m)}: {v:.3f}" for i, (m, v) in enumerate(top)],
+            [(slots.index(m), str(i + 1)) for i, (m, _) in enumerate(top)])
 
 
-def test_q_overlay_paints_legal_blocks_greys_forbidden_and_lists_the_top_three(make_app):
+def _labels_sent(p: Probe, since: int = 0) -> dict[str, tuple[str, list[float]]]:
+    """The labels the tab was sent and shows (node name -> its text and position)."""
+    labels: dict[str, dict] = {}
+    for r in p.received[since:]:
+        m = r.message
+        if m["type"] == "LabelMessage":
+            labels[m["name"]] = {"text": m["props"]["text"], "position": None, "visible": True}
+        elif m.get("name") in labels:
+            label = labels[m["name"]]
+            if m["type"] == "SceneNodeUpdateMessage" and "text" in m["updates"]:
+                label["text"] = m["updates"]["text"]
+            elif m["type"] == "SetPositionMessage":
+                label["position"] = list(m["position"])
+            elif m["type"] == "SetSceneNodeVisibilityMessage":
+                label["visible"] = m["visible"]
+    return {k: (v["text"], v["position"]) for k, v in labels.items() if v["visible"]}
+
+
+def test_q_overlay_paints_by_rank_marks_the_top_three_and_greys_forbidden(make_app):
+    from jenga_viz.app.overlays import Q_TOPPLES
     from jenga_viz.app.scene import GREY
 
     app = make_app()  # the shipped 6-level agent
@@ -424,24 +450,63 @@ def test_q_overlay_paints_legal_blocks_greys_forbidden_and_lists_the_top_three(m
         assert not app.agents.get().is_fallback
         p.set_value("GuiCheckboxMessage", "Q-values", True)
         p.wait_until(lambda: any("Top moves (Q)" in t for t in p.markdown()), 10)
-        colours, top = _expected_q_paint(session)
+        colours, top, labels = _expected_q_paint(session)
         shown = next(t for t in p.markdown() if "Top moves (Q)" in t)
         assert all(line in shown for line in top), (top, shown)
-        assert [session.scene.colour_of(i) for i in range(len(colours))] == colours
+        # The list is sent before the blocks are painted: wait for the paint, not for a fast machine.
+        p.wait_until(lambda: [session.scene.colour_of(i) for i in range(len(colours))] == colours, 10)
+        assert len(set(colours)) >= 6  # a rank scale: the 15 legal blocks do not share a colour
         slots = session.backend.block_slots()
         assert session.scene.colour_of(slots.index((5, 0))) == GREY       # the top level: forbidden
-        # After a move the top is unfinished, so the level under it turns grey too.
+        assert "rank among the 15 moves that stand" in session.panels.q_legend.content
+        # The labels 1, 2, 3 sit on the agent's top three blocks, the ones the panel lists.
+        p.wait_until(lambda: sorted(t for t, _ in _labels_sent(p).values()) == ["1", "2", "3"], 5)
+        assert session.scene.labels_shown == labels
+        pos, _ = session.backend.poses()
+        for k, (body, text) in enumerate(labels):
+            assert _labels_sent(p)[f"/labels/{k}"] == (text, pytest.approx(list(pos[body]), abs=1e-3))
+        # After a move the top is unfinished, so the level under it turns grey too; level 0 is 101
+        # now, and its side blocks topple the tower: red, off the scale.
         p.click_node(block_name(session, (0, 1)))
         idle(p, session, lambda: "Moves: 1" in p.status())  # the overlay is repainted after the status
-        colours, top = _expected_q_paint(session)
-        assert [session.scene.colour_of(i) for i in range(len(colours))] == colours
+        colours, top, labels = _expected_q_paint(session)
+        p.wait_until(lambda: [session.scene.colour_of(i) for i in range(len(colours))] == colours, 10)
         slots = session.backend.block_slots()
         assert session.scene.colour_of(slots.index((5, 0))) == GREY       # under the unfinished top
         assert session.scene.colour_of(slots.index((6, 0))) == GREY       # the new top
-        assert all(line in next(t for t in p.markdown() if "Top moves (Q)" in t) for line in top)
+        assert session.scene.colour_of(slots.index((0, 0))) == Q_TOPPLES  # by the rules
+        p.wait_until(lambda: all(line in next((t for t in p.markdown() if "Top moves (Q)" in t), "")
+                                 for line in top), 10)
+        p.wait_until(lambda: session.scene.labels_shown == labels, 10)
         p.set_value("GuiCheckboxMessage", "Q-values", False)
         p.wait_until(lambda: [session.scene.colour_of(i) for i in range(len(colours))] != colours, 5)
         p.wait_until(lambda: not any("Top moves (Q)" in t for t in p.markdown()), 5)  # the list goes too
+        p.wait_until(lambda: _labels_sent(p) == {}, 5)  # and the labels
+        assert session.scene.labels_shown == []
+
+
+def test_inspect_shows_a_blocks_q_value_and_rank_and_pulls_nothing(make_app):
+    app = make_app()
+    p, session = connect(app)
+    with p:
+        start = session.tower
+        q = app.agents.get().agent.q_values(start)
+        # The best move below the top value (equal values share a rank: the agent may tie its best).
+        second = max((m for m in q if q[m] < max(q.values())), key=lambda m: q[m])
+        rank = 1 + sum(v > q[second] for v in q.values())
+        p.set_value("GuiCheckboxMessage", "Inspect", True)
+        p.wait_until(lambda: session.overlays.inspect_on, 5)
+        p.click_node(block_name(session, second))
+        want = f"Q-value {q[second]:.3f} · rank {rank} of {len(q)} legal moves"
+        p.wait_until(lambda: any(want in t for t in p.markdown()), 10)
+        p.click_node(block_name(session, (5, 1)))  # the top level: no Q-value, and still nothing pulled
+        p.wait_until(lambda: any("Not a legal move: level 5 is the top level." in t for t in p.markdown()), 10)
+        barrier(p)
+        assert session.tower == start and session.moves == [] and "Moves: 0" in p.status()
+        p.set_value("GuiCheckboxMessage", "Inspect", False)
+        p.wait_until(lambda: not any("**Inspect:" in t for t in p.markdown()), 5)
+        p.click_node(block_name(session, second))  # Inspect off: a click pulls again
+        p.wait_until(lambda: "Moves: 1" in p.status(), 10)
 
 
 def test_without_a_trained_agent_the_page_says_so_instead_of_showing_q_values(make_app):
@@ -503,7 +568,7 @@ def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
     from jenga_viz.agent.checkpoint import read_metadata
 
     app = make_app(levels=4, train=True, train_dir=tmp_path,
-                   train_options=(("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
+                   train_options=TRAIN_AT_NORMAL_PRIORITY + (("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
     p, session = connect(app)
     with p:
         assert app.trainer.wait_for_checkpoints(2, 60), app.trainer.text()
@@ -538,6 +603,55 @@ def test_background_training_feeds_the_page_and_can_pause(make_app, tmp_path):
         app.trainer.out.write_bytes(b"damaged")
         app.new_checkpoint(app.trainer.out, {})
         assert app.agents.get() is before and app.agents.latest() is before_latest
+
+
+def test_the_agent_panel_says_how_the_shipped_agent_plays_from_random_positions(make_app):
+    """The shipped agent's line names its check on 500 random positions (from its checkpoint's metadata)."""
+    app = make_app(levels=6)
+    p, session = connect(app)
+    with p:
+        md = session.agent_info().metadata["random_starts"]
+        want = f"optimal from {100 * md['optimal_share']:.1f} % of {md['positions']} random positions (checked by the solver)"
+        assert md["positions"] == 500 and md["optimal_share"] >= 0.99
+        p.wait_until(lambda: any(want in t for t in p.markdown()), 10)
+
+
+def test_training_starts_from_the_page_of_a_server_started_without_train(make_app, tmp_path):
+    """Start training in the Training panel: the server's one trainer learns the tab's height on the
+    world chosen; the curve and the checkpoint line follow as with --train; a second start, or a
+    world the page does not offer, is refused with a notification and nothing changes."""
+    app = make_app(levels=4, train_dir=tmp_path,
+                   train_options=TRAIN_AT_NORMAL_PRIORITY + (("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
+    p, session = connect(app)
+    with p:
+        assert app.trainer is None
+        p.wait_until(lambda: any("not running" in t and "Start training" in t for t in p.markdown()), 10)
+        since = p.mark()
+        p.set_value("GuiDropdownMessage", "Train on", "nonsense")  # not one the page offers
+        p.press("Start training")
+        wait_notification(p, "Train on not changed", since)
+        assert app.trainer is None
+        p.set_value("GuiDropdownMessage", "Train on", "rules")
+        p.press("Start training")
+        p.wait_until(lambda: app.trainer is not None, 10)
+        trainer = app.trainer
+        assert (trainer.levels, trainer.physics) == (4, "rules") and trainer.out.parent == tmp_path
+        assert trainer.wait_for_checkpoints(2, 60), trainer.text()
+        p.wait_until(lambda: any("Latest trainer checkpoint: step" in t for t in p.markdown()), 10)
+        p.wait_until(lambda: len(session.panels.plot.data[0]) >= 1, 10)
+        assert session.panels.start_training.disabled and not session.panels.pause.disabled
+        # A second start (another tab, or this one's request on the wire) is refused; the trainer stays.
+        since = p.mark()
+        session.training.start("pybullet")
+        wait_notification(p, "Training not started", since)
+        assert app.trainer is trainer and trainer.physics == "rules"
+        p.press("Pause training")
+        p.wait_until(lambda: trainer.paused and not trainer.running, 20)
+        # A tab that connects now sees the trainer's line and its paused buttons.
+        q, later = connect(app)
+        with q:
+            q.wait_until(lambda: any("Training" in t and "checkpoints" in t for t in q.markdown()), 10)
+            assert later.panels.start_training.disabled and not later.panels.resume.disabled
 
 
 def test_the_page_keeps_the_best_validated_agent(tmp_path):
@@ -577,7 +691,7 @@ def test_a_checkpoint_write_that_fails_is_a_warning_and_training_goes_on(make_ap
     # A folder where the checkpoint file should go: every write fails (as root, chmod would not).
     (tmp_path / "serve-levels-04.safetensors").mkdir()
     app = make_app(levels=4, train=True, train_dir=tmp_path,
-                   train_options=(("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
+                   train_options=TRAIN_AT_NORMAL_PRIORITY + (("eval_every", 128), ("learning_starts", 64), ("num_envs", 8)))
     p, session = connect(app)
     with p:
         # The training panel says so (a tab open when the write fails also gets a notification).
@@ -625,8 +739,7 @@ def test_checkpoint_for_another_height_is_refused_at_start(capsys):
     from jenga_viz.agent.api import default_checkpoint
 
     path = default_checkpoint(4)
-    if not path.exists():
-        pytest.skip(f"no shipped checkpoint at {path}")
+    assert path.is_file(), f"the shipped 4-level agent is missing: {path}"
     assert main(["serve", "--levels", "6", "--physics", "rules", "--port", str(free_port()),
                  "--checkpoint", str(path)]) == 2
     err = capsys.readouterr().err.strip()
@@ -636,23 +749,24 @@ def test_checkpoint_for_another_height_is_refused_at_start(capsys):
 def test_a_train_dir_that_is_not_a_folder_is_refused_in_one_line(capsys, tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
-    assert main(["serve", "--physics", "rules", "--port", str(free_port()), "--train",
-                 "--train-dir", str(blocker / "sub")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "cannot use" in err and "training output" in err
-    assert blocker.read_text() == "not a folder"
+    for train in (["--train"], []):  # without --train it is where the page's Start training writes
+        assert main(["serve", "--physics", "rules", "--port", str(free_port()), *train,
+                     "--train-dir", str(blocker / "sub")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "cannot use" in err and "training output" in err
+        assert blocker.read_text() == "not a folder"
 
 
 def test_two_training_servers_never_share_a_checkpoint_file(make_app):
     """Without --train-dir each server trains into a folder of its own."""
-    a = make_app(levels=4, physics="rules", train=True, train_options=(("eval_every", 128),))
-    b = make_app(levels=4, physics="rules", train=True, train_options=(("eval_every", 128),))
+    a = make_app(levels=4, physics="rules", train=True, train_options=TRAIN_AT_NORMAL_PRIORITY + (("eval_every", 128),))
+    b = make_app(levels=4, physics="rules", train=True, train_options=TRAIN_AT_NORMAL_PRIORITY + (("eval_every", 128),))
     assert a.trainer.out != b.trainer.out
     assert a.trainer.out.parent.is_dir() and b.trainer.out.parent.is_dir()
 
 
 def test_pybullet_games_play_the_shipped_pybullet_agent_and_say_so(tmp_path, monkeypatch):
-    """In a pybullet game the agent fine-tuned on pybullet plays where one is shipped; else the rules agent."""
+    """In a pybullet game the agent trained on pybullet plays where one is shipped; else the rules agent."""
     import shutil
 
     from jenga_viz.agent.api import checkpoint_dir
@@ -662,15 +776,17 @@ def test_pybullet_games_play_the_shipped_pybullet_agent_and_say_so(tmp_path, mon
     for name in ("dqn-levels-04.safetensors", "dqn-levels-05.safetensors"):
         shutil.copy(checkpoint_dir() / name, tmp_path / name)
     ck = read_checkpoint(tmp_path / "dqn-levels-04.safetensors")
+    # As the shipped pybullet agents are: fine-tuned from the rules agent (the label reads it from the metadata).
     save_checkpoint(tmp_path / "dqn-pybullet-levels-04.safetensors", ck.net,
-                    dict(ck.metadata, trained_on="pybullet", validated_on="pybullet", validation_score=14.0))
+                    dict(ck.metadata, trained_on="pybullet", validated_on="pybullet", validation_score=14.0,
+                         init="none"))
     monkeypatch.setenv("JENGA_VIZ_CHECKPOINTS", str(tmp_path))
     slot = AgentSlot()
     rules = slot.load(tmp_path / "dqn-levels-04.safetensors", "shipped dqn-levels-04.safetensors", levels=4,
                       shipped=True)
     physical = slot.for_levels(4, physics=True)
     assert physical is not rules and "dqn-pybullet-levels-04" in physical.label
-    assert "fine-tuned on pybullet, validated on pybullet" in physical.label
+    assert "trained on pybullet from scratch, validated on pybullet" in physical.label
     assert slot.for_levels(4) is rules and "dqn-pybullet" not in rules.label
     # No pybullet agent shipped for 5 levels: the rules agent plays the pybullet game.
     assert "dqn-levels-05" in slot.for_levels(5, physics=True).label
@@ -690,3 +806,37 @@ def test_the_training_line_says_what_the_trainer_learns_on():
     assert "on pybullet, in a child process" in line
     with pytest.raises(ValueError, match="rules or pybullet"):
         TrainerService(4, physics="gazebo")
+
+
+def test_mode_stops_watch_within_a_second_and_says_so(make_app):
+    import time
+
+    app = make_app()
+    p, session = connect(app, fast=False)  # speed 1: a move plays out for a second
+    with p:
+        p.set_value("GuiDropdownMessage", "Mode", "Watch")
+        p.wait_until(lambda: session.turns.running and len(session.moves) >= 1, 20)  # a move in flight
+        t0 = time.perf_counter()
+        p.set_value("GuiDropdownMessage", "Mode", "Solo")
+        p.wait_until(lambda: "Watch stopped." in p.status(), 5)
+        p.wait_until(lambda: not session.turns.running and not session.watch.thread.is_alive(), 5)
+        took = time.perf_counter() - t0
+        assert took <= latency_limit(1.0), f"Watch took {took:.2f} s to stop"
+        n = len(session.moves)
+        assert "**Solo**" in p.status()
+        barrier(p)
+        assert len(session.moves) == n  # and it makes no more moves
+
+
+def test_watch_plays_a_game_to_the_rules_end_and_starts_another(make_app):
+    """Watch plays by the game driver: the shipped 3-level agent plays the optimum (8 moves), the
+    rules end the game there (no safe move is left), and a new game starts."""
+    app = make_app(levels=3)
+    p, session = connect(app)
+    with p:
+        p.set_value("GuiDropdownMessage", "Mode", "Watch")
+        p.wait_until(lambda: "No safe move is left after 8 moves (optimum 8)" in p.status(), 60)
+        assert not session.tower.collapsed and session.tower.is_terminal() and len(session.moves) == 8
+        p.wait_until(lambda: "Moves: 0" in p.status(), 30)  # a new game
+        p.set_value("GuiDropdownMessage", "Mode", "Solo")
+        idle(p, session, lambda: "Watch stopped." in p.status())

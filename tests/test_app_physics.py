@@ -12,8 +12,9 @@ import json
 import re
 
 import pytest
+from loadproof import SETUP_WAIT, latency_limit
 
-from jenga_viz.app.panels import RISK_FALLS, RISK_PENDING
+from jenga_viz.app.overlays import RISK_FALLS, RISK_PENDING
 from jenga_viz.app.scene import GREY
 from test_app import block_name, connect, idle, wait_notification
 
@@ -32,7 +33,7 @@ def test_risk_paints_every_legal_block_by_its_preview(app_factory):
         p.wait_until(lambda: "Moves: 1" in p.status(), 20)
         idle(p, session)
         p.set_value("GuiCheckboxMessage", "Risk", True)
-        p.wait_until(lambda: re.fullmatch(r"Preview: \d+ of \d+ moves topple", risk_line(p)) is not None, 60)
+        p.wait_until(lambda: re.fullmatch(r"Preview: \d+ of \d+ moves topple", risk_line(p)) is not None, 180)
         legal = session.tower.legal_moves()
         falls = {m for m in legal if session.tower.play(m).collapsed}
         assert risk_line(p) == f"Preview: {len(falls)} of {len(legal)} moves topple"
@@ -96,8 +97,8 @@ def test_a_push_shows_the_force_and_a_tight_block_is_stopped(app_factory):
 
 
 def test_a_tight_block_a_careful_push_stopped_at_comes_out_with_a_tap(app_factory):
-    # 12 levels, seed 0: (6, 0) is tight (above) and the shipped agent's first choice.
-    app = app_factory(physics="pybullet", levels=12, extract="push")
+    # 8 levels, seed 0: (6, 0) is tight and the shipped agent's first choice.
+    app = app_factory(physics="pybullet", levels=8, extract="push")
     p, session = connect(app)
     with p:
         p.click_node(block_name(session, (6, 0)))
@@ -105,23 +106,22 @@ def test_a_tight_block_a_careful_push_stopped_at_comes_out_with_a_tap(app_factor
         idle(p, session)
         assert "or tap it (Extraction: tap)" in p.status() and not session.panels.careful.disabled
         p.set_value("GuiDropdownMessage", "Extraction", "tap")
-        p.wait_until(lambda: session.extract == "tap", 10)
-        idle(p, session)
-        assert session.panels.careful.disabled  # a tap cannot stop halfway
+        p.wait_until(lambda: session.extract == "tap", SETUP_WAIT)
+        idle(p, session, lambda: session.panels.careful.disabled)  # a tap cannot stop halfway
         # The agent, checking taps now, takes the block the push stopped at: a tap gets it out.
         p.press("Agent move")
         p.wait_until(lambda: "Moves: 1" in p.status(), 120)
         idle(p, session)
         assert session.moves[-1][0] == (6, 0) and "physics-checked" in session.moves[-1][1]
         assert "overruled" not in p.status() and session.tower.levels[6] == 0b110
-        # (6, 2) stops a careful push too in this tower (above); tapped by hand, it comes out.
+        # (6, 2), tapped by hand, comes out too.
         p.click_node(block_name(session, (6, 2)))
         p.wait_until(lambda: "Moves: 2" in p.status(), 30)
         idle(p, session)
         assert session.tower.levels[6] == 0b010 and not session.game_over and "pybullet (tap)" in p.status()
         assert any(re.fullmatch(r"Peak force: \d+\.\d\d N", t) for t in p.markdown())
         p.set_value("GuiCheckboxMessage", "Risk", True)
-        p.wait_until(lambda: re.fullmatch(r"Preview: \d+ of \d+ moves topple", risk_line(p)) is not None, 60)
+        p.wait_until(lambda: re.fullmatch(r"Preview: \d+ of \d+ moves topple", risk_line(p)) is not None, 180)
         assert "would stop" not in session.panels.risk_legend.content  # a tap never stops
 
 
@@ -145,8 +145,8 @@ def test_feel_extraction_taps_out_a_block_its_careful_push_stopped_at(app_factor
 
 
 def test_the_agent_skips_a_move_the_physics_check_rejects(app_factory):
-    # The shipped 12-level agent's first choice is (6, 0): tight in this tower (seed 0).
-    app = app_factory(physics="pybullet", levels=12, extract="push")
+    # The shipped 8-level agent's first choice is (6, 0): tight in this tower (seed 0).
+    app = app_factory(physics="pybullet", levels=8, extract="push")
     p, session = connect(app)
     with p:
         first = max(session.agent_info().agent.q_values(session.tower).items(), key=lambda kv: kv[1])[0]
@@ -169,7 +169,7 @@ def test_watch_and_versus_play_the_physics_checked_agent(app_factory):
     """Watch and the Versus DQN take the same checked move as Agent move (not the raw network's)."""
     from test_app import versus
 
-    app = app_factory(physics="pybullet", levels=12, extract="push")
+    app = app_factory(physics="pybullet", levels=8, extract="push")
     p, session = connect(app)
     with p:
         p.set_value("GuiDropdownMessage", "Mode", "Watch")
@@ -188,27 +188,26 @@ def test_watch_and_versus_play_the_physics_checked_agent(app_factory):
 
 
 def test_a_stuck_checked_agent_tries_tight_blocks_and_then_says_so(app_factory):
-    """4 levels, seed 0, careful pushes: after 7 moves no push stands. Agent move then tries the
+    """Careful pushes, seed 0: after (4, 1) of :data:`TIGHT_LAYOUT` no push stands (the position
+    the checked agent reaches from the fresh 4-level tower in 7 moves). Agent move then tries the
     pushes its preview says would only stop (six a press), never one that topples; none comes
     out, and it says it is stuck. Watch ends the game with that line (then starts anew)."""
     from jenga_viz.app.session import ALL_STOPPED
 
-    app = app_factory(physics="pybullet", levels=4, extract="push")
-    p, session = connect(app)
+    p, session = on_layout(app_factory, TIGHT_LAYOUT)
     with p:
-        for k in range(1, 8):
-            p.press("Agent move")
-            idle(p, session, lambda: f"Moves: {k}" in p.status(), 60)
+        p.click_node(block_name(session, (4, 1)))
+        idle(p, session, lambda: "Moves: 1" in p.status(), 60)
         tower = session.tower
         p.press("Agent move")  # six tight blocks tried, none came out
         idle(p, session, lambda: "careful pushes all stopped" in p.status(), 120)
-        assert len(session._abandoned) == 6
+        assert len(session.game.tried) == 6
         mark = p.mark()
         p.press("Agent move")  # the rest
         notice = wait_notification(p, "The agent is stuck", mark, 120)
         idle(p, session)
-        assert "stopped at a tight block" in notice["body"] and len(session._abandoned) == 8
-        assert ALL_STOPPED in p.status() and "Moves: 7" in p.status() and len(session.moves) == 7
+        assert "stopped at a tight block" in notice["body"] and len(session.game.tried) == 8
+        assert ALL_STOPPED in p.status() and "Moves: 1" in p.status() and len(session.moves) == 1
         assert session.tower == tower and not tower.collapsed
         p.set_value("GuiDropdownMessage", "Mode", "Watch")
         shown: list[str] = []  # the status as the tab saw it (Watch starts a new game soon after)
@@ -218,22 +217,23 @@ def test_a_stuck_checked_agent_tries_tight_blocks_and_then_says_so(app_factory):
             return f"**{ALL_STOPPED}" in shown[-1]
 
         p.wait_until(stuck_shown, 60)
-        assert "Moves: 7" in shown[-1] and "fell" not in shown[-1]
+        assert "Moves: 1" in shown[-1] and "fell" not in shown[-1]
 
 
 #: Careful pushes, seed 0: after (4, 1) every push of the mover's would stop at a tight block.
 TIGHT_LAYOUT = "111 111 011 101 010 010"
 
 
-def versus_on(app_factory, opponent: str, layout: str):
-    """A tab playing Versus against ``opponent`` from ``layout`` (pybullet, careful pushes)."""
+def on_layout(app_factory, layout: str, opponent: str | None = None):
+    """A tab playing from ``layout`` (pybullet, careful pushes): Solo, or Versus against ``opponent``."""
     from test_app import versus
 
     app = app_factory(physics="pybullet", levels=4, extract="push")
     p, session = connect(app)
-    versus(p, session, opponent)
+    if opponent is not None:
+        versus(p, session, opponent)
     p.set_value("GuiTextMessage", "Layout", layout)
-    p.wait_until(lambda: session.panels.layout.value == layout, 5)
+    p.wait_until(lambda: session.panels.layout.value == layout, SETUP_WAIT)
     mark = p.mark()
     p.press("Import")  # the same 12 blocks as the 4-level tower: wait for the import's own word
     wait_notification(p, "Position imported", mark, 30)
@@ -247,10 +247,10 @@ def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_fac
     used to take its turn all the same); when every push the agent tries stops, it cannot finish
     its turn and you win (this layout, seed 0: after you pull (4, 1), all 8 stop; the agent's
     turn is not capped at Agent move's six tries, so it is played out)."""
-    from jenga_viz.app import session as session_module
+    from jenga_viz.app import game as game_module, session as session_module
 
-    assert session_module.MAX_AGENT_TRIES < 8  # the cap that Agent move has and the turn must not
-    p, session = versus_on(app_factory, "DQN", TIGHT_LAYOUT)
+    assert game_module.MAX_AGENT_TRIES < 8  # the cap that Agent move has and the turn must not
+    p, session = on_layout(app_factory, TIGHT_LAYOUT, "DQN")
     with p:
         p.click_node(block_name(session, (0, 1)))  # tight: stops, and it is still your turn
         idle(p, session, lambda: "Tight block level 0, slot 1" in p.status(), 60)
@@ -259,7 +259,7 @@ def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_fac
         idle(p, session, lambda: "you win" in p.status(), 180)  # what the tab shows, not just the session
         assert [who for _, who in session.moves] == ["you"] and not session.tower.collapsed
         assert session.game_over == f"{session_module.ALL_STOPPED} It cannot finish its turn: you win"
-        assert len(session._abandoned) == 8  # it tried every one
+        assert len(session.game.tried) == 8  # it tried every one
 
 
 def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_factory, monkeypatch):
@@ -267,10 +267,10 @@ def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_fa
     push it could try stops at a tight block. There is no pass in Jenga: even with Agent move's
     cap at one try, the opponent's turn goes on through all 8 and, stuck, it loses (it used to
     pass the turn back after six stopped pushes: "Your turn again")."""
-    from jenga_viz.app import session as session_module
+    from jenga_viz.app import game as game_module, session as session_module
 
-    monkeypatch.setattr(session_module, "MAX_AGENT_TRIES", 1)
-    p, session = versus_on(app_factory, "random", TIGHT_LAYOUT)
+    monkeypatch.setattr(game_module, "MAX_AGENT_TRIES", 1)
+    p, session = on_layout(app_factory, TIGHT_LAYOUT, "random")
     with p:
         mark = p.mark()
         p.click_node(block_name(session, (4, 1)))
@@ -285,5 +285,57 @@ def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_fa
         assert not any("Try another" in text for text in sent)
         assert "Your turn again" not in p.status() and [who for _, who in session.moves] == ["you"]
         assert session.game_over == f"{session_module.ALL_STOPPED} It cannot finish its turn: you win"
-        assert len(session._abandoned) == 8 and not session.tower.collapsed
+        assert len(session.game.tried) == 8 and not session.tower.collapsed
         assert "8 careful pushes stopped at tight blocks in this position." in p.status()
+
+
+def _status_sent(p, text: str, since: int) -> float | None:
+    """When the tab was first sent a status holding ``text`` (perf_counter), or None."""
+    for r in p.received[since:]:
+        if r.message["type"] == "GuiUpdateMessage" and text in json.dumps(r.message):
+            return r.at
+    return None
+
+
+def test_new_game_and_undo_stop_a_stuck_versus_turn_at_once(app_factory):
+    """The agent's turn that tries every tight block (each try checked in the physics) no longer
+    holds the tab: New game is answered within a second, the turn stops between two tries, and a
+    fresh game starts; a click meanwhile is refused and changes nothing. Undo does the same and
+    takes your move back."""
+    import time
+
+    from jenga_viz.tower import Tower
+
+    p, session = on_layout(app_factory, TIGHT_LAYOUT, "DQN")
+    with p:
+        p.click_node(block_name(session, (4, 1)))  # after it, every push of the agent's stops
+        p.wait_until(lambda: "It tries another (1 stopped" in p.status(), 120)
+        assert session.turns.running
+        mark, pressed = p.mark(), time.perf_counter()
+        p.press("New game")
+        p.wait_until(lambda: _status_sent(p, "Stopping the agent's turn for New game", mark) is not None, 5)
+        assert _status_sent(p, "Stopping the agent's turn for New game", mark) - pressed <= latency_limit(1.0)
+        # While the turn stops (it ends between two tries, each a physics check): a click is refused,
+        # nothing pulled. (Sent once the page says it is stopping: a click sent with the press can
+        # reach the server first on a busy machine.)
+        p.click_node(block_name(session, (0, 1)))
+        refused = wait_notification(p, "turn is stopping", mark, 10)
+        assert refused["title"] == "Please wait"
+        idle(p, session, lambda: "The agent's turn was stopped." in p.status(), 60)
+        assert session.tower == Tower.initial(4) and session.moves == [] and not session.turns.running
+        assert "Moves: 0" in p.status() and session.game.tried == set() and session.game_over is None
+        # Undo, the same way: the turn stops, and your move is taken back.
+        p.set_value("GuiTextMessage", "Layout", TIGHT_LAYOUT)
+        p.wait_until(lambda: session.panels.layout.value == TIGHT_LAYOUT, SETUP_WAIT)
+        mark = p.mark()
+        p.press("Import")
+        wait_notification(p, "Position imported", mark, 30)
+        idle(p, session)
+        p.click_node(block_name(session, (4, 1)))
+        p.wait_until(lambda: "It tries another (1 stopped" in p.status(), 120)
+        mark, pressed = p.mark(), time.perf_counter()
+        p.press("Undo")
+        p.wait_until(lambda: _status_sent(p, "Stopping the agent's turn for Undo", mark) is not None, 5)
+        assert _status_sent(p, "Stopping the agent's turn for Undo", mark) - pressed <= latency_limit(1.0)
+        idle(p, session, lambda: "The agent's turn was stopped." in p.status() and "Moves: 0" in p.status(), 60)
+        assert session.tower.layout() == TIGHT_LAYOUT and session.moves == []

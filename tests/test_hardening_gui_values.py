@@ -24,6 +24,7 @@ from jenga_viz.app.players import STRENGTHS  # noqa: E402
 from jenga_viz.app.probe import Probe  # noqa: E402
 from jenga_viz.app.server import start_on_free_port  # noqa: E402
 from jenga_viz.app.session import SPEED_MAX, SPEED_MIN  # noqa: E402
+from jenga_viz.extraction import EXTRACT_MODES  # noqa: E402
 from jenga_viz.tower import Tower  # noqa: E402
 
 pytestmark = pytest.mark.timeout(300)
@@ -63,8 +64,15 @@ def state(session) -> tuple:
             session.backend.name)
 
 
+#: The state ``fresh`` left each session in (by id): an example whose value was refused changed
+#: nothing, so the next one starts from it as it is (the move's animation costs 0.27 s).
+_FRESH: dict[int, tuple] = {}
+
+
 def fresh(session, levels: int = 5) -> None:
     """A known starting point for one example: Solo, speed 1, 5 levels, one move made."""
+    if _FRESH.get(id(session)) == (state(session), session.new_game_levels):
+        return
     session.set_mode("Solo")
     session.set_speed(1.0)
     session.new_game(levels, "rules", "teleport")
@@ -72,6 +80,7 @@ def fresh(session, levels: int = 5) -> None:
     session._on_block_click(0)  # body 0 is a level-0 block: always legal
     session.speed = 1.0
     assert len(session.moves) == 1
+    _FRESH[id(session)] = (state(session), session.new_game_levels)
 
 
 def is_valid_number(v: object, lo: float, hi: float, integral: bool = False) -> bool:
@@ -120,8 +129,8 @@ def test_dropdowns_take_one_of_their_options_and_refuse_the_rest(live, value) ->
                 assert session.tower == before[0]
             if label == "Mode" and value != "Solo":
                 session.set_mode("Solo")  # Watch would start playing on its own
-                if session._watch_thread is not None:
-                    session._watch_thread.join(10)
+                if session.watch.thread is not None:
+                    session.watch.thread.join(10)
         else:
             note = refusal_seen(p, mark)
             assert note["title"] == f"{label} not changed", note
@@ -140,7 +149,7 @@ def test_new_game_starts_only_a_valid_game(live, levels, physics, extract) -> No
     session.new_game(levels, physics, extract)
     ok_levels = is_valid_number(levels, MIN_LEVELS, MAX_LEVELS, integral=True)
     ok_engine = isinstance(physics, str) and physics == "rules" and isinstance(extract, str) and \
-        extract in ("teleport", "push")
+        extract in EXTRACT_MODES
     if ok_levels and ok_engine:
         assert session.tower == Tower.initial(int(levels)) and session.moves == []
         assert session.new_game_levels == int(levels)

@@ -12,7 +12,7 @@ import pytest
 from jenga_viz import rollouts
 from jenga_viz.agent.play import PhysicsGames
 from jenga_viz.cli import main
-from jenga_viz.tower import Tower
+from jenga_viz.tower import Tower, action_index
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -42,24 +42,6 @@ def test_worker_processes_give_the_transitions_of_one_process():
             games.close()
     assert runs[0] == runs[1] == runs[2]
     assert any(row[6] for row in runs[0]), "some games ended, so fresh towers were built too"
-
-
-def test_ray_actors_give_the_transitions_of_the_process_pool(monkeypatch):
-    """The pool starts a Ray of its own, even where RAY_ADDRESS names a cluster that is not there."""
-    ray = pytest.importorskip("ray", reason='Ray is the optional extra: pip install -e ".[cluster]"')
-    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:1")
-    runs = {}
-    for backend in ("process", "ray"):
-        games = PhysicsGames(4, [4], 10, seed=11, workers=2, backend=backend)
-        try:
-            runs[backend] = _play(games, 8)
-            if backend == "ray":
-                assert len(set(games.pool.pids)) == 2 and os.getpid() not in games.pool.pids
-        finally:
-            games.close()
-            if backend == "ray":
-                ray.shutdown()
-    assert runs["ray"] == runs["process"]
 
 
 def test_a_worker_that_dies_is_restarted_with_its_towers_where_they_stood():
@@ -167,22 +149,43 @@ def _same_network(a: tuple, b: tuple) -> None:
         assert torch.equal(weight, b[2][name]), name
 
 
-def test_banked_training_learns_the_same_network_with_one_worker_or_two():
+@pytest.fixture(scope="module")
+def banked_on_two_workers() -> tuple:
+    """The banked run on two worker processes: the reference of both tests below."""
+    return _banked_run(2)
+
+
+def test_banked_training_learns_the_same_network_with_one_worker_or_two(banked_on_two_workers):
     """Two banks of two towers (one step in flight while the learner learns): the run is the same
     whatever the number of workers, weights included."""
-    _same_network(_banked_run(1), _banked_run(2))
+    _same_network(_banked_run(1), banked_on_two_workers)
 
 
-def test_banked_training_on_ray_actors_learns_the_network_of_the_process_pool():
-    """Ray runs an actor's calls in the order they were sent, as a worker's queue does."""
+@pytest.mark.slow  # one Ray start: 17 s alone, 18-159 s beside the other test files (make test-slow)
+def test_ray_actors_give_the_transitions_and_the_trained_network_of_the_process_pool(monkeypatch,
+                                                                                    banked_on_two_workers):
+    """The pool starts a Ray of its own, even where RAY_ADDRESS names a cluster that is not there;
+    its actors play the process pool's games, and a banked run on them (in the same Ray: one
+    start, the costly part) learns the process pool's network, since Ray runs an actor's calls
+    in the order they were sent, as a worker's queue does."""
     ray = pytest.importorskip("ray", reason='Ray is the optional extra: pip install -e ".[cluster]"')
-    pooled = _banked_run(2)
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:1")
+    runs = {}
     try:
+        for backend in ("process", "ray"):
+            games = PhysicsGames(4, [4], 10, seed=11, workers=2, backend=backend)
+            try:
+                runs[backend] = _play(games, 8)
+                if backend == "ray":
+                    assert len(set(games.pool.pids)) == 2 and os.getpid() not in games.pool.pids
+            finally:
+                games.close()
+        assert runs["ray"] == runs["process"]
+        assert ray.is_initialized()
         on_ray = _banked_run(2, backend="ray")
     finally:
         ray.shutdown()
-    _same_network(pooled, on_ray)
+    _same_network(banked_on_two_workers, on_ray)
 
 
 def test_a_banked_run_that_reaches_its_episodes_validates_once_and_stops():
@@ -323,13 +326,52 @@ def test_a_trainer_killed_outright_leaves_no_worker_behind():
 
 
 def test_bench_train_on_pybullet_times_rounds_of_one_and_two_workers(capsys):
+    import time
+
+    started = time.perf_counter()
     assert main(["bench", "train", "--physics", "pybullet", "--levels", "4", "--envs", "2", "--moves", "16",
                  "--learning-starts", "4", "--repeats", "2", "--json"]) == 0
+    elapsed = time.perf_counter() - started
     out = json.loads(capsys.readouterr().out)
     assert [(r["round"], r["workers"]) for r in out["results"]] == [(0, 1), (0, 2), (1, 1), (1, 2)]
     assert all(r["moves"] == 16 and r["moves_per_s"] > 0 for r in out["results"])
+    # The rates are moves per second of this run's own wall clock, read here around the command:
+    # the rounds it timed fit inside it (a rate per CPU second, per millisecond or per round would not).
+    timed = [r["moves"] / r["moves_per_s"] for r in out["results"]]
+    assert timed == pytest.approx([r["wall_s"] for r in out["results"]])
+    assert 0 < sum(timed) <= elapsed, (timed, elapsed)
     rates = {(r["round"], r["workers"]): r["moves_per_s"] for r in out["results"]}
     ratios = [rates[(k, 2)] / rates[(k, 1)] for k in (0, 1)]
     assert out["ratios_2_to_1"] == pytest.approx(ratios)
     assert out["ratio_2_to_1"] == pytest.approx(sum(ratios) / 2)  # the median of two rounds
     assert out["goal_ratio_ge_1_6"] == (out["ratio_2_to_1"] >= 1.6)
+
+
+def test_a_careful_push_that_stops_is_no_move_and_is_not_offered_again():
+    """Training with careful pushes: a push that stops makes no move (reward 0, the same position), its
+    block leaves the legal moves until a block comes out, and then it is offered again."""
+    h = Tower.initial(12).h_max
+    shard = rollouts.TowerShard([0], [12], h, seed=0, extract="push", careful=True)
+    try:
+        # Seed 0's tower is built from its training seed; find a tight block by trying the middle levels.
+        start = shard.states[0].tower
+        for move in [(6, 0), (6, 2), (5, 0), (7, 0), (4, 0), (8, 2)]:
+            action = action_index(move, h)
+            step = shard.step([action])
+            st = step.states[0]
+            if st.tried:
+                break
+            start = st.tower  # a block came out: try the next from there
+        else:
+            pytest.fail("no careful push stopped on this tower")
+        assert step.rewards == [0.0] and step.dones == [False] and not step.ended
+        assert st.tower == start and st.tried == (action,)
+        mask = st.action_mask(h)
+        assert not mask[action] and mask.sum() == start.action_mask(h).sum() - 1
+        # A block that comes out clears the list: the stopped one is offered again.
+        safe = next(m for m in start.safe_moves() if action_index(m, h) != action)
+        after = shard.step([action_index(safe, h)]).states[0]
+        if after.tower != start:  # it came out (it may stop too)
+            assert after.tried == () and after.action_mask(h)[action] == after.tower.action_mask(h)[action]
+    finally:
+        shard.close()

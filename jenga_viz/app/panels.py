@@ -10,66 +10,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from jenga_viz.app.backends import EXTRACT_MODES, PHYSICS, RULES
+from jenga_viz.app.backends import PHYSICS, RULES
 from jenga_viz.app.config import AGENT_CHOICES, MAX_LEVELS, MIN_LEVELS, MODES
 from jenga_viz.app.players import STRENGTHS
+from jenga_viz.app.training import TRAIN_PHYSICS
+from jenga_viz.extraction import EXTRACT_MODES
 
-__all__ = ["Panels", "q_colour", "legend_html", "risk_colour", "risk_legend_html", "MODES", "MIN_LEVELS",
-           "MAX_LEVELS"]
+__all__ = ["Panels", "MODES", "MIN_LEVELS", "MAX_LEVELS", "NOT_TRAINING"]
 
-
-def q_colour(t: float) -> tuple[int, int, int]:
-    """0 (lowest Q) red -> 0.5 yellow -> 1 (highest Q) green."""
-    t = float(min(1.0, max(0.0, t)))
-    stops = np.array([(205, 45, 40), (240, 205, 60), (45, 170, 70)], dtype=float)
-    seg = min(1, int(t * 2))
-    local = t * 2 - seg
-    c = stops[seg] + (stops[seg + 1] - stops[seg]) * local
-    return tuple(int(round(v)) for v in c)
-
-
-def legend_html(lo: float, hi: float) -> str:
-    stops = ", ".join(f"rgb{q_colour(t)}" for t in (0.0, 0.5, 1.0))
-    return (
-        "<div style='font-size:0.8em'>"
-        f"<div style='height:10px;border-radius:3px;background:linear-gradient(to right, {stops})'></div>"
-        f"<div style='display:flex;justify-content:space-between'><span>Q {lo:.2f}</span><span>{hi:.2f}</span></div>"
-        "<div><span style='display:inline-block;width:10px;height:10px;background:rgb(128,128,128)'></span>"
-        " forbidden</div></div>"
-    )
-
-
-#: Risk overlay colours: stands (green, to yellow as the tower moves more), abandoned, falls, waiting.
-RISK_STANDS, RISK_SHAKEN, RISK_ABANDONED, RISK_FALLS, RISK_PENDING = (
-    (45, 170, 70), (240, 205, 60), (230, 140, 40), (205, 45, 40), (175, 190, 210))
-#: A move that shifts the tower this far (mm) or more is painted fully yellow.
-RISK_SHAKEN_MM = 3.0
-
-
-def risk_colour(collapsed: bool, abandoned: bool, drift_mm: float) -> tuple[int, int, int]:
-    """A previewed move's colour: red falls, orange abandoned, green to yellow by how far the tower moved."""
-    if collapsed:
-        return RISK_FALLS
-    if abandoned:
-        return RISK_ABANDONED
-    t = min(1.0, max(0.0, drift_mm / RISK_SHAKEN_MM))
-    return tuple(int(round(a + (b - a) * t)) for a, b in zip(RISK_STANDS, RISK_SHAKEN))
-
-
-def risk_legend_html(push: bool) -> str:
-    def swatch(colour: tuple[int, int, int], text: str) -> str:
-        return (f"<div><span style='display:inline-block;width:10px;height:10px;background:rgb{colour}'></span>"
-                f" {text}</div>")
-
-    shade = ", ".join(f"rgb{c}" for c in (RISK_STANDS, RISK_SHAKEN))
-    return ("<div style='font-size:0.8em'>"
-            f"<div style='height:10px;border-radius:3px;background:linear-gradient(to right, {shade})'></div>"
-            f"<div style='display:flex;justify-content:space-between'><span>stands, tower still</span>"
-            f"<span>moved {RISK_SHAKEN_MM:.0f} mm</span></div>"
-            + swatch(RISK_FALLS, "topples the tower")
-            + (swatch(RISK_ABANDONED, "a careful push would stop (tight block)") if push else "")
-            + swatch(RISK_PENDING, "being previewed")
-            + swatch((128, 128, 128), "forbidden") + "</div>")
+#: The training line of a server that does not train (yet).
+NOT_TRAINING = ("**Training**: not running. Choose what to train on and press Start training: a DQN learns "
+                "this tab's height from scratch, and every tab plays each better checkpoint.")
 
 
 class Panels:
@@ -84,7 +35,8 @@ class Panels:
             self.agent_move = gui.add_button("Agent move", hint="Play the agent's greedy move")
             self.hint = gui.add_button("Hint", hint="Show the solver's best moves beside the agent's choice")
             self.undo = gui.add_button("Undo", hint="Take back the last move (in Versus: yours and the agent's)")
-            self.q_toggle = gui.add_checkbox("Q-values", False, hint="Paint every legal block by the agent's Q-value")
+            self.q_toggle = gui.add_checkbox("Q-values", False, hint="Paint every legal block by the agent's preference "
+                                                                       "(its rank by Q) and mark its top three")
             self.q_legend = gui.add_html("", visible=False)
             self.q_top = gui.add_markdown("", visible=False)
             self.risk_toggle = gui.add_checkbox(
@@ -92,10 +44,14 @@ class Panels:
                                     "first in a copy of the simulated tower")
             self.risk_legend = gui.add_html("", visible=False)
             self.risk_line = gui.add_markdown("", visible=False)
+            self.inspect_toggle = gui.add_checkbox(
+                "Inspect", False, hint="A click on a block shows its Q-value, its rank among the legal moves and "
+                                       "(with Risk on) its preview, instead of pulling it")
+            self.inspect_text = gui.add_markdown("", visible=False)
             self.force = gui.add_markdown("", visible=False)
             self.hint_text = gui.add_markdown("", visible=False)
         with gui.add_folder("Mode"):
-            self.mode = gui.add_dropdown("Mode", MODES, initial_value="Solo",
+            self.mode = gui.add_dropdown("Mode", MODES, initial_value=MODES[0],
                                          hint="Solo: the tallest tower. Versus: take turns; who topples loses. Watch: the agent plays")
             self.strength = gui.add_dropdown("Opponent", STRENGTHS, initial_value="DQN",
                                              hint="The agent's strength in Versus and Watch")
@@ -120,21 +76,30 @@ class Panels:
             self.import_ = gui.add_button("Import", hint="Start a game from the position in the Layout box")
         with gui.add_folder("Agent"):
             self.agent_info = gui.add_markdown("")
-            self.plot = None
-            self.pause = self.resume = self.agent_choice = None
-            if training:
-                self.agent_choice = gui.add_dropdown(
-                    "Play with", AGENT_CHOICES, initial_value="best",
-                    hint="best: the best validated agent so far (shipped or trained); latest: the trainer's "
-                         "newest checkpoint")
-                self.train_info = gui.add_markdown("Training: starting…")
-                self.plot = gui.add_uplot(
-                    (np.zeros(0), np.zeros(0)),
-                    ({"label": "games"}, {"label": f"validation moves ({train_physics})", "stroke": "#b5651d",
-                                          "width": 2}),
-                    title=f"Validation moves on {train_physics} vs games", aspect=1.6)
-                self.pause = gui.add_button("Pause training")
-                self.resume = gui.add_button("Resume training", disabled=True)
+            # The training controls are always there: a page started without --train can start
+            # the trainer (Start training), and every tab then shows its curve.
+            self.agent_choice = gui.add_dropdown(
+                "Play with", AGENT_CHOICES, initial_value="best",
+                hint="best: the best validated agent so far (shipped or trained); latest: the trainer's "
+                     "newest checkpoint")
+            self.train_info = gui.add_markdown("Training: starting…" if training else NOT_TRAINING)
+            series, title = self._plot_labels(train_physics)
+            self.plot = gui.add_uplot((np.zeros(0), np.zeros(0)), series, title=title, aspect=1.6)
+            self.train_on = gui.add_dropdown("Train on", TRAIN_PHYSICS, initial_value=train_physics,
+                                             disabled=training,
+                                             hint="rules: the exact rules engine (fast); pybullet: the physics, "
+                                                  "in a child process")
+            self.start_training = gui.add_button("Start training", disabled=training,
+                                                 hint="Train a DQN from scratch in the background at this "
+                                                      "tab's height; the page plays each better checkpoint")
+            self.pause = gui.add_button("Pause training", disabled=not training)
+            self.resume = gui.add_button("Resume training", disabled=True)
+
+    @staticmethod
+    def _plot_labels(physics: str) -> tuple[tuple[dict, dict], str]:
+        """The training plot's series and title for a trainer on ``physics``."""
+        series = ({"label": "games"}, {"label": f"validation moves ({physics})", "stroke": "#b5651d", "width": 2})
+        return series, f"Validation moves on {physics} vs games"
 
     def show_q(self, legend: str | None, top: str) -> None:
         if legend is None:
@@ -159,6 +124,10 @@ class Panels:
         self.risk_legend.visible = False
         self.risk_line.visible = False
 
+    def show_inspect(self, text: str) -> None:
+        self.inspect_text.content = text
+        self.inspect_text.visible = bool(text)
+
     def show_force(self, text: str) -> None:
         self.force.content = text
         self.force.visible = bool(text)
@@ -167,11 +136,15 @@ class Panels:
         self.hint_text.content = text
         self.hint_text.visible = bool(text)
 
-    def set_training(self, text: str, games: list[float], scores: list[float], paused: bool) -> None:
-        if self.plot is None:
-            return
+    def set_training(self, text: str, games: list[float], scores: list[float], paused: bool,
+                     physics: str) -> None:
+        """A trainer runs (or ran): its line, its curve, Pause/Resume; Start is off for good."""
         self.train_info.content = text
+        if self.plot.title != self._plot_labels(physics)[1]:
+            self.plot.series, self.plot.title = self._plot_labels(physics)
         if len(games) >= 1:
             self.plot.data = (np.asarray(games, dtype=float), np.asarray(scores, dtype=float))
+        self.train_on.value = physics
+        self.train_on.disabled = self.start_training.disabled = True
         self.pause.disabled = paused
         self.resume.disabled = not paused

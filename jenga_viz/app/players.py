@@ -10,7 +10,7 @@ or trained: a trainer checkpoint replaces it only when its validation score is h
 or equal and validated on pybullet where the best was not) and shows the trainer's
 *latest* checkpoint beside it; a tab can choose to play the latest.
 
-In a pybullet game the shipped agent is the one fine-tuned on pybullet
+In a pybullet game the shipped agent is the one trained on pybullet
 (``dqn-pybullet-levels-NN``) where one is shipped, else the rules agent; every label
 says which it is.
 """
@@ -57,17 +57,39 @@ def load_agent(path: str | Path, levels: int | None = None, kind: str | None = "
 
 
 def describe(agent: Any, source: str) -> str:
+    """One line for the page: where the agent comes from, how it was trained, and how well it
+    plays from random positions of its height (checked by the solver), from its checkpoint's metadata."""
     md = getattr(agent, "metadata", {}) or {}
     parts = [f"DQN from {source}"]
     trained, validated = md.get("trained_on"), md.get("validated_on")
     if trained:
-        fine = "fine-tuned" if trained == "pybullet" and "pybullet" in source and "shipped" in source else "trained"
-        parts.append(f"{fine} on {trained}" + (f", validated on {validated}" if validated else ""))
+        init = md.get("init")
+        if init == "none":
+            how = f"trained on {trained} from scratch"
+        elif isinstance(init, dict) or md.get("fine_tuned_from"):
+            how = f"fine-tuned on {trained}"
+        else:
+            how = f"trained on {trained}"
+        parts.append(how + (f", validated on {validated}" if validated else ""))
     if md.get("step") is not None:
-        parts.append(f"step {md['step']}")
+        parts.append(f"{md['step']:,} moves" if md.get("init") == "none" else f"step {md['step']}")
     if md.get("validation_score") is not None:
         parts.append(f"validation {md['validation_score']}")
+    parts.extend(filter(None, [random_starts_line(md)]))
     return ", ".join(parts)
+
+
+def random_starts_line(md: dict) -> str | None:
+    """How the agent does from random positions of its height: the shipped evaluation (``eval
+    --start random``) where its checkpoint records one, else its last validation's."""
+    rs = md.get("random_starts")
+    if isinstance(rs, dict) and isinstance(rs.get("optimal_share"), (int, float)):
+        return (f"optimal from {100 * rs['optimal_share']:.1f} % of {rs.get('positions')} random positions "
+                f"(checked by the solver)")
+    share = (md.get("validation_details") or {}).get("random_optimal_share")
+    if isinstance(share, (int, float)):
+        return f"optimal from {100 * share:.1f} % of its random validation positions (checked by the solver)"
+    return None
 
 
 def _info(agent: Any, source: str, version: int) -> AgentInfo:
@@ -160,10 +182,18 @@ class AgentSlot:
         than the best so far (or there is none). Returns ``(latest, became_best)``; on failure
         nothing changes and ``ValueError`` says why."""
         agent = load_agent(path, levels)
+        height = (getattr(agent, "metadata", {}) or {}).get("levels")
+        # Another height's scores do not compare with the best's: there the rival is that height's
+        # shipped agent, and only a shipped best gives way (a --checkpoint or trained best stays).
+        shipped_there = self._shipped_agent(height, "rules") if isinstance(height, int) else None
         with self._lock:
             version = max(self._info.version, self._latest.version if self._latest else 0) + 1
             self._latest = _info(agent, source, version)
             best, new = self._info, self._latest
+            if best.agent is not None and best.metadata.get("levels") != height:
+                if not self._best_is_shipped:
+                    return self._latest, False
+                best = shipped_there or AgentInfo(None, self.FALLBACK_LABEL)
             # Equal scores: one validated on pybullet beats one that was not (it was judged in the world shown).
             physical = (new.metadata.get("validated_on") == "pybullet"
                         and best.metadata.get("validated_on") != "pybullet")
@@ -187,7 +217,7 @@ class AgentSlot:
 
 
 def default_checkpoint(levels: int, world: str = "rules") -> Path | None:
-    """The shipped solo checkpoint for ``levels`` (``world``: trained on the rules, or fine-tuned
+    """The shipped solo checkpoint for ``levels`` (``world``: trained on the rules, or trained
     on pybullet), if the agent module has one on disk."""
     from jenga_viz.agent.api import default_checkpoint as dc
 
@@ -311,3 +341,22 @@ def value_kept_note(before: Tower, after: Tower) -> str:
         return ("By the solver, the agent kept its winning position." if kept
                 else "By the solver, the agent gave away a winning position.")
     return "By the solver, the agent was in a losing position: perfect play beats it from here."
+
+
+def agent_panel_text(info: AgentInfo, latest: AgentInfo | None, training: bool) -> str:
+    """The Agent folder's text: the agent that plays (``info``) and, when the server trains, the
+    trainer's ``latest`` checkpoint beside it."""
+    text = f"**Agent:** {info.label}"
+    if info.metadata:
+        md = info.metadata
+        text += f"\n\nversion {info.version} · levels {md.get('levels', '?')} · step {md.get('step', '?')}" \
+                f" · validation score {md.get('validation_score', '?')}"
+    if training:
+        if latest is None:
+            text += "\n\nLatest trainer checkpoint: none yet"
+        else:
+            md = latest.metadata
+            text += (f"\n\nLatest trainer checkpoint: step {md.get('step', '?')} · validation score "
+                     f"{md.get('validation_score', '?')}"
+                     + (" (playing it)" if info is latest else " (not playing: the agent above plays)"))
+    return text

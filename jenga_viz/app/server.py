@@ -72,6 +72,9 @@ class JengaApp:
         self._lock = threading.Lock()
         self._physics_holders: set[int] = set()
         self._gone: set[int] = set()  # tabs that disconnected before their session was registered
+        self._connecting: set[int] = set()  # tabs whose game is being built
+        #: Tabs that went away while their game was being built (each closed once it was).
+        self.closed_while_building = 0
         self._physics_missing = physics_available()
         self._load_start_agent()
 
@@ -98,7 +101,8 @@ class JengaApp:
         """A checkpoint appeared (from the trainer): it becomes the latest, and the agent the page
         plays if it validates better than the best so far; a damaged one is refused with a reason."""
         try:
-            self.agents.offer(path, source=f"trainer ({Path(path).name})", levels=self.config.levels)
+            levels = self.trainer.levels if self.trainer is not None else self.config.levels
+            self.agents.offer(path, source=f"trainer ({Path(path).name})", levels=levels)
             why = ""
         except Exception as exc:  # a damaged file must never take the app down
             why = f"{Path(path).name} could not be loaded ({exc}); keeping {self.agents.get().label}."
@@ -129,6 +133,30 @@ class JengaApp:
     def set_training_paused(self, paused: bool) -> None:
         if self.trainer is not None:
             self.trainer.set_paused(paused)
+
+    def start_training(self, physics: str, levels: int) -> str | None:
+        """The page's Start training: the server's one trainer, from scratch, at ``levels`` on
+        ``physics``, as ``--train`` starts it. ``None`` when it started; else why not, and nothing
+        changed (one trainer per server; pybullet needs pybullet)."""
+        if physics == PHYSICS and self._physics_missing is not None:
+            return f"pybullet is not available here ({self._physics_missing}): train on the rules"
+        with self._lock:
+            if self.trainer is not None:
+                return (f"a trainer already runs on this server ({self.trainer.physics}, {self.trainer.levels} levels): "
+                        "pause or resume it below")
+            try:
+                self.trainer = self._make_trainer(levels, physics, resume=None)
+            except ValueError as exc:  # e.g. a --train-dir that cannot be written
+                return str(exc)
+        self.trainer.start()
+        self.training_changed(self.trainer.state())
+        return None
+
+    def _make_trainer(self, levels: int, physics: str, resume: Path | None) -> TrainerService:
+        trainer = TrainerService(levels, self.config.train_dir, resume, physics=physics,
+                                 **dict(self.config.train_options))
+        trainer.add_listener(self)
+        return trainer
 
     # sessions -----------------------------------------------------------------------
     def live_sessions(self) -> list[GameSession]:
@@ -161,14 +189,23 @@ class JengaApp:
         with self._lock:
             return len(self._physics_holders)
 
+    @property
+    def connecting(self) -> int:
+        """How many tabs' games are being built right now."""
+        with self._lock:
+            return len(self._connecting)
+
     def _on_connect(self, client) -> None:
         cid = client.client_id
+        with self._lock:
+            self._connecting.add(cid)
         try:
             session = GameSession(client, self)
         except Exception as exc:  # one tab failing to start must not take the server down
             self.release_physics_id(cid)
             with self._lock:
                 self._gone.discard(cid)
+                self._connecting.discard(cid)
             client.add_notification("This tab could not start a game", f"{type(exc).__name__}: {exc}. "
                                     "Reload the page to try again.", color="red")
             raise
@@ -182,6 +219,9 @@ class JengaApp:
                 self.sessions[cid] = session
         if gone:
             session.close()
+        with self._lock:
+            self._connecting.discard(cid)
+            self.closed_while_building += gone
 
     def _on_disconnect(self, client) -> None:
         with self._lock:
@@ -203,9 +243,7 @@ class JengaApp:
 
         check_port_free(self.config.host, self.config.port)
         if self.config.train:
-            self.trainer = TrainerService(self.config.levels, self.config.train_dir, self.config.checkpoint,
-                                          physics=self.config.train_physics, **dict(self.config.train_options))
-            self.trainer.add_listener(self)
+            self.trainer = self._make_trainer(self.config.levels, self.config.train_physics, self.config.checkpoint)
         from jenga_viz.app import client_errors
 
         client_errors.install()  # a hostile page must not fill the log with viser's tracebacks

@@ -31,15 +31,34 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-__all__ = ["TrainerService", "TrainingState", "TrainingListener", "TOTAL_STEPS", "TRAIN_PHYSICS"]
+__all__ = ["TrainerService", "TrainingState", "TrainingListener", "TOTAL_STEPS", "TRAIN_PHYSICS", "prepare_out_dir"]
 
 #: What the page's trainer can learn on.
 TRAIN_PHYSICS = ("rules", "pybullet")
-#: pybullet runs: few towers, frequent validations (as ``jenga-viz train --physics pybullet``).
-PYBULLET_OPTIONS: dict[str, Any] = dict(num_envs=2, eval_every=200, learning_starts=500, workers=0)
+#: pybullet runs: the physics preset (as ``jenga-viz train --physics pybullet``), its towers in the
+#: trainer's own process.
+PYBULLET_OPTIONS: dict[str, Any] = dict(workers=0)
+
+
+def preset_for(physics: str) -> str:
+    """The preset the page trains with on ``physics`` (``jenga-viz train``'s default there)."""
+    from jenga_viz.agent.train import DEFAULT_PRESET
+
+    return DEFAULT_PRESET[physics]
 
 #: Environment moves a background run may take (it is meant to run as long as the server).
 TOTAL_STEPS = 50_000_000
+
+
+def prepare_out_dir(path: Path | str) -> Path:
+    """``--train-dir``: made if missing; one that cannot be (a file in the way, no permission)
+    is a ValueError that names it."""
+    out_dir = Path(path)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot use {out_dir} for training output: {exc.strerror or exc}") from exc
+    return out_dir
 
 
 @dataclass(frozen=True)
@@ -67,7 +86,8 @@ class TrainerService:
     ``levels``: the height trained on; ``resume``: a checkpoint to continue (e.g.
     ``--checkpoint``; one that does not fit is dropped and training starts from scratch);
     ``out_dir``: where the checkpoint goes (default: a fresh temporary folder);
-    ``overrides``: training options (tests and benchmarks).
+    ``overrides``: training options (tests and benchmarks; ``nice=0`` runs the trainer at normal
+    priority, so a test on a busy machine does not wait for idle cores).
     """
 
     def __init__(self, levels: int, out_dir: Path | None = None, resume: Path | None = None,
@@ -77,11 +97,7 @@ class TrainerService:
         self.levels = levels
         self.physics = physics
         # A fresh folder per server by default: two servers on one machine must not share a file.
-        out_dir = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="jenga-viz-serve-train-"))
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ValueError(f"cannot use {out_dir} for training output: {exc.strerror or exc}") from exc
+        out_dir = prepare_out_dir(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="jenga-viz-serve-train-"))
         self.out = out_dir / f"serve-levels-{self.levels:02d}.safetensors"
         self.resume_from = resume
         self.overrides = overrides
@@ -149,7 +165,7 @@ class TrainerService:
     def _config(self):
         from jenga_viz.agent.train import make_config
 
-        return make_config("tuned", **self._config_options())
+        return make_config(preset_for(self.physics), **self._config_options())
 
     def _config_options(self) -> dict[str, Any]:
         kw: dict[str, Any] = dict(levels=self.levels, total_steps=TOTAL_STEPS, out=str(self.out), threads=1, nice=10,
@@ -333,13 +349,14 @@ def _child_main(options: dict[str, Any], resume: str | None, messages: Any, stop
     from jenga_viz.rollouts import die_with_parent
 
     die_with_parent()  # a server that dies takes its trainer with it
-    _lowest_priority()
-    options = dict(options, nice=0)  # the whole process runs at the lowest priority already
+    if options.get("nice", 0) > 0:  # the default; ``nice=0`` (tests on a busy machine) keeps normal priority
+        _lowest_priority()
+    options = dict(options, nice=0)  # the whole process runs at its priority already
     try:
         from jenga_viz.agent.train import Trainer, make_config
 
         try:
-            trainer = Trainer(make_config("tuned", **options), resume=resume)
+            trainer = Trainer(make_config(preset_for(options.get("physics", "rules")), **options), resume=resume)
         except ValueError as exc:
             messages.put(("cannot_start", str(exc)))
             return

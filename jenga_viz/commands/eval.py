@@ -17,8 +17,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from jenga_viz.commands.args import seed_type
-from jenga_viz.physics_preview import EXTRACT_MODES
+from jenga_viz.commands.args import EXTRACT_METAVAR, check_careful, extract_type, seed_type
 
 
 #: More games than this is a typo (greedy rules games repeat; a pybullet game takes seconds).
@@ -44,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--levels", required=True, help="tower height, or a range such as 3-18")
     parser.add_argument("--checkpoint", type=Path, default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--physics", choices=("rules", "pybullet"), default="rules")
-    parser.add_argument("--extract", choices=EXTRACT_MODES, default=None,
+    parser.add_argument("--extract", type=extract_type, metavar=EXTRACT_METAVAR, default=None,
                         help="solo, pybullet: how blocks come out (default teleport; push: a slow push, careful "
                              "unless --no-careful; tap: a quick push at 2 m/s; feel: a careful push, and a tap when it "
                              "stops)")
@@ -162,9 +161,8 @@ def _check_options(args: argparse.Namespace) -> None:
         for name in ("report", "start"):
             if getattr(args, name) not in (None, False) and args.physics == "pybullet":
                 raise ValueError(f"{_flag(name)} is for the rules engine: leave it out with --physics pybullet")
-    if args.mode == "solo" and args.careful is not None and args.extract != "push":
-        raise ValueError(f"--{'' if args.careful else 'no-'}careful is for --extract push (a teleport cannot feel "
-                         "the tower, a tap is over before it answers, and feel is careful already): leave it out")
+    if args.mode == "solo":
+        check_careful(args.extract, args.careful)
     for name, default in mine.items():
         if getattr(args, name) is None:
             setattr(args, name, default)

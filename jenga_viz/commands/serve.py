@@ -8,8 +8,7 @@ import sys
 import threading
 from pathlib import Path
 
-from jenga_viz.commands.args import bounded_int
-from jenga_viz.physics_preview import EXTRACT_MODES
+from jenga_viz.commands.args import EXTRACT_METAVAR, bounded_int, extract_type
 
 #: glibc's mallopt(M_ARENA_MAX, 2): viser's and pybullet's many threads otherwise each keep a
 #: malloc arena, and a server under load grew 36-72 % in memory over a minute (bench load);
@@ -36,13 +35,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train", action=argparse.BooleanOptionalAction, default=False,
                         help="train a DQN in the background and load each new checkpoint (default: off)")
     parser.add_argument("--train-physics", choices=("rules", "pybullet"), default=None,
-                        help="what --train learns on: the rules engine, in a thread (default), or pybullet, in a "
-                             "child process, validated on pybullet games")
+                        help="what --train learns on (and the page's first choice for Start training): the rules "
+                             "engine, in a thread (default), or pybullet, in a child process, validated on pybullet games")
     parser.add_argument("--train-dir", type=Path, default=None,
-                        help="folder for --train's checkpoint and metrics (default: a new temporary folder)")
+                        help="folder for the trainer's checkpoint and metrics, with --train or the page's Start "
+                             "training (default: a new temporary folder)")
     parser.add_argument("--physics", choices=("pybullet", "rules"), default="pybullet",
                         help="pybullet simulates the tower; rules shows the rules engine's view (default pybullet)")
-    parser.add_argument("--extract", choices=EXTRACT_MODES, default="teleport",
+    parser.add_argument("--extract", type=extract_type, metavar=EXTRACT_METAVAR, default="teleport",
                         help="how a pulled block leaves the tower in the simulation (default teleport)")
     parser.add_argument("--physics-cap", type=bounded_int("physics-cap", 0, 64), default=4,
                         help="most tabs with a pybullet game at once; later tabs get the rules engine (default 4)")
@@ -51,8 +51,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from jenga_viz.app.server import AppConfig, JengaApp
 
-    if not args.train and (args.train_dir is not None or args.train_physics is not None):
-        raise ValueError("--train-dir and --train-physics set up the background trainer: add --train")
+    if args.train_dir is not None:  # checked now, not when the page's Start training is pressed
+        from jenga_viz.app.training import prepare_out_dir
+
+        prepare_out_dir(args.train_dir)
     _limit_malloc_arenas()
     # Hand the interpreter lock round every 0.5 ms, not 5: pybullet stepping and scene updates
     # in physics tabs otherwise keep the websocket loop waiting. bench load, 20 tabs, same quiet

@@ -14,7 +14,7 @@ import contextlib
 import json
 import re
 from pathlib import Path
-from jenga_viz.commands.args import seed_type
+from jenga_viz.commands.args import EXTRACT_METAVAR, check_careful, extract_type, seed_type
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,6 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ray", default=None, metavar="ADDRESS",
                         help="pybullet: run the workers as Ray actors on the cluster at ADDRESS (HOST:PORT, "
                              "ray://HOST:PORT, or local); needs pip install -e \".[cluster]\"")
+    parser.add_argument("--extract", type=extract_type, metavar=EXTRACT_METAVAR, default=None,
+                        help="pybullet: how blocks come out (default teleport; push: a slow push, careful unless "
+                             "--no-careful; tap: a push at 2 m/s; feel: a careful push, and a tap when it stops); "
+                             "validation games play the same way")
+    parser.add_argument("--careful", action=argparse.BooleanOptionalAction, default=None,
+                        help="pybullet, push: a push stops when the tower answers (no move is made, reward 0, and "
+                             "the block is not offered again until another comes out; default on)")
     parser.add_argument("--dir", action=argparse.BooleanOptionalAction, default=True,
                         help="directional input channel (default on)")
     parser.add_argument("--heu", action=argparse.BooleanOptionalAction, default=True,
@@ -60,6 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None,
                         help="checkpoint path (default runs/dqn-levels-NN.safetensors, or runs/versus.safetensors)")
     parser.add_argument("--metrics", type=Path, default=None, help="metrics CSV (default: beside the checkpoint)")
+    parser.add_argument("--tensorboard", type=Path, default=None, metavar="DIR",
+                        help="also write the metrics (the same CleanRL names) to TensorBoard in DIR; needs "
+                             "pip install 'jenga-viz[tensorboard]'")
     parser.add_argument("--resume", action="store_true",
                         help="continue from --out: network, target network, optimizer, step and game counts")
     parser.add_argument("--init", type=Path, default=None,
@@ -99,6 +109,11 @@ def run(args: argparse.Namespace) -> int:
                      threads=args.threads, eval_every=args.eval_every, lr=args.lr, total_steps=args.steps,
                      eps_start=args.eps_start, eps_end=args.eps_end)
     preset = args.preset or ("physics" if args.physics == "pybullet" and mode == "solo" else "tuned")
+    if (args.extract is not None or args.careful is not None) and args.physics != "pybullet":
+        raise ValueError("--extract and --careful move blocks in the physics: add --physics pybullet")
+    check_careful(args.extract, args.careful)
+    if args.extract is not None:
+        overrides.update(extract=args.extract, careful=args.extract == "push" and args.careful is not False)
     if args.physics == "pybullet":  # each move is a simulation: few towers, frequent checkpoints
         overrides.update(workers=workers, ray=args.ray, learning_starts=0 if args.init else None)
         if preset == "physics":  # the preset's own schedule, with a tower for every worker
@@ -110,6 +125,11 @@ def run(args: argparse.Namespace) -> int:
         cfg = make_config(preset, mode, **overrides)
     except ValueError as exc:  # the config's field names, said as the flags that set them
         raise ValueError(_as_flags(str(exc))) from None
+    if args.tensorboard is not None:
+        from jenga_viz.agent.train import tensorboard_writer
+
+        tensorboard_writer()  # refused before training if the package is missing
+        cfg.tensorboard = str(args.tensorboard)
     made = _check_outputs(out, metrics, default_name)
     try:
         trainer = Trainer(cfg, resume=out if args.resume else None, init=args.init, progress=not args.no_progress)
