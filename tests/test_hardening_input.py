@@ -275,7 +275,8 @@ BAD_ARGS["eval"] += [["--levels", "5", "--seed", "-1"], ["--levels", "5", "--epi
 BAD_ARGS["solve"] += [["--layout", " ".join(["111"] * 2000)]]
 BAD_ARGS["bench"] += [["train", "--latency", "--threads", "0"], ["rules", "--seconds", "inf"],
                       ["rules", "--seed", "-1"], ["soak", "--every", "0"], ["soak", "--every", "-1"],
-                      ["physics", "--tall-levels", "3000"], ["physics", "--seed", "-1"]]
+                      ["physics", "--tall-levels", "3000"], ["physics", "--seed", "-1"],
+                      ["physics", "--baseline", "oak"], ["physics", "--recipe", "oak"]]
 CASES = [(cmd, args) for cmd, lists in BAD_ARGS.items()
          if cmd == "" or (cmd in COMMANDS and _exists(COMMANDS[cmd][0])) for args in lists]
 

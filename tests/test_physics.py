@@ -410,3 +410,27 @@ def test_a_fixed_span_settle_stops_stepping_a_sleeping_world_and_gives_the_whole
     assert all_steps == pt.recipe.steps(3.0) and stepped < all_steps / 2  # it slept, and was not stepped on
     assert skipped == whole and skipped.sim_seconds == pytest.approx(3.0, abs=1e-3)
     assert np.array_equal(poses[0], whole_poses[0]) and np.array_equal(poses[1], whole_poses[1])
+
+
+def test_a_teleport_settles_sooner_than_woods_with_the_same_verdicts_and_a_tap_keeps_woods_rule() -> None:
+    """The chosen recipe ends a teleport's settle once no block has left its 0.5 mm ball for 25 ms:
+    sooner than wood's velocity read, the same verdicts (a move that stands, one that topples).
+    A tap still settles by wood's rule (a tower rings after a flick), so it is wood's tap to the bit."""
+    from jenga_viz.physics import RECIPE, WOOD_RECIPE, MovePreview
+
+    assert RECIPE.teleport_settle is not None and RECIPE.settle_rule == WOOD_RECIPE.settle_rule
+    opening = [(0, 1), (4, 0), (7, 2), (2, 1)]
+    runs = {}
+    for recipe in (RECIPE, WOOD_RECIPE):
+        with PhysicsTower.from_tower(Tower.initial(12), seed=3, recipe=recipe) as pt:
+            stands = [pt.extract(m) for m in opening]
+            topples = pt.extract((2, 0))  # level 2 left on one side block
+            runs[recipe.name] = stands, topples, pt.tower.collapsed
+        with PhysicsTower.from_tower(Tower.initial(12), seed=0, recipe=recipe) as pt:
+            runs[recipe.name] += (MovePreview.of(pt.extract((6, 0), mode="tap")),)
+    (quick, quick_top, quick_fell, quick_tap), (wood, wood_top, wood_fell, wood_tap) = runs[RECIPE.name], runs[WOOD_RECIPE.name]
+    assert [r.collapsed for r in quick] == [r.collapsed for r in wood] == [False] * 4
+    assert all(q.sim_seconds < w.sim_seconds for q, w in zip(quick, wood)), \
+        ([q.sim_seconds for q in quick], [w.sim_seconds for w in wood])
+    assert quick_top.collapsed and wood_top.collapsed and quick_fell and wood_fell
+    assert quick_tap == wood_tap

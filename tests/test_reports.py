@@ -44,11 +44,15 @@ def test_ablate_writes_the_table_plots_and_the_sarsa_sizes(tmp_path, capsys) -> 
 
 def test_bench_physics_reports_timings_the_preview_and_the_agreement(capsys) -> None:
     assert main(["bench", "physics", "--games", "1", "--safe-games", "1", "--longest-games", "0", "--levels", "3",
-                 "--tall-levels", "4", "--moves", "1", "--push-moves", "1", "--json"]) == 0
+                 "--tall-levels", "4", "--moves", "1", "--push-moves", "1", "--baseline", "wood", "--json"]) == 0
     r = _json(capsys)
+    from jenga_viz.benchmarks.physics import TIMED
     from jenga_viz.physics import RECIPE
 
     assert r["recipe"] == RECIPE.name and r["levels"] == 3 and r["tall_levels"] == 4
+    # --baseline: wood's timings measured in the same run, and each figure as a ratio, new / old.
+    assert r["baseline"]["recipe"] == "wood" and set(r["ratios"]) == set(TIMED)
+    assert r["ratios"]["teleport_move_s"] == pytest.approx(r["teleport_move_s"] / r["baseline"]["teleport_move_s"])
     for key in ("teleport_move_s", "tall_teleport_move_s", "push_move_s", "tap_move_s", "sim_per_wall_30fps",
                 "preview_all_s"):
         assert r[key] > 0, key
