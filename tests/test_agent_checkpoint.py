@@ -360,15 +360,16 @@ def test_an_18_level_tap_game_goes_to_the_optimum(capsys):
 
 @pytest.mark.slow  # 35 s: a 6-level careful-push game played out, previews of every move at its end
 def test_a_stuck_checked_agent_tries_tight_blocks_rather_than_topple_the_tower(capsys):
-    """6 levels, seed 0, careful pushes: after 10 moves every push the preview tries would stop
-    at a tight block or topple. The agent used to play its first choice anyway: four tight
-    blocks nudged, then a push the preview said topples, and the tower fell. Now it tries only
-    pushes that would stop; when only toppling ones are left it is stuck."""
+    """6 levels, seed 0, careful pushes: after 11 moves (today's 6-level agent; the one shipped
+    before 20 Dec got stuck after 10) every push the preview tries would stop at a tight block
+    or topple. The agent used to play its first choice anyway: four tight blocks nudged, then a
+    push the preview said topples, and the tower fell. Now it tries only pushes that would stop;
+    when only toppling ones are left it is stuck."""
     assert main(["eval", "--physics", "pybullet", "--levels", "6", "--episodes", "1", "--extract", "push",
                  "--checked", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert res["moves_all"] == [10] and res["stuck_rate"] == 1.0 and res["collapse_rate"] == 0.0
-    assert res["abandoned"] == 8.0 and res["max_displacement_mm"] < 2.0  # the tight blocks it tried
+    assert res["moves_all"] == [11] and res["stuck_rate"] == 1.0 and res["collapse_rate"] == 0.0
+    assert res["abandoned"] == 13.0 and res["max_displacement_mm"] < 2.0  # the tight blocks it tried
 
 
 def test_a_stuck_choice_names_the_best_push_that_only_stops():
