@@ -10,8 +10,8 @@ levels (seed 0): the tower is built with the lever, woken, stepped ``--warm`` st
 * CPU milliseconds per step: collision (``performCollisionDetection`` on the same state, just
   before the step) and the whole step; "solver" is the difference (solver and integration).
 
-The machine is shared, so every lever is measured in ``--rounds`` interleaved rounds; a
-round's cost is the lower quartile of its steps' CPU times (the steps least slowed by the
+The machine is shared, so every lever is measured in ``--rounds`` interleaved rounds (each
+round starts one lever further on); a round's cost is the lower quartile of its steps' CPU times (the steps least slowed by the
 other jobs), and the table gives the median over rounds and each lever's step cost as a
 ratio to the chosen recipe's in the same run (the settle does not change what a step costs).
 Run: ``nice -n 10 .venv/bin/python scripts/solver_levers.py [--markdown]``.
@@ -101,8 +101,9 @@ def _quartile(values: list[float]) -> float:
 def study(levels: tuple[int, ...], rounds: int, steps: int, warm: int) -> list[dict[str, Any]]:
     """Every lever at every height, ``rounds`` interleaved rounds; medians over rounds and ratios to wood."""
     runs: dict[tuple[str, int], list[dict[str, float]]] = {}
-    for _ in range(rounds):
-        for name, recipe, sub in LEVERS:
+    for r in range(rounds):
+        # Each round starts one lever further on: no lever always comes first (or after the same one).
+        for name, recipe, sub in LEVERS[r % len(LEVERS):] + LEVERS[:r % len(LEVERS)]:
             for n in levels:
                 runs.setdefault((name, n), []).append(measure(n, recipe, sub, steps, warm))
     rows = []
@@ -135,7 +136,7 @@ def markdown(rows: list[dict[str, Any]], levels: tuple[int, ...]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--levels", type=int, nargs="+", default=[18, 40])
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--warm", type=int, default=100)
     parser.add_argument("--only", action="append", default=[],

@@ -68,7 +68,6 @@ CANDIDATES: list[tuple[PhysicsRecipe, str]] = [
     (_variant(WOOD_RECIPE, "wood + quick motion settle", rest_by="motion", min_settle=0.05, rest_window=0.025),
      "adaptive settle (cost)"),
     (_variant(WOOD_RECIPE, "wood + window rest", rest_by="window"), "rest read from motion over the window"),
-    (_variant(WOOD_RECIPE, "wood + window settle", rest_by="window", min_settle=0.05), "adaptive settle (cost)"),
     (_variant(WOOD_RECIPE, "wood + quick window settle", rest_by="window", min_settle=0.05, rest_window=0.025),
      "adaptive settle (cost)"),
     (RECIPE, "chosen: wood, and after a teleport rest read from motion over 25 ms windows from 0.05 s on"),
