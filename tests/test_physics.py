@@ -383,3 +383,54 @@ def test_fall_plays_the_collapse_out_after_the_verdict() -> None:
         assert count == len(frames) == 30
         assert pt.poses()[0][:, 2].max() < top_before - 0.05  # the top came down
         assert pt.tower.collapsed
+
+
+def test_a_fixed_span_settle_stops_stepping_a_sleeping_world_and_gives_the_whole_span_result(monkeypatch) -> None:
+    """Once Bullet has put every block to sleep, more steps change nothing: the settle stops stepping,
+    and its result and the poses are those of stepping the whole span (the twin does)."""
+    from jenga_viz.physics import world
+
+    steps = {"count": 0}
+    step = pybullet.stepSimulation
+
+    def counted(*args, **kwargs):
+        steps["count"] += 1
+        return step(*args, **kwargs)
+
+    monkeypatch.setattr(world.p, "stepSimulation", counted)
+    runs = []
+    for skip in (True, False):
+        if not skip:
+            monkeypatch.setattr(world.World, "_asleep", lambda self, last, now: False)
+        with PhysicsTower.from_tower(FULL18, seed=0) as pt:
+            steps["count"] = 0
+            result = pt.settle(3.0, early_stop=False)
+            runs.append((result, pt.poses(), steps["count"]))
+    (skipped, poses, stepped), (whole, whole_poses, all_steps) = runs
+    assert all_steps == pt.recipe.steps(3.0) and stepped < all_steps / 2  # it slept, and was not stepped on
+    assert skipped == whole and skipped.sim_seconds == pytest.approx(3.0, abs=1e-3)
+    assert np.array_equal(poses[0], whole_poses[0]) and np.array_equal(poses[1], whole_poses[1])
+
+
+def test_a_teleport_settles_sooner_than_woods_with_the_same_verdicts_and_a_tap_keeps_woods_rule() -> None:
+    """The chosen recipe ends a teleport's settle once no block has left its 0.5 mm ball for 25 ms:
+    sooner than wood's velocity read, the same verdicts (a move that stands, one that topples).
+    A tap still settles by wood's rule (a tower rings after a flick), so it is wood's tap to the bit."""
+    from jenga_viz.physics import RECIPE, WOOD_RECIPE, MovePreview
+
+    assert RECIPE.teleport_settle is not None and RECIPE.settle_rule == WOOD_RECIPE.settle_rule
+    opening = [(0, 1), (4, 0), (7, 2), (2, 1)]
+    runs = {}
+    for recipe in (RECIPE, WOOD_RECIPE):
+        with PhysicsTower.from_tower(Tower.initial(12), seed=3, recipe=recipe) as pt:
+            stands = [pt.extract(m) for m in opening]
+            topples = pt.extract((2, 0))  # level 2 left on one side block
+            runs[recipe.name] = stands, topples, pt.tower.collapsed
+        with PhysicsTower.from_tower(Tower.initial(12), seed=0, recipe=recipe) as pt:
+            runs[recipe.name] += (MovePreview.of(pt.extract((6, 0), mode="tap")),)
+    (quick, quick_top, quick_fell, quick_tap), (wood, wood_top, wood_fell, wood_tap) = runs[RECIPE.name], runs[WOOD_RECIPE.name]
+    assert [r.collapsed for r in quick] == [r.collapsed for r in wood] == [False] * 4
+    assert all(q.sim_seconds < w.sim_seconds for q, w in zip(quick, wood)), \
+        ([q.sim_seconds for q in quick], [w.sim_seconds for w in wood])
+    assert quick_top.collapsed and wood_top.collapsed and quick_fell and wood_fell
+    assert quick_tap == wood_tap

@@ -7,6 +7,7 @@ docs/physics.md (*The recipe, and why*).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -24,6 +25,16 @@ FRICTION_TABLE = 0.5  #: block on table
 
 # --- simulation recipe ----------------------------------------------------------
 @dataclass(frozen=True)
+class SettleRule:
+    """When a settle ends: rest read by ``rest_by`` for ``rest_window`` seconds, never before
+    ``min_settle`` (see :class:`PhysicsRecipe`)."""
+
+    rest_by: Literal["speed", "motion", "window"] = "speed"
+    min_settle: float = 0.1
+    rest_window: float = 0.05
+
+
+@dataclass(frozen=True)
 class PhysicsRecipe:
     """How the pybullet world is set up and judged: every field is a lever measured in docs/physics.md.
 
@@ -38,6 +49,27 @@ class PhysicsRecipe:
     (``"local"``) or over the tower's axis (``"axis"``). ``sleeping``: Bullet puts a
     tower at rest to sleep (every move wakes it). ``split_impulse``: penetration is corrected
     in a pass of its own that adds no velocity (Bullet's split impulse, for every contact).
+
+    Levers of cost rather than of the solution (None: Bullet's default, nothing set):
+    ``contact_processing_threshold`` (real metres): a contact point farther apart than this
+    gets no solver rows (Bullet's default is effectively infinite: every point within the
+    contact breaking threshold, about 0.8 mm here, gets rows). ``solver_residual_threshold``:
+    the solver stops iterating once the largest correction is below it (default 1e-7).
+    ``contact_breaking_threshold``: Bullet's factor of a body's size within which contact
+    points are kept (default 0.02). ``collision_margin`` (real metres): the boxes' margin
+    (pybullet's default 0.1 mm here; a box keeps its size).
+
+    The settle (see :meth:`~jenga_viz.physics.world.World.run`): a move's simulation ends
+    once every block has been at rest for ``rest_window`` seconds, and never before
+    ``min_settle``. ``rest_by="speed"``: at rest means every block's velocity, read at each
+    check, is below :data:`REST_SPEED` and :data:`REST_SPIN`; ``"motion"``: every block
+    moved and turned less since the last check than those speeds allow in that time;
+    ``"window"``: no block left the ball those speeds cover in :data:`REST_BALL_SECONDS`
+    around where it was when the window began (however it jittered inside it). Each
+    step the solver leaves a residue of about g dt (6.5 mm/s here) in a loaded block's
+    velocity that never becomes motion, so a velocity read can say "moving" of a tower that
+    stands still; the motion it makes cannot. ``teleport_settle``: the rule of the settle after
+    a teleport (None: the same as every other settle's).
     """
 
     name: str = "wood"
@@ -52,6 +84,19 @@ class PhysicsRecipe:
     drop_from: Literal["rest", "support"] = "rest"
     placement: Literal["local", "axis"] = "local"
     sleeping: bool = True
+    contact_processing_threshold: float | None = None
+    solver_residual_threshold: float | None = None
+    contact_breaking_threshold: float | None = None
+    collision_margin: float | None = None
+    min_settle: float = 0.1
+    rest_window: float = 0.05
+    rest_by: Literal["speed", "motion", "window"] = "speed"
+    teleport_settle: SettleRule | None = None
+
+    @property
+    def settle_rule(self) -> SettleRule:
+        """The rule of every settle but a teleport's (when ``teleport_settle`` is set)."""
+        return SettleRule(self.rest_by, self.min_settle, self.rest_window)
 
     @property
     def time_scale(self) -> float:
@@ -73,8 +118,13 @@ class PhysicsRecipe:
         return max(1, int(round(seconds * self.steps_per_second)))
 
 
-#: The recipe every PhysicsTower uses unless told otherwise (chosen in docs/physics.md).
-RECIPE = PhysicsRecipe()
+#: "wood" as chosen on 16 Dec 2026 (docs/physics.md): 480 Hz, warm start 0.6, sleeping, and a
+#: settle that reads rest from velocities, from 0.1 s on, over 0.05 s windows.
+WOOD_RECIPE = PhysicsRecipe()
+#: The recipe every PhysicsTower uses unless told otherwise: wood, with a settle after a teleport
+#: that reads rest from motion over 25 ms windows from 0.05 s on (docs/physics.md, *The cost levers*).
+RECIPE = dataclasses.replace(WOOD_RECIPE, name="wood + quick teleport settle",
+                             teleport_settle=SettleRule("window", 0.05, 0.025))
 #: The recipe of sessions 1-2 (240 Hz, pybullet's warm start), kept for the study's table.
 SESSION1_RECIPE = PhysicsRecipe(name="session-1", step_hz=240.0, warm_start=0.1, sleeping=False)
 
@@ -83,8 +133,11 @@ TILT_DEG = 15.0  #: a block tilted more than this has fallen
 DROP_M = BLOCK_MEAN[2] / 2  #: ... or dropped more than half a block height
 REST_SPEED = 0.01  #: m/s: below this (and REST_SPIN) every block counts as at rest
 REST_SPIN = 0.2  #: rad/s
-REST_WINDOW = 0.05  #: seconds every block must stay at rest before settle stops early
-MIN_SETTLE = 0.1  #: settle never stops earlier than this (a topple takes time to show)
+#: The ``"window"`` rest rule: a block at rest stays within the distance (and turn) these speeds
+#: cover in this time (0.5 mm, 0.01 rad) of where it was when the rest window began.
+REST_BALL_SECONDS = 0.05
+REST_WINDOW = RECIPE.rest_window  #: seconds every block must stay at rest before settle stops early
+MIN_SETTLE = RECIPE.min_settle  #: settle never stops earlier than this (a topple takes time to show)
 MAX_LEVELS = 150  #: the tallest tower built (2.2 m; the record is 40 2/3 levels, far under the blow-up guard)
 CHECK_SECONDS = 0.0105  #: real seconds between collapse/rest checks
 #: A block that moved more than this, or turned more than MOVED_DEG, "moved": in a move's
