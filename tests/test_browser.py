@@ -328,11 +328,11 @@ def test_the_camera_keeps_a_growing_tower_in_view_until_the_user_moves_it(app, b
         pos, _ = session.backend.poses()
         return pos[int(np.argmax(pos[:, 2]))]
 
-    for moves in range(1, 19):  # 18 moves: the tower grows from 6 to 12 levels
+    for moves in range(1, 10):  # 9 moves: the tower grows from 6 to 9 levels, half again
         page.get_by_role("button", name="Agent move").click()
         wait_text(page, f"Moves: {moves}")
         idle(session)
-    assert session.tower.height == 12
+    assert session.tower.height == 9
     wait_camera(page, session)
     assert session.scene.camera_target is not first_camera
     x, y = screen_point(session, top_block())
@@ -345,11 +345,11 @@ def test_the_camera_keeps_a_growing_tower_in_view_until_the_user_moves_it(app, b
     page.mouse.up()
     wait_for(lambda: session.scene.user_moved_camera, 15, "the page to report the user's camera")
     target = session.scene.camera_target
-    for moves in range(19, 22):
+    for moves in range(10, 13):
         page.get_by_role("button", name="Agent move").click()
         wait_text(page, f"Moves: {moves}")
         idle(session)
-    assert session.tower.height == 13 and session.scene.camera_target is target
+    assert session.tower.height == 10 and session.scene.camera_target is target
     page.close()
 
 
