@@ -242,11 +242,13 @@ def on_layout(app_factory, layout: str, opponent: str | None = None):
     return p, session
 
 
+@pytest.mark.slow  # 30-90 s: eight physics-checked tries; the default suite has the random opponent's turn
 def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_factory):
     """Versus on careful pushes: a push of yours that stops at a tight block is no move (the agent
     used to take its turn all the same); when every push the agent tries stops, it cannot finish
     its turn and you win (this layout, seed 0: after you pull (4, 1), all 8 stop; the agent's
-    turn is not capped at Agent move's six tries, so it is played out)."""
+    turn is not capped at Agent move's six tries, so it is played out). The default suite shows
+    the same with the random opponent (below) and the checked agent's stuck turn in Solo."""
     from jenga_viz.app import game as game_module, session as session_module
 
     assert game_module.MAX_AGENT_TRIES < 8  # the cap that Agent move has and the turn must not
@@ -263,7 +265,8 @@ def test_in_versus_a_stuck_agent_loses_and_a_tight_block_keeps_your_turn(app_fac
 
 
 def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_factory, monkeypatch):
-    """The same position for the random opponent (no physics check): after you pull (4, 1) every
+    """The same position for the random opponent (no physics check): a push of yours that stops at
+    a tight block keeps your turn; after you pull (4, 1) every
     push it could try stops at a tight block. There is no pass in Jenga: even with Agent move's
     cap at one try, the opponent's turn goes on through all 8 and, stuck, it loses (it used to
     pass the turn back after six stopped pushes: "Your turn again")."""
@@ -272,6 +275,9 @@ def test_in_versus_an_opponent_whose_pushes_all_stop_cannot_pass_the_turn(app_fa
     monkeypatch.setattr(game_module, "MAX_AGENT_TRIES", 1)
     p, session = on_layout(app_factory, TIGHT_LAYOUT, "random")
     with p:
+        p.click_node(block_name(session, (0, 1)))  # tight: your push stops, and it is still your turn
+        idle(p, session, lambda: "Tight block level 0, slot 1" in p.status(), 60)
+        assert session.moves == [] and session.game_over is None
         mark = p.mark()
         p.click_node(block_name(session, (4, 1)))
         idle(p, session, lambda: "you win" in p.status(), 120)
