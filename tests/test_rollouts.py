@@ -289,8 +289,9 @@ def test_train_on_pybullet_with_two_workers_is_validated_on_pybullet_and_beats_r
         assert meta["validation_seeds"] == [500_000, 500_001]
     assert summary["validated_on"] == "pybullet" and meta["validation_score"] == summary["best_score"]
     seeds = list(range(100, 104))  # neither training (>= 1,000,000) nor validation seeds
-    # The last checkpoint, after 500 gradient updates (the best may be an early, luckier one).
-    assert read_metadata(out)["updates"] >= 400
+    # The last checkpoint, after about 250 gradient updates (the physics preset: one per four moves
+    # after the first 500, random ones); the best may be an early, luckier one.
+    assert read_metadata(out)["updates"] >= 240
     trained = evaluate(Agent.load(out, levels=5), 5, episodes=len(seeds), physics="pybullet", seed=seeds[0])
     random_moves = _random_policy_moves(5, seeds)
     assert trained["mean_moves"] > random_moves + 5, (trained, random_moves)
