@@ -135,6 +135,31 @@ def test_a_port_taken_after_it_was_found_free_is_retried(monkeypatch):
                     proc.stop()
 
 
+def test_a_refresh_keeps_a_layout_being_typed_and_a_move_replaces_it(make_app):
+    """The tab refreshes its status on many events (the mode or the opponent changed, a checkpoint
+    loaded). It used to put the tower's layout back into the Layout box each time, so a layout typed
+    meanwhile was lost and Import imported the old position (the suite's race: a layout typed just
+    after an Opponent change). Only a changed tower writes the box now."""
+    app = make_app(levels=3)
+    p, session = connect(app)
+    with p:
+        typed = "011 111 111"
+        p.set_value("GuiTextMessage", "Layout", typed)
+        p.wait_until(lambda: session.panels.layout.value == typed, SETUP_WAIT)
+        session.set_mode("Versus")  # a refresh, the tower unchanged (called here: it has ended on return)
+        session.set_strength("random")
+        assert session.panels.layout.value == typed
+        mark = p.mark()
+        p.press("Import")
+        wait_notification(p, "Position imported", mark)
+        idle(p, session)
+        assert session.tower == Tower.from_layout(typed) and session.panels.layout.value == typed
+        safe = next(m for m in session.tower.legal_moves() if not session.tower.play(m).collapsed)
+        p.click_node(block_name(session, safe))  # your move (then the opponent's): the box follows the tower
+        idle(p, session, lambda: len(session.moves) >= 1 and not session.turns.running)
+        assert session.panels.layout.value == session.tower.layout() != typed
+
+
 def test_bad_checkpoint_at_start_is_one_clear_line_and_exit_2(tmp_path, capsys):
     bad = tmp_path / "damaged.safetensors"
     bad.write_bytes(b"this is not a checkpoint")

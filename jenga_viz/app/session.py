@@ -66,6 +66,7 @@ class GameSession:
         self.agent_choice = "best"
         self.closed = False
         self._agent_shown: players.AgentInfo | None = None
+        self._layout_shown: str | None = None  #: the layout the server last put in the Layout box
         self.game = TabGame(self, random.Random(client.client_id), cfg.levels, self._extraction())
         self.scene = TowerScene(client, self._on_block_click)
         training = app.training_state()
@@ -164,6 +165,7 @@ class GameSession:
 
     def _shown(self) -> None:
         """The game has a new backend: build the scene for it and show everything afresh."""
+        self._layout_shown = None  # the Layout box shows the new game's layout, whatever was typed
         self.panels.show_hint("")
         self.panels.show_force("")
         self.scene.build(self.backend.block_dimensions(), *self.backend.poses())
@@ -185,7 +187,9 @@ class GameSession:
         if self.closed:
             return
         self.panels.status.content = self.game.status_text()
-        self.panels.layout.value = self.tower.layout()
+        layout = self.tower.layout()
+        if layout != self._layout_shown:  # a refresh must not wipe a layout the person is typing
+            self.panels.layout.value = self._layout_shown = layout
         self.panels.undo.disabled = not self.game.history
         self.panels.careful.disabled = not Extraction.of(self.extract).can_be_careful
         self.scene.follow_tower(self.tower.height)
