@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from loadproof import TRAIN_AT_NORMAL_PRIORITY, latency_limit
+from loadproof import TRAIN_AT_NORMAL_PRIORITY, latency_limit, wait_for_work
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(240)]
 
@@ -402,7 +402,9 @@ def test_the_page_trains_on_pybullet_in_a_child_process_and_agent_move_stays_qui
     page, session = open_tab(browser, app)
     wait_text(page, "on pybullet, in a child process", timeout=60)
     trainer = app.trainer
-    wait_for(lambda: trainer.checkpoints >= 1, 180, "the first pybullet checkpoint (3 minutes at most)")
+    # The trainer runs at SCHED_IDLE: its first checkpoint within 3 minutes of its own CPU, however
+    # busy the machine (beside other tests it may get none for minutes).
+    wait_for_work(lambda: trainer.checkpoints >= 1, lambda: trainer.child_pid, 180, "first pybullet checkpoint")
     assert trainer.child_pid is not None and trainer.child_pid != os.getpid(), "the trainer must not be the server"
     wait_text(page, "moves on pybullet at game", timeout=30)  # the training line, after a validation
     xs, ys = session.panels.plot.data
