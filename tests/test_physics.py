@@ -413,8 +413,8 @@ def test_a_fixed_span_settle_stops_stepping_a_sleeping_world_and_gives_the_whole
 
 
 def test_a_teleport_settles_sooner_than_woods_with_the_same_verdicts_and_a_tap_keeps_woods_rule() -> None:
-    """The chosen recipe ends a teleport's settle once no block has left its 0.5 mm ball for 25 ms:
-    sooner than wood's velocity read, the same verdicts (a move that stands, one that topples).
+    """The chosen recipe ends a teleport's settle once no block has left its 0.5 mm ball for 15 ms
+    (from 0.03 s on): sooner than wood's velocity read, the same verdicts (a move that stands, one that topples).
     A tap still settles by wood's rule (a tower rings after a flick), so it is wood's tap to the bit."""
     from jenga_viz.physics import RECIPE, WOOD_RECIPE, MovePreview
 

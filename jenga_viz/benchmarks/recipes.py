@@ -21,7 +21,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from ..physics import RECIPE, SESSION1_RECIPE, WOOD_RECIPE, PhysicsRecipe
+from ..physics import RECIPE, SESSION1_RECIPE, WOOD_RECIPE, PhysicsRecipe, SettleRule
 from .verdicts import Verdict, all_verdicts
 
 
@@ -70,7 +70,11 @@ CANDIDATES: list[tuple[PhysicsRecipe, str]] = [
     (_variant(WOOD_RECIPE, "wood + window rest", rest_by="window"), "rest read from motion over the window"),
     (_variant(WOOD_RECIPE, "wood + quick window settle", rest_by="window", min_settle=0.05, rest_window=0.025),
      "adaptive settle (cost)"),
-    (RECIPE, "chosen: wood, and after a teleport rest read from motion over 25 ms windows from 0.05 s on"),
+    (_variant(WOOD_RECIPE, "wood + quick teleport settle", teleport_settle=SettleRule("window", 0.05, 0.025)),
+     "chosen 21 Dec: wood, and after a teleport rest read from motion over 25 ms windows from 0.05 s on"),
+    (_variant(WOOD_RECIPE, "wood + quicker teleport settle", teleport_settle=SettleRule("window", 0.03, 0.025)),
+     "adaptive settle after a teleport (cost): from 0.03 s on"),
+    (RECIPE, "chosen: wood, and after a teleport rest read from motion over 15 ms windows from 0.03 s on"),
 ]
 
 

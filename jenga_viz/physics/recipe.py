@@ -122,9 +122,9 @@ class PhysicsRecipe:
 #: settle that reads rest from velocities, from 0.1 s on, over 0.05 s windows.
 WOOD_RECIPE = PhysicsRecipe()
 #: The recipe every PhysicsTower uses unless told otherwise: wood, with a settle after a teleport
-#: that reads rest from motion over 25 ms windows from 0.05 s on (docs/physics.md, *The cost levers*).
-RECIPE = dataclasses.replace(WOOD_RECIPE, name="wood + quick teleport settle",
-                             teleport_settle=SettleRule("window", 0.05, 0.025))
+#: that reads rest from motion over 15 ms windows from 0.03 s on (docs/physics.md, *The cost levers*).
+RECIPE = dataclasses.replace(WOOD_RECIPE, name="wood + quickest teleport settle",
+                             teleport_settle=SettleRule("window", 0.03, 0.015))
 #: The recipe of sessions 1-2 (240 Hz, pybullet's warm start), kept for the study's table.
 SESSION1_RECIPE = PhysicsRecipe(name="session-1", step_hz=240.0, warm_start=0.1, sleeping=False)
 
