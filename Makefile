@@ -42,8 +42,13 @@ serve: $(VENV)/.installed
 test: $(VENV)/.installed-test /usr/bin/chromium
 	$(PYTEST) $(PYTEST_ARGS)
 
+# The "alone" tests check what a lowest-priority process does, so they run after the rest, one at a
+# time: beside the other slow tests such a process gets no CPU for minutes. (Exit 5: none selected.)
 test-slow: $(VENV)/.installed-test /usr/bin/chromium
-	$(PYTEST) -m slow $(PYTEST_ARGS)
+	@status=0; \
+	$(PYTEST) -m "slow and not alone" $(PYTEST_ARGS) || [ $$? -eq 5 ] || status=1; \
+	$(BIN)/python -m pytest -m "slow and alone" $(PYTEST_ARGS) || [ $$? -eq 5 ] || status=1; \
+	exit $$status
 
 # The default suite, writing the seconds each test file took to tests/file_seconds.json (commit it:
 # make test hands out the longest files first).

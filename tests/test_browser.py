@@ -396,6 +396,7 @@ def pybullet_train_app(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.alone  # its trainer is SCHED_IDLE: beside other tests it gets no CPU (make test-slow runs it last)
 @pytest.mark.timeout(420)
 def test_the_page_trains_on_pybullet_in_a_child_process_and_agent_move_stays_quick(pybullet_train_app, browser):
     app = pybullet_train_app

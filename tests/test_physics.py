@@ -412,6 +412,32 @@ def test_a_fixed_span_settle_stops_stepping_a_sleeping_world_and_gives_the_whole
     assert np.array_equal(poses[0], whole_poses[0]) and np.array_equal(poses[1], whole_poses[1])
 
 
+def test_the_teleport_settle_ends_no_sooner_than_a_lone_side_block_shows_it_tips() -> None:
+    """The cliff below the chosen rule: a settle that ends at its second check (the "2-check" rule)
+    finds level 0 of a 30-level tower, left on one side block, at rest before it has visibly begun to
+    tip, and the tower is put to sleep standing; with the chosen rule (a third check) it falls."""
+    from jenga_viz.benchmarks.recipes import CANDIDATES
+    from jenga_viz.benchmarks.verdicts import lone_side_block_falls
+    from jenga_viz.physics import RECIPE
+
+    two_checks = next(r for r, _ in CANDIDATES if r.name == "wood + 2-check teleport settle")
+    chosen = lone_side_block_falls(30, 0, within=1.5, recipe=RECIPE, keep=0, seed=1)
+    early = lone_side_block_falls(30, 0, within=1.5, recipe=two_checks, keep=0, seed=1)
+    assert chosen["fell"], chosen
+    assert not early["fell"] and early["seconds"] < 0.04, early
+
+
+@pytest.mark.slow
+def test_every_lone_side_block_of_the_probe_falls_with_the_chosen_recipe() -> None:
+    """scripts/lone_block_probe.py's 48 towers (18, 30, 45 levels; four levels each; either side;
+    two seeds): each level left on one side block falls, as with wood."""
+    from jenga_viz.benchmarks.verdicts import lone_block_probe_cases, lone_side_block_falls
+
+    stood = [case for case in lone_block_probe_cases()
+             if not lone_side_block_falls(case[0], case[1], within=1.5, keep=case[2], seed=case[3])["fell"]]
+    assert not stood, f"(levels, level, side kept, seed) that stood: {stood}"
+
+
 def test_a_teleport_settles_sooner_than_woods_with_the_same_verdicts_and_a_tap_keeps_woods_rule() -> None:
     """The chosen recipe ends a teleport's settle once no block has left its 0.5 mm ball for 15 ms
     (from 0.03 s on): sooner than wood's velocity read, the same verdicts (a move that stands, one that topples).
