@@ -75,6 +75,10 @@ CANDIDATES: list[tuple[PhysicsRecipe, str]] = [
     (_variant(WOOD_RECIPE, "wood + quicker teleport settle", teleport_settle=SettleRule("window", 0.03, 0.025)),
      "adaptive settle after a teleport (cost): from 0.03 s on"),
     (RECIPE, "chosen: wood, and after a teleport rest read from motion over 15 ms windows from 0.03 s on"),
+    (_variant(WOOD_RECIPE, "wood + 2-check teleport settle", teleport_settle=SettleRule("window", 0.02, 0.01)),
+     "adaptive settle after a teleport (cost): from 0.02 s on, over 10 ms windows (ends at the second check)"),
+    (_variant(WOOD_RECIPE, "wood + 1-check teleport settle", teleport_settle=SettleRule("window", 0.01, 0.0)),
+     "adaptive settle after a teleport (cost): at rest at the first check (10 ms) ends it"),
 ]
 
 

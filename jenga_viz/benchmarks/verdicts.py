@@ -153,15 +153,31 @@ def centre_column_stands(recipe: PhysicsRecipe = RECIPE, seconds: float = STAND_
     return _timed("12 x 010 under 6 full", run)
 
 
-def lone_side_block_falls(levels: int, at: int, within: float, recipe: PhysicsRecipe = RECIPE) -> dict[str, Any]:
-    """Leave level ``at`` of a full ``levels``-level tower on one side block: did it fall, how fast?"""
-    with PhysicsTower.from_tower(Tower.initial(levels), seed=0, recipe=recipe) as pt:
+def lone_side_block_falls(levels: int, at: int, within: float, recipe: PhysicsRecipe = RECIPE,
+                          keep: int = 0, seed: int = 0) -> dict[str, Any]:
+    """Leave level ``at`` of a full ``levels``-level tower (physics ``seed``) on its side block ``keep``
+    (0 or 2; the centre is pulled first, then the other side): did it fall, how fast?"""
+    if keep not in (0, 2):
+        raise ValueError(f"keep must be a side slot, 0 or 2, got {keep!r}")
+    with PhysicsTower.from_tower(Tower.initial(levels), seed=seed, recipe=recipe) as pt:
         first = pt.extract((at, 1))
         if first.collapsed:
             return {"fell": False, "seconds": math.nan, "reason": f"the side pair fell first: {first.reason}"}
-        second = pt.extract((at, 2))
+        second = pt.extract((at, 2 - keep))
     return {"fell": second.collapsed and second.sim_seconds <= within, "seconds": second.sim_seconds,
             "reason": second.reason}
+
+
+#: The lone-block probe of docs/physics.md (*The cost levers*): heights, the levels left on one block
+#: (first, second, middle, third from the top), either side, two physics seeds: 48 towers.
+PROBE_HEIGHTS = (18, 30, 45)
+PROBE_SEEDS = (0, 1)
+
+
+def lone_block_probe_cases() -> list[tuple[int, int, int, int]]:
+    """``(levels, at, keep, seed)`` of every tower of the lone-block probe."""
+    return [(n, at, keep, seed) for n in PROBE_HEIGHTS for at in sorted({0, 1, n // 2, n - 3})
+            for keep in (0, 2) for seed in PROBE_SEEDS]
 
 
 def lone_side_blocks_fall(cases: tuple[tuple[int, int, float], ...] = ((18, 3, 0.2), (40, 0, 1.0), (40, 15, 1.0),
