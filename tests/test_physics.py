@@ -429,13 +429,12 @@ def test_the_teleport_settle_ends_no_sooner_than_a_lone_side_block_shows_it_tips
 
 @pytest.mark.slow
 def test_every_lone_side_block_of_the_probe_falls_with_the_chosen_recipe() -> None:
-    """scripts/lone_block_probe.py's 48 towers (18, 30, 45 levels; four levels each; either side;
+    """The lone-block probe verdict's 48 towers (18, 30, 45 levels; four levels each; either side;
     two seeds): each level left on one side block falls, as with wood."""
-    from jenga_viz.benchmarks.verdicts import lone_block_probe_cases, lone_side_block_falls
+    from jenga_viz.benchmarks.verdicts import lone_block_probe
 
-    stood = [case for case in lone_block_probe_cases()
-             if not lone_side_block_falls(case[0], case[1], within=1.5, keep=case[2], seed=case[3])["fell"]]
-    assert not stood, f"(levels, level, side kept, seed) that stood: {stood}"
+    verdict = lone_block_probe()
+    assert verdict.passed and verdict.figure == "48/48 fell", verdict.figure
 
 
 def test_a_teleport_settles_sooner_than_woods_with_the_same_verdicts_and_a_tap_keeps_woods_rule() -> None:

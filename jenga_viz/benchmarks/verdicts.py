@@ -180,6 +180,21 @@ def lone_block_probe_cases() -> list[tuple[int, int, int, int]]:
             for keep in (0, 2) for seed in PROBE_SEEDS]
 
 
+def lone_block_probe(recipe: PhysicsRecipe = RECIPE) -> Verdict:
+    """Every tower of :func:`lone_block_probe_cases` left on one side block falls. A settle that ends
+    too soon finds such a tower at rest while the block has only begun to tip, and the sleeping tower
+    then stands for ever; the four towers of :func:`lone_side_blocks_fall` did not find that cliff."""
+    def run() -> tuple[bool, str, dict[str, Any]]:
+        cases = lone_block_probe_cases()
+        stood = [c for c in cases if not lone_side_block_falls(c[0], c[1], 1.5, recipe, keep=c[2], seed=c[3])["fell"]]
+        figure = f"{len(cases) - len(stood)}/{len(cases)} fell"
+        if stood:
+            figure += "; stood: " + ", ".join(f"L{at} of {n} (side {keep}, seed {seed})" for n, at, keep, seed in stood[:3])
+            figure += f" and {len(stood) - 3} more" if len(stood) > 3 else ""
+        return not stood, figure, {"stood": stood}
+    return _timed(f"lone-block probe ({len(lone_block_probe_cases())})", run)
+
+
 def lone_side_blocks_fall(cases: tuple[tuple[int, int, float], ...] = ((18, 3, 0.2), (40, 0, 1.0), (40, 15, 1.0),
                                                                        (40, 30, 1.0)),
                           recipe: PhysicsRecipe = RECIPE) -> Verdict:
@@ -254,4 +269,5 @@ def all_verdicts(recipe: PhysicsRecipe = RECIPE, positions: int = 40,
     ]
     calls += [partial(tall_layout_stands, name, recipe=recipe) for name in TALL_LAYOUTS]
     calls.append(partial(deep_positions_stand, positions, recipe=recipe))
+    calls.append(partial(lone_block_probe, recipe))  # last, so the cached results of the others keep their keys
     return calls
